@@ -1,0 +1,17 @@
+"""The one exception type for errors a user can cause.
+
+Every message names the input (file, key, channel, camera) and, where there is one, the fix.
+Code that raises it must not have written anything half-done to the store.
+"""
+
+
+class DicvdError(Exception):
+    """A user-caused error: bad file, missing channel, wrong key, too few features.
+
+    Examples
+    --------
+    >>> raise DicvdError("daq.csv: no channel 'trigger'; channels are ['time_s', 'v']")
+    Traceback (most recent call last):
+    ...
+    dicvd.errors.DicvdError: daq.csv: no channel 'trigger'; channels are ['time_s', 'v']
+    """

@@ -1,0 +1,279 @@
+"""The artifact store: campaign / run / stage layout under one root.
+
+Layout (DESIGN.md)::
+
+    <root>/campaigns/<campaign>/
+        calibration -> runs/_rig/stages/calibrate      (campaign-level stages live in the run "_rig")
+        runs/<run>/
+            frames.zarr   -> stages/ingest/frames.zarr
+            daq.parquet   -> stages/ingest/daq.parquet
+            reference     -> stages/ingest/reference
+            stages/<stage> -> .versions/<stage>-<fingerprint>-<nonce>   (symlink, swapped atomically)
+            stages/.versions/...                                        (complete stage directories)
+            stages/.locks/<stage>.lock
+
+A stage is written into a fresh directory under ``.versions`` and published by replacing the
+``stages/<stage>`` symlink with ``os.replace`` -- atomic on POSIX -- so a reader sees either the
+old complete version or the new complete one, and a writer killed mid-write leaves the old
+version in place. Unpublished directories are swept by the next writer of that stage.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import socket
+import time
+import uuid
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import filelock
+
+from dicvd.errors import DicvdError
+from storage.fingerprint import tree_digest
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+RIG_RUN = "_rig"  # pseudo-run holding campaign-level stages (calibration)
+RUN_LINKS = {"frames.zarr": "ingest/frames.zarr", "daq.parquet": "ingest/daq.parquet",
+             "reference": "ingest/reference"}
+MANIFEST = "manifest.json"
+STATUSES = ("complete", "failed")
+
+
+def check_name(kind: str, name: str) -> str:
+    """Refuse names that could escape the store or confuse the layout."""
+    if not isinstance(name, str) or not NAME_RE.match(name) or ".." in name:
+        raise DicvdError(f"{kind} name {name!r} is not allowed: use letters, digits, '.', '-', '_' "
+                         f"(no '/', no '..', at most 128 characters, not starting with '.')")
+    return name
+
+
+def default_root() -> Path:
+    return Path(os.environ.get("DICVD_STORE", "./dicvd-store"))
+
+
+@dataclass
+class StageInfo:
+    """One row of the catalog."""
+
+    campaign: str
+    run: str
+    stage: str
+    status: str
+    fingerprint: str
+    version: str
+    duration_s: float | None
+    finished: str | None
+    bytes: int
+    manifest: dict = field(repr=False, default_factory=dict)
+
+
+class Store:
+    """A dicvd artifact store rooted at ``root``.
+
+    Examples
+    --------
+    >>> store = Store(tmp / "store")                                 # doctest: +SKIP
+    >>> with store.write_stage("demo", "run01", "track", manifest) as out:  # doctest: +SKIP
+    ...     (out / "tracks.parquet").write_bytes(b"...")
+    >>> store.manifest("demo", "run01", "track")["status"]           # doctest: +SKIP
+    'complete'
+    """
+
+    def __init__(self, root=None, create: bool = True):
+        root = Path(root) if root is not None else default_root()
+        if root.exists() and not root.is_dir():
+            raise DicvdError(f"store path {root} is a file, not a directory; "
+                             f"set DICVD_STORE (or --store) to a directory")
+        if not root.exists():
+            if not create:
+                raise DicvdError(f"store {root} does not exist; run `dicvd demo` or set DICVD_STORE")
+            try:
+                root.mkdir(parents=True)
+            except OSError as e:
+                raise DicvdError(f"cannot create store {root}: {e.strerror}") from None
+        self.root = root.resolve()
+
+    # ---- paths -------------------------------------------------------------------------------
+    def campaign_dir(self, campaign: str) -> Path:
+        return self.root / "campaigns" / check_name("campaign", campaign)
+
+    def run_dir(self, campaign: str, run: str) -> Path:
+        if run != RIG_RUN:
+            check_name("run", run)
+        return self.campaign_dir(campaign) / "runs" / run
+
+    def stage_dir(self, campaign: str, run: str, stage: str) -> Path:
+        """The published directory of a stage (through its symlink)."""
+        return self.run_dir(campaign, run) / "stages" / check_name("stage", stage)
+
+    def prefect_home(self) -> Path:
+        return self.root / ".prefect"
+
+    # ---- manifests ---------------------------------------------------------------------------
+    def manifest(self, campaign: str, run: str, stage: str, missing_ok: bool = False) -> dict | None:
+        """The manifest of a published stage, validated; None (if ``missing_ok``) when absent."""
+        path = self.stage_dir(campaign, run, stage) / MANIFEST
+        if not path.exists():
+            if missing_ok:
+                return None
+            raise DicvdError(f"{campaign}/{run}: stage {stage!r} has no artifact in {self.root}; "
+                             f"run it first (dicvd run {campaign} {run} --stage {stage})")
+        try:
+            m = json.loads(path.read_text())
+            for key in ("stage", "version", "fingerprint", "status", "params", "inputs", "outputs"):
+                m[key]  # noqa: B018 -- presence check
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise DicvdError(f"{path}: corrupted manifest ({type(e).__name__}: {e}); "
+                             f"rerun the stage with --force to rewrite it") from None
+        return m
+
+    def is_current(self, campaign: str, run: str, stage: str, fingerprint: str) -> bool:
+        """True when the published artifact of ``stage`` is complete and has ``fingerprint``."""
+        try:
+            m = self.manifest(campaign, run, stage, missing_ok=True)
+        except DicvdError:
+            return False
+        return bool(m) and m["status"] == "complete" and m["fingerprint"] == fingerprint
+
+    # ---- writing -----------------------------------------------------------------------------
+    @contextmanager
+    def lock(self, campaign: str, run: str, stage: str, timeout_s: float | None = None):
+        """Exclusive lock on one stage; waits up to ``timeout_s`` (DICVD_LOCK_TIMEOUT_S, default 600)."""
+        if timeout_s is None:
+            timeout_s = float(os.environ.get("DICVD_LOCK_TIMEOUT_S", "600"))
+        locks = self.run_dir(campaign, run) / "stages" / ".locks"
+        locks.mkdir(parents=True, exist_ok=True)
+        path = locks / f"{stage}.lock"
+        owner = locks / f"{stage}.owner"
+        lk = filelock.FileLock(str(path))
+        try:
+            lk.acquire(timeout=timeout_s)
+        except filelock.Timeout:
+            who = owner.read_text().strip() if owner.exists() else "another process"
+            raise DicvdError(f"{campaign}/{run}: stage {stage!r} is being written by {who}; "
+                             f"waited {timeout_s:g} s -- wait for it to finish or raise "
+                             f"DICVD_LOCK_TIMEOUT_S") from None
+        try:
+            owner.write_text(f"pid {os.getpid()} on {socket.gethostname()} since "
+                             f"{time.strftime('%Y-%m-%dT%H:%M:%S')}")
+            yield
+        finally:
+            owner.unlink(missing_ok=True)
+            lk.release()
+
+    @contextmanager
+    def write_stage(self, campaign: str, run: str, stage: str, manifest: dict,
+                    lock_timeout_s: float | None = None):
+        """Write a stage's outputs into a fresh directory; publish it atomically on success.
+
+        Yields the directory to write into. On any exception nothing is published and the
+        previous version stays. ``manifest`` needs stage, version, fingerprint, params, inputs;
+        outputs (digests), status, timings and library versions are added here.
+        """
+        run_dir = self.run_dir(campaign, run)
+        stages = run_dir / "stages"
+        versions = stages / ".versions"
+        with self.lock(campaign, run, stage, lock_timeout_s):
+            versions.mkdir(parents=True, exist_ok=True)
+            self._sweep(stages, stage)
+            new = versions / f"{stage}-{manifest['fingerprint'][:12]}-{uuid.uuid4().hex[:8]}"
+            new.mkdir()
+            t0 = time.time()
+            try:
+                yield new
+                outputs = {p.name: tree_digest(p) for p in sorted(new.iterdir())}
+                m = dict(manifest)
+                m.update(outputs=outputs, status="complete",
+                         timings={**manifest.get("timings", {}),
+                                  "started": _iso(t0), "finished": _iso(time.time()),
+                                  "duration_s": round(time.time() - t0, 4)})
+                _atomic_write_text(new / MANIFEST, json.dumps(m, indent=2, default=str))
+                link = stages / stage
+                tmp_link = stages / f".{stage}.link-{uuid.uuid4().hex[:8]}"
+                os.symlink(Path(".versions") / new.name, tmp_link)
+                os.replace(tmp_link, link)  # the publish: atomic
+                _fsync_dir(stages)
+            except BaseException:
+                shutil.rmtree(new, ignore_errors=True)
+                raise
+            self._sweep(stages, stage)
+            if run != RIG_RUN and stage == "ingest":
+                self._link_run_artifacts(run_dir)
+
+    def _sweep(self, stages: Path, stage: str) -> None:
+        """Remove versions of ``stage`` that are not published (older ones, or crashed writes)."""
+        link = stages / stage
+        current = os.readlink(link) if link.is_symlink() else None
+        current = Path(current).name if current else None
+        for d in (stages / ".versions").glob(f"{stage}-*"):
+            if d.name != current and d.name.rsplit("-", 2)[0] == stage:
+                shutil.rmtree(d, ignore_errors=True)
+        for tmp in stages.glob(f".{stage}.link-*"):
+            tmp.unlink(missing_ok=True)
+
+    def _link_run_artifacts(self, run_dir: Path) -> None:
+        for name, target in RUN_LINKS.items():
+            link = run_dir / name
+            if not link.is_symlink():
+                os.symlink(Path("stages") / target, link)
+
+    # ---- catalog -----------------------------------------------------------------------------
+    def campaigns(self) -> list[str]:
+        d = self.root / "campaigns"
+        return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.exists() else []
+
+    def runs(self, campaign: str) -> list[str]:
+        d = self.campaign_dir(campaign) / "runs"
+        if not self.campaign_dir(campaign).exists():
+            raise DicvdError(f"no campaign {campaign!r} in {self.root}; campaigns: {self.campaigns()}")
+        return sorted(p.name for p in d.iterdir() if p.is_dir()) if d.exists() else []
+
+    def stages(self, campaign: str, run: str) -> list[StageInfo]:
+        stages_dir = self.run_dir(campaign, run) / "stages"
+        if not self.run_dir(campaign, run).exists():
+            raise DicvdError(f"no run {run!r} in campaign {campaign!r}; runs: {self.runs(campaign)}")
+        out = []
+        for link in sorted(stages_dir.iterdir()) if stages_dir.exists() else []:
+            if link.name.startswith(".") or not link.is_symlink():
+                continue
+            try:
+                m = self.manifest(campaign, run, link.name)
+                status = m["status"]
+            except DicvdError:
+                m, status = {}, "corrupt"
+            t = m.get("timings", {})
+            out.append(StageInfo(campaign, run, link.name, status, m.get("fingerprint", ""),
+                                 str(m.get("version", "")), t.get("duration_s"), t.get("finished"),
+                                 sum(o.get("bytes", 0) for o in m.get("outputs", {}).values()), m))
+        order = {s: i for i, s in enumerate(STAGE_ORDER)}
+        return sorted(out, key=lambda s: order.get(s.stage, 99))
+
+
+# The design card's stage order: used for listing and for --stage validation.
+STAGE_ORDER = ("calibrate", "ingest", "track", "estimate", "register", "subsample", "detrend",
+               "compare", "report")
+
+
+def _iso(t: float) -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    with open(tmp, "w") as f:
+        f.write(text)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

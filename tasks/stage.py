@@ -1,0 +1,184 @@
+"""One small mechanism that turns a stage function into a cached Prefect task.
+
+A stage is a function ``fn(ctx) -> summary`` that reads its inputs through ``ctx`` and writes its
+outputs into ``ctx.out``. :func:`stage` registers it with a name, a version, a parameter
+dataclass and its upstream stages. :class:`StageRunner` runs stages of one run as Prefect tasks:
+
+* the Prefect cache key is the stage fingerprint (name, version, canonical parameters, upstream
+  fingerprints, source fingerprint), so a hit shows as ``Cached`` in Prefect and calls nothing;
+* the task's persisted result is a small JSON reference to the stored artifact, never data;
+* the store is the source of truth: when the published artifact does not carry the fingerprint
+  (deleted, replaced by another parameter set, killed mid-write), the cache is refreshed;
+* ``force`` reruns the named stages and, because their downstream must see the new outputs,
+  every stage downstream of them in this flow run.
+"""
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import os
+import platform
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+from prefect import task
+from prefect.cache_policies import NO_CACHE  # noqa: F401 -- re-exported for stages that opt out
+from prefect.context import TaskRunContext
+
+from dicvd.errors import DicvdError
+from storage.fingerprint import canonical, stage_fingerprint
+from storage.store import Store
+
+LIBRARIES = ("dicvd", "numpy", "opencv-python-headless", "open3d", "zarr", "pyarrow", "pandas",
+             "prefect", "scipy")
+
+
+@dataclass
+class StageContext:
+    """What a stage function sees."""
+
+    store: Store
+    campaign: str
+    run: str
+    stage: str
+    params: Any
+    out: Path
+    inputs: dict[str, dict]          # upstream stage name -> StageRef dict
+    spec: dict                       # the run's (or rig's) validated spec section
+    progress: Callable | None = None
+
+    def input_dir(self, stage: str) -> Path:
+        """Directory of an upstream stage's published artifact."""
+        ref = self.inputs[stage]
+        return self.store.root / ref["path"]
+
+
+@dataclass(frozen=True)
+class StageDef:
+    name: str
+    version: str
+    fn: Callable[[StageContext], dict]
+    params: type
+    upstream: tuple[str, ...] = ()
+    sources: Callable[[dict], list[Path]] | None = None   # spec -> source files to fingerprint
+    campaign_level: bool = False
+    task: Any = field(default=None, compare=False)
+
+
+REGISTRY: dict[str, StageDef] = {}
+
+
+def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False):
+    """Register a stage function (decorator)."""
+    def register(fn):
+        t = task(name=name, cache_key_fn=_cache_key, persist_result=True, result_serializer="json",
+                 task_run_name=f"{name}-{{run}}", retries=0)(_execute)
+        REGISTRY[name] = StageDef(name, str(version), fn, params, tuple(upstream), sources,
+                                  campaign_level, t)
+        return fn
+    return register
+
+
+def _cache_key(ctx: TaskRunContext, args: dict) -> str:
+    return args["fingerprint"]
+
+
+def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: dict,
+             inputs: dict, spec: dict, fingerprint: str, source_fp: str | None) -> dict:
+    """The body of every stage task: call the stage function inside an atomic stage write."""
+    sdef = REGISTRY[stage_name]
+    store = Store(store_root)
+    p = sdef.params(**params)
+    manifest = {
+        "stage": stage_name, "version": sdef.version, "fingerprint": fingerprint,
+        "params": canonical(p), "inputs": {k: v["fingerprint"] for k, v in inputs.items()},
+        "source_fingerprint": source_fp, "libraries": library_versions(),
+        "host": {"python": platform.python_version(), "pid": os.getpid()},
+    }
+    t0 = time.perf_counter()
+    with store.write_stage(campaign, run, stage_name, manifest) as out:
+        ctx = StageContext(store, campaign, run, stage_name, p, out, inputs, spec)
+        summary = sdef.fn(ctx) or {}
+        (out / "summary.json").write_text(__import__("json").dumps(canonical(summary), indent=2))
+    return make_ref(store, campaign, run, stage_name, fingerprint, summary,
+                    duration_s=time.perf_counter() - t0)
+
+
+def make_ref(store: Store, campaign, run, stage_name, fingerprint, summary, duration_s=None) -> dict:
+    d = store.stage_dir(campaign, run, stage_name)
+    return {"campaign": campaign, "run": run, "stage": stage_name, "fingerprint": fingerprint,
+            "path": str(d.relative_to(store.root)), "summary": canonical(summary),
+            "duration_s": duration_s}
+
+
+def library_versions() -> dict[str, str]:
+    out = {}
+    for lib in LIBRARIES:
+        try:
+            out[lib] = importlib.metadata.version(lib)
+        except importlib.metadata.PackageNotFoundError:
+            pass
+    return out
+
+
+def parse_params(sdef: StageDef, values: dict) -> Any:
+    """Build a stage's parameter dataclass, refusing unknown keys with the valid ones listed."""
+    fields = {f.name: f for f in dataclasses.fields(sdef.params)}
+    unknown = set(values) - set(fields)
+    if unknown:
+        raise DicvdError(f"stage {sdef.name!r} has no parameter {sorted(unknown)[0]!r}; "
+                         f"its parameters are {sorted(fields)}")
+    return sdef.params(**values)
+
+
+class StageRunner:
+    """Runs the stages of one run (or the campaign rig) as cached Prefect tasks.
+
+    Parameters
+    ----------
+    store : the artifact store.
+    campaign, run : where the artifacts go.
+    spec : the run's validated spec section (sources, measurement parameters).
+    overrides : {stage: {param: value}} from the spec and ``--set``.
+    force : stages to rerun; their downstream stages rerun with them.
+    """
+
+    def __init__(self, store: Store, campaign: str, run: str, spec: dict | None = None,
+                 overrides: dict | None = None, force=()):
+        self.store, self.campaign, self.run = store, campaign, run
+        self.spec = spec or {}
+        self.overrides = overrides or {}
+        self.force = set(force)
+        self.rerun: set[str] = set()      # stages (re)computed in this flow run
+        self.states: dict[str, str] = {}  # stage -> Prefect state name
+
+    def __call__(self, name: str, *upstream_refs: dict) -> dict:
+        sdef = REGISTRY[name]
+        params = parse_params(sdef, self.overrides.get(name, {}))
+        inputs = {r["stage"]: r for r in upstream_refs}
+        missing = set(sdef.upstream) - set(inputs)
+        if missing:
+            raise DicvdError(f"stage {name!r} needs {sorted(missing)} first")
+        source_fp = None
+        if sdef.sources is not None:
+            from storage.fingerprint import stat_fingerprint
+            source_fp = stat_fingerprint(sdef.sources(self.spec))
+        fp = stage_fingerprint(name, sdef.version, params,
+                               {**{k: v["fingerprint"] for k, v in inputs.items()},
+                                **({"source": source_fp} if source_fp else {})})
+        forced = name in self.force or any(r["stage"] in self.rerun for r in upstream_refs)
+        refresh = forced or not self.store.is_current(self.campaign, self.run, name, fp)
+        t = sdef.task.with_options(refresh_cache=refresh,
+                                   result_storage=self.store.prefect_home() / "results")
+        state = t(stage_name=name, store_root=str(self.store.root), campaign=self.campaign,
+                  run=self.run, params=dataclasses.asdict(params), inputs=inputs, spec=self.spec,
+                  fingerprint=fp, source_fp=source_fp, return_state=True)
+        self.states[name] = state.name
+        if state.is_failed():
+            state.result()  # re-raises the stage's exception (DicvdError with its message)
+        ref = state.result()
+        if state.name != "Cached":
+            self.rerun.add(name)
+        return ref

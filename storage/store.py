@@ -221,6 +221,24 @@ class Store:
             if not link.is_symlink():
                 os.symlink(Path("stages") / target, link)
 
+    # ---- campaign specs ----------------------------------------------------------------------
+    def save_spec(self, spec: dict) -> Path:
+        """Keep the validated spec with the campaign, so `dicvd run CAMPAIGN RUN` can find it."""
+        d = self.campaign_dir(spec["campaign"])
+        d.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(d / "spec.json", json.dumps(spec, indent=2))
+        return d / "spec.json"
+
+    def load_spec(self, campaign: str) -> dict:
+        path = self.campaign_dir(campaign) / "spec.json"
+        if not path.exists():
+            raise DicvdError(f"no campaign {campaign!r} in {self.root} (campaigns: {self.campaigns()}); "
+                             f"process its spec first: dicvd campaign run SPEC.yaml")
+        try:
+            return json.loads(path.read_text())
+        except json.JSONDecodeError as e:
+            raise DicvdError(f"{path}: corrupted campaign spec ({e}); rerun dicvd campaign run SPEC.yaml") from None
+
     # ---- catalog -----------------------------------------------------------------------------
     def campaigns(self) -> list[str]:
         d = self.root / "campaigns"

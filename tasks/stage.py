@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib.metadata
+import json
 import os
 import platform
 import time
@@ -24,11 +25,10 @@ from pathlib import Path
 from typing import Any, Callable
 
 from prefect import task
-from prefect.cache_policies import NO_CACHE  # noqa: F401 -- re-exported for stages that opt out
 from prefect.context import TaskRunContext
 
 from dicvd.errors import DicvdError
-from storage.fingerprint import canonical, stage_fingerprint
+from storage.fingerprint import canonical, stage_fingerprint, stat_fingerprint
 from storage.store import Store
 
 LIBRARIES = ("dicvd", "numpy", "opencv-python-headless", "open3d", "zarr", "pyarrow", "pandas",
@@ -101,7 +101,7 @@ def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: 
     with store.write_stage(campaign, run, stage_name, manifest) as out:
         ctx = StageContext(store, campaign, run, stage_name, p, out, inputs, spec)
         summary = sdef.fn(ctx) or {}
-        (out / "summary.json").write_text(__import__("json").dumps(canonical(summary), indent=2))
+        (out / "summary.json").write_text(json.dumps(canonical(summary), indent=2))
     return make_ref(store, campaign, run, stage_name, fingerprint, summary,
                     duration_s=time.perf_counter() - t0)
 
@@ -133,6 +133,36 @@ def parse_params(sdef: StageDef, values: dict) -> Any:
     return sdef.params(**values)
 
 
+def merged_params(spec: dict, run_spec: dict | None, sets: dict | None) -> dict:
+    """Stage parameters for one run: campaign ``defaults`` < the run's ``params`` < ``--set``.
+
+    Every stage and key is checked against the registry, so a typo fails before any work.
+    """
+    merged: dict = {}
+    for layer in (spec.get("defaults", {}), (run_spec or {}).get("params", {}), sets or {}):
+        for stage_name, params in layer.items():
+            merged.setdefault(stage_name, {}).update(params)
+    for stage_name, params in merged.items():
+        if stage_name not in REGISTRY:
+            raise DicvdError(f"parameters given for stage {stage_name!r}, which does not exist; "
+                             f"stages are {sorted(REGISTRY)}")
+        parse_params(REGISTRY[stage_name], params)
+    return merged
+
+
+def downstream_of(names) -> set[str]:
+    """``names`` and every registered stage that depends on them, transitively."""
+    out = set(names)
+    grew = True
+    while grew:
+        grew = False
+        for sdef in REGISTRY.values():
+            if sdef.name not in out and out.intersection(sdef.upstream):
+                out.add(sdef.name)
+                grew = True
+    return out
+
+
 class StageRunner:
     """Runs the stages of one run (or the campaign rig) as cached Prefect tasks.
 
@@ -140,34 +170,54 @@ class StageRunner:
     ----------
     store : the artifact store.
     campaign, run : where the artifacts go.
-    spec : the run's validated spec section (sources, measurement parameters).
+    spec : the run's (or rig's) validated spec section (sources, measurement parameters).
     overrides : {stage: {param: value}} from the spec and ``--set``.
     force : stages to rerun; their downstream stages rerun with them.
+    start_at : run this stage and its downstream; stages upstream of it are read from the store
+        as they are (an error names a missing one).
+    rerun : stages recomputed earlier in this flow run (shared between runners of one flow).
     """
 
     def __init__(self, store: Store, campaign: str, run: str, spec: dict | None = None,
-                 overrides: dict | None = None, force=()):
+                 overrides: dict | None = None, force=(), start_at: str | None = None,
+                 rerun: set | None = None):
         self.store, self.campaign, self.run = store, campaign, run
         self.spec = spec or {}
         self.overrides = overrides or {}
-        self.force = set(force)
-        self.rerun: set[str] = set()      # stages (re)computed in this flow run
+        self.force = set(force or ())
+        self.active = downstream_of([start_at]) if start_at else None
+        self.rerun: set[str] = rerun if rerun is not None else set()
         self.states: dict[str, str] = {}  # stage -> Prefect state name
 
-    def __call__(self, name: str, *upstream_refs: dict) -> dict:
+    def fingerprint(self, name: str, inputs: dict) -> tuple[str, str | None, Any]:
         sdef = REGISTRY[name]
         params = parse_params(sdef, self.overrides.get(name, {}))
-        inputs = {r["stage"]: r for r in upstream_refs}
-        missing = set(sdef.upstream) - set(inputs)
-        if missing:
-            raise DicvdError(f"stage {name!r} needs {sorted(missing)} first")
-        source_fp = None
-        if sdef.sources is not None:
-            from storage.fingerprint import stat_fingerprint
-            source_fp = stat_fingerprint(sdef.sources(self.spec))
+        source_fp = stat_fingerprint(sdef.sources(self.spec)) if sdef.sources else None
         fp = stage_fingerprint(name, sdef.version, params,
                                {**{k: v["fingerprint"] for k, v in inputs.items()},
                                 **({"source": source_fp} if source_fp else {})})
+        return fp, source_fp, params
+
+    def stored_ref(self, name: str) -> dict:
+        """Reference to the stage's published artifact, for stages upstream of ``start_at``."""
+        m = self.store.manifest(self.campaign, self.run, name)
+        if m["status"] != "complete":
+            raise DicvdError(f"{self.campaign}/{self.run}: stage {name!r} did not complete; "
+                             f"rerun it (dicvd run {self.campaign} {self.run} --stage {name})")
+        summary_path = self.store.stage_dir(self.campaign, self.run, name) / "summary.json"
+        summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+        self.states[name] = "Stored"
+        return make_ref(self.store, self.campaign, self.run, name, m["fingerprint"], summary)
+
+    def __call__(self, name: str, *upstream_refs: dict) -> dict:
+        sdef = REGISTRY[name]
+        inputs = {r["stage"]: r for r in upstream_refs}
+        missing = set(sdef.upstream) - set(inputs)
+        if missing:
+            raise RuntimeError(f"flow wiring: stage {name!r} needs {sorted(missing)}")
+        if self.active is not None and name not in self.active:
+            return self.stored_ref(name)
+        fp, source_fp, params = self.fingerprint(name, inputs)
         forced = name in self.force or any(r["stage"] in self.rerun for r in upstream_refs)
         refresh = forced or not self.store.is_current(self.campaign, self.run, name, fp)
         t = sdef.task.with_options(refresh_cache=refresh,
@@ -176,9 +226,7 @@ class StageRunner:
                   run=self.run, params=dataclasses.asdict(params), inputs=inputs, spec=self.spec,
                   fingerprint=fp, source_fp=source_fp, return_state=True)
         self.states[name] = state.name
-        if state.is_failed():
-            state.result()  # re-raises the stage's exception (DicvdError with its message)
-        ref = state.result()
+        ref = state.result()  # re-raises a failed stage's exception (DicvdError with its message)
         if state.name != "Cached":
             self.rerun.add(name)
         return ref

@@ -1,0 +1,294 @@
+"""The campaign spec: one YAML file naming the campaign, its rig and its runs.
+
+It is the user's contract with dicvd, so it is validated completely before any work, and every
+message names the key (as a path like ``runs[2].daq.trigger.channel``) and the fix. The README
+has a commented example; docs/campaign-spec.example.yaml is the same example, tested.
+
+Examples
+--------
+>>> spec = load_spec("campaign.yaml")          # doctest: +SKIP
+>>> [r["name"] for r in spec["runs"]]          # doctest: +SKIP
+['run01', 'run02']
+"""
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import yaml
+
+from dicvd.errors import DicvdError
+from dicvd.ingest.units import QUANTITY as UNIT_DIMENSION
+from dicvd.ingest.units import UNITS
+
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+
+# One unit table for the spec and the readers (dicvd.ingest.units).
+# Channels dicvd itself reads have a fixed dimension; other names may carry any known unit.
+KNOWN_CHANNELS = {
+    "speed": "speed", "vx": "speed", "vy": "speed", "vz": "speed", "wheel_speed": "angular_rate",
+    "slip_angle": "angle", "roll": "angle", "pitch": "angle", "yaw": "angle", "heading": "angle",
+    "roll_rate": "angular_rate", "pitch_rate": "angular_rate", "yaw_rate": "angular_rate",
+    "x": "length", "y": "length", "z": "length", "height": "length", "fx": "force", "fz": "force",
+    "latitude": "angle", "longitude": "angle", "sync": "voltage", "trigger": "voltage",
+}
+SENSORS = ("correvit", "ins", "gps", "wheel", "wft", "profiler")
+MEASUREMENTS = ("sideslip", "slip_ratio", "terrain")
+TARGET_TYPES = ("chessboard", "circles", "acircles")
+
+
+class _Checker:
+    """Walks the spec, collecting paths for messages and resolving files against the spec's folder."""
+
+    def __init__(self, base: Path, source: str):
+        self.base, self.source = base, source
+
+    def fail(self, key: str, msg: str):
+        raise DicvdError(f"{self.source}: {key}: {msg}")
+
+    def mapping(self, key, value, allowed, required=()):
+        if not isinstance(value, dict):
+            self.fail(key, f"expected a mapping with keys {sorted(allowed)}, got {type(value).__name__}")
+        for k in value:
+            if k not in allowed:
+                hint = _closest(k, allowed)
+                self.fail(f"{key}.{k}" if key else k,
+                          f"unknown key{f'; did you mean {hint!r}' if hint else ''}; "
+                          f"valid keys here: {sorted(allowed)}")
+        for k in required:
+            if k not in value:
+                self.fail(f"{key}.{k}" if key else k, "missing; it is required")
+        return value
+
+    def name(self, key, value, what):
+        if not isinstance(value, str) or not NAME_RE.match(value) or ".." in value:
+            self.fail(key, f"{what} name {value!r} not allowed: letters, digits, '.', '-', '_' only "
+                           f"(no '/' or '..')")
+        return value
+
+    def number(self, key, value, positive=False, allow_zero=True):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            self.fail(key, f"expected a number, got {value!r}")
+        if positive and (value < 0 or (value == 0 and not allow_zero)):
+            self.fail(key, f"must be {'> 0' if not allow_zero else '>= 0'}, got {value!r}")
+        return float(value)
+
+    def path(self, key, value, kind="file"):
+        if not isinstance(value, str) or not value:
+            self.fail(key, f"expected a {kind} path, got {value!r}")
+        p = (self.base / value).resolve()
+        if kind == "file" and not p.is_file():
+            self.fail(key, f"file {value!r} not found (looked at {p})")
+        if kind == "folder" and not p.is_dir():
+            self.fail(key, f"folder {value!r} not found (looked at {p})")
+        return str(p)
+
+    def unit(self, key, unit, channel_name=None):
+        if unit not in UNIT_DIMENSION:
+            dim = KNOWN_CHANNELS.get(channel_name or "")
+            options = sorted(UNITS[dim]) if dim else sorted(UNIT_DIMENSION)
+            self.fail(key, f"unit {unit!r} is not one dicvd knows; use one of {options}")
+        want = KNOWN_CHANNELS.get(channel_name or "")
+        if want and UNIT_DIMENSION[unit] != want:
+            self.fail(key, f"unit {unit!r} is a {UNIT_DIMENSION[unit]} but {channel_name!r} is a {want}; "
+                           f"use one of {sorted(UNITS[want])}")
+        return unit
+
+    def channel(self, key, value, name=None, dimension=None):
+        c = self.mapping(key, value, {"channel", "unit"}, required=("channel", "unit"))
+        if not isinstance(c["channel"], str):
+            self.fail(f"{key}.channel", f"expected a channel name, got {c['channel']!r}")
+        self.unit(f"{key}.unit", c["unit"], name)
+        if dimension and UNIT_DIMENSION[c["unit"]] != dimension:
+            self.fail(f"{key}.unit", f"unit {c['unit']!r} is not a {dimension}; "
+                                     f"use one of {sorted(UNITS[dimension])}")
+        return {"channel": c["channel"], "unit": c["unit"]}
+
+    def channels(self, key, value):
+        self.mapping(key, value, set(value) if isinstance(value, dict) else set())
+        return {n: self.channel(f"{key}.{n}", c, name=n) for n, c in value.items()}
+
+
+def _closest(word, options):
+    import difflib
+    m = difflib.get_close_matches(str(word), list(options), n=1, cutoff=0.6)
+    return m[0] if m else None
+
+
+def load_spec(path) -> dict:
+    """Read and validate a campaign spec; returns it with absolute paths.
+
+    Raises
+    ------
+    DicvdError naming the key and the fix, before any work is done.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DicvdError(f"campaign spec {path} not found")
+    try:
+        raw = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as e:
+        raise DicvdError(f"{path}: not valid YAML ({e})") from None
+    return validate_spec(raw, base=path.parent.resolve(), source=str(path))
+
+
+def validate_spec(raw, base: Path, source: str = "campaign spec") -> dict:
+    c = _Checker(Path(base), source)
+    top = c.mapping("", raw, {"campaign", "rig", "runs", "defaults", "store", "description"},
+                    required=("campaign", "runs"))
+    spec = {"campaign": c.name("campaign", top["campaign"], "campaign"),
+            "description": str(top.get("description", "")), "base": str(base),
+            "store": top.get("store")}
+    spec["rig"] = _rig(c, top.get("rig", {}))
+    spec["defaults"] = _stage_params(c, "defaults", top.get("defaults", {}))
+    runs = top["runs"]
+    if not isinstance(runs, list) or not runs:
+        c.fail("runs", "expected a non-empty list of runs")
+    spec["runs"] = [_run(c, f"runs[{i}]", r, spec["rig"]) for i, r in enumerate(runs)]
+    names = [r["name"] for r in spec["runs"]]
+    dup = {n for n in names if names.count(n) > 1}
+    if dup:
+        c.fail("runs", f"run names must be unique; repeated: {sorted(dup)}")
+    return spec
+
+
+def _rig(c: _Checker, rig) -> dict:
+    c.mapping("rig", rig, {"file", "calibration", "mount", "stereo_baseline_mm"})
+    out = {}
+    if "file" in rig:
+        out["file"] = c.path("rig.file", rig["file"])
+    if "calibration" in rig:
+        cal = c.mapping("rig.calibration", rig["calibration"], {"file", "images", "target"})
+        if ("file" in cal) == ("images" in cal):
+            c.fail("rig.calibration", "give either `file:` (a calibration file) or `images:` "
+                                      "(target image folders per camera), not both or neither")
+        if "file" in cal:
+            out["calibration"] = {"file": c.path("rig.calibration.file", cal["file"])}
+        else:
+            imgs = c.mapping("rig.calibration.images", cal["images"], {"left", "right"},
+                             required=("left",))
+            tgt = c.mapping("rig.calibration.target", cal.get("target"),
+                            {"type", "cols", "rows", "square_mm", "spacing_mm"},
+                            required=("type", "cols", "rows"))
+            if tgt["type"] not in TARGET_TYPES:
+                c.fail("rig.calibration.target.type", f"{tgt['type']!r} unknown; use one of {TARGET_TYPES}")
+            size_key = "square_mm" if "square_mm" in tgt else "spacing_mm"
+            if size_key not in tgt:
+                c.fail("rig.calibration.target", "give the target's square_mm (or spacing_mm for circles)")
+            out["calibration"] = {
+                "images": {k: c.path(f"rig.calibration.images.{k}", v, "folder") for k, v in imgs.items()},
+                "target": {"type": tgt["type"],
+                           "cols": int(c.number("rig.calibration.target.cols", tgt["cols"], True, False)),
+                           "rows": int(c.number("rig.calibration.target.rows", tgt["rows"], True, False)),
+                           "square_mm": c.number(f"rig.calibration.target.{size_key}", tgt[size_key],
+                                                 True, False)}}
+    if "mount" in rig:
+        m = c.mapping("rig.mount", rig["mount"], {"height_mm", "rpy_deg", "xyz_mm"})
+        mount = {}
+        if "height_mm" in m:
+            mount["height_mm"] = c.number("rig.mount.height_mm", m["height_mm"], True, False)
+        for k in ("rpy_deg", "xyz_mm"):
+            if k in m:
+                if not isinstance(m[k], list) or len(m[k]) != 3:
+                    c.fail(f"rig.mount.{k}", f"expected 3 numbers, got {m[k]!r}")
+                mount[k] = [c.number(f"rig.mount.{k}[{i}]", v) for i, v in enumerate(m[k])]
+        out["mount"] = mount
+    if "stereo_baseline_mm" in rig:
+        out["stereo_baseline_mm"] = c.number("rig.stereo_baseline_mm", rig["stereo_baseline_mm"], True, False)
+    return out
+
+
+def _frames(c: _Checker, key, frames) -> dict:
+    c.mapping(key, frames, {"left", "right"}, required=("left",))
+    out = {}
+    for cam, src in frames.items():
+        k = f"{key}.{cam}"
+        c.mapping(k, src, {"images", "video", "camera"})
+        if len(src) != 1:
+            c.fail(k, "give exactly one of images: FOLDER, video: FILE or camera: ID")
+        kind, value = next(iter(src.items()))
+        if kind == "images":
+            out[cam] = {"images": c.path(f"{k}.images", value, "folder")}
+        elif kind == "video":
+            out[cam] = {"video": c.path(f"{k}.video", value)}
+        else:
+            if not isinstance(value, str) or not value:
+                c.fail(f"{k}.camera", f"expected a GenICam device id, got {value!r}")
+            out[cam] = {"camera": value}
+    return out
+
+
+def _daq(c: _Checker, key, daq) -> dict:
+    d = c.mapping(key, daq, {"file", "time", "trigger", "channels"}, required=("file", "time"))
+    out = {"file": c.path(f"{key}.file", d["file"]),
+           "time": c.channel(f"{key}.time", d["time"], dimension="time"),
+           "channels": c.channels(f"{key}.channels", d.get("channels", {}))}
+    if Path(out["file"]).suffix.lower() not in (".csv", ".parquet", ".mf4", ".mdf", ".tdms"):
+        c.fail(f"{key}.file", f"{Path(out['file']).name}: DAQ files must be .csv, .parquet, .mf4 or .tdms")
+    if "trigger" in d:
+        t = c.mapping(f"{key}.trigger", d["trigger"], {"channel", "threshold", "hysteresis", "debounce_s"},
+                      required=("channel",))
+        out["trigger"] = {"channel": str(t["channel"]),
+                          "threshold": c.number(f"{key}.trigger.threshold", t.get("threshold", 2.5)),
+                          "hysteresis": c.number(f"{key}.trigger.hysteresis", t.get("hysteresis", 0.5), True),
+                          "debounce_s": c.number(f"{key}.trigger.debounce_s", t.get("debounce_s", 0.0), True)}
+    return out
+
+
+def _reference(c: _Checker, key, ref) -> dict:
+    c.mapping(key, ref, set(SENSORS))
+    out = {}
+    for sensor, s in ref.items():
+        k = f"{key}.{sensor}"
+        s = c.mapping(k, s, {"file", "time", "clock_offset_s", "sync", "channels"},
+                      required=("file", "time", "channels"))
+        out[sensor] = {"file": c.path(f"{k}.file", s["file"]),
+                       "time": c.channel(f"{k}.time", s["time"], dimension="time"),
+                       "clock_offset_s": c.number(f"{k}.clock_offset_s", s.get("clock_offset_s", 0.0)),
+                       "channels": c.channels(f"{k}.channels", s["channels"])}
+        if "sync" in s:
+            sy = c.mapping(f"{k}.sync", s["sync"], {"channel", "daq_channel"},
+                           required=("channel", "daq_channel"))
+            out[sensor]["sync"] = {"channel": str(sy["channel"]), "daq_channel": str(sy["daq_channel"])}
+    return out
+
+
+def _stage_params(c: _Checker, key, value) -> dict:
+    c.mapping(key, value, set(value) if isinstance(value, dict) else set())
+    for stage, params in value.items():
+        c.mapping(f"{key}.{stage}", params, set(params) if isinstance(params, dict) else set())
+    return {s: dict(p) for s, p in value.items()}
+
+
+def _run(c: _Checker, key, run, rig) -> dict:
+    r = c.mapping(key, run, {"name", "frames", "fps", "daq", "reference", "measurements", "params",
+                             "notes", "truth"},
+                  required=("name", "frames"))
+    out = {"name": c.name(f"{key}.name", r["name"], "run"),
+           "frames": _frames(c, f"{key}.frames", r["frames"]),
+           "fps": c.number(f"{key}.fps", r["fps"], True, False) if "fps" in r else None,
+           "notes": str(r.get("notes", ""))}
+    if "daq" in r:
+        out["daq"] = _daq(c, f"{key}.daq", r["daq"])
+    out["reference"] = _reference(c, f"{key}.reference", r.get("reference", {}))
+    if "truth" in r:
+        out["truth"] = c.path(f"{key}.truth", r["truth"])
+    meas = r.get("measurements", {})
+    c.mapping(f"{key}.measurements", meas, set(MEASUREMENTS))
+    out["measurements"] = {m: dict(v or {}) for m, v in meas.items()}
+    out["params"] = _stage_params(c, f"{key}.params", r.get("params", {}))
+    if "right" in out["frames"] and "stereo_baseline_mm" not in rig and "calibration" not in rig:
+        c.fail(f"{key}.frames.right", "a stereo run needs rig.stereo_baseline_mm or a rig calibration")
+    return out
+
+
+def parse_set(items) -> dict:
+    """``['track.max_corners=300', ...]`` -> {'track': {'max_corners': 300}} (values parsed as YAML)."""
+    out: dict = {}
+    for item in items or ():
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise DicvdError(f"--set {item!r}: write it as stage.param=value, e.g. track.max_corners=300")
+        key, value = item.split("=", 1)
+        stage, param = key.split(".", 1)
+        out.setdefault(stage, {})[param] = yaml.safe_load(value)
+    return out

@@ -1,0 +1,279 @@
+"""The ``dicvd`` command.
+
+It sits on top of the layers (it starts flows), so it lives in ``flows/``. Prefect is imported only
+after :func:`tasks.prefect_env.configure_prefect` has set its offline defaults for this store.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import click
+
+from dicvd.errors import DicvdError
+
+
+def _store(ctx_obj, spec: dict | None = None):
+    from storage.store import Store
+    from tasks.prefect_env import configure_prefect
+
+    root = ctx_obj.get("store") or os.environ.get("DICVD_STORE")
+    if not root and spec and spec.get("store"):
+        root = str(Path(spec["base"]) / spec["store"])
+    store = Store(root or "./dicvd-store")
+    configure_prefect(store.root)
+    return store
+
+
+def _fmt_bytes(n: int) -> str:
+    for unit in ("B", "kB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
+        n /= 1000
+
+
+def _print_states(states: dict, indent=""):
+    for name, state in states.items():
+        if isinstance(state, dict):
+            click.echo(f"{indent}{name}:")
+            _print_states(state, indent + "  ")
+        else:
+            click.echo(f"{indent}  {name:<12} {state}")
+
+
+class _Group(click.Group):
+    """Turns DicvdError into one line on stderr and exit code 2."""
+
+    def invoke(self, ctx):
+        try:
+            return super().invoke(ctx)
+        except DicvdError as e:
+            click.echo(f"dicvd: error: {e}", err=True)
+            ctx.exit(2)
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--store", type=click.Path(), default=None,
+              help="Artifact store root (default: $DICVD_STORE or ./dicvd-store).")
+@click.pass_context
+def main(ctx, store):
+    """dicvd: vehicle-dynamics measurements from machine-vision cameras, as a cached pipeline."""
+    ctx.ensure_object(dict)["store"] = store
+
+
+def _sets(spec: dict, sets: tuple[str, ...]) -> dict:
+    """Parse --set items and check them (with the spec's own params) against every run."""
+    import tasks  # noqa: F401 -- registers the stages
+    from dicvd.spec import parse_set
+    from tasks.stage import merged_params
+
+    parsed = parse_set(sets)
+    merged_params(spec, None, parsed)
+    for r in spec["runs"]:
+        merged_params(spec, r, parsed)
+    return parsed
+
+
+@main.command("run")
+@click.argument("campaign")
+@click.argument("run")
+@click.option("--stage", "stage_name", default=None, help="Start at this stage (upstream stages are read from the store).")
+@click.option("--force", is_flag=True, help="Recompute the stage (or all stages) and everything downstream.")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a stage parameter.")
+@click.pass_obj
+def run_cmd(obj, campaign, run, stage_name, force, sets):
+    """Process RUN of CAMPAIGN (whose spec was processed before with `dicvd campaign run`)."""
+    from storage.store import check_name
+    check_name("campaign", campaign)
+    check_name("run", run)
+    store = _store(obj)
+    spec = store.load_spec(campaign)
+    run_spec = next((r for r in spec["runs"] if r["name"] == run), None)
+    if run_spec is None:
+        raise DicvdError(f"campaign {campaign!r} has no run {run!r}; runs: {[r['name'] for r in spec['runs']]}")
+    import tasks  # noqa: F401
+    from tasks.stage import REGISTRY
+    if stage_name and stage_name not in REGISTRY:
+        raise DicvdError(f"--stage {stage_name!r}: no such stage; stages are {sorted(REGISTRY)}")
+    parsed = _sets(spec, sets)
+    force_list = [stage_name] if (force and stage_name) else (sorted(REGISTRY) if force else [])
+    from flows.run import run_flow
+    t0 = time.perf_counter()
+    states = run_flow(str(store.root), spec, run, sets=parsed, force=force_list,
+                      start_at=stage_name)
+    _print_states({run: states})
+    click.echo(f"done in {time.perf_counter() - t0:.1f} s; artifacts in {store.run_dir(campaign, run)}")
+
+
+@main.group("campaign", cls=_Group)
+def campaign_grp():
+    """Process whole campaigns from a campaign spec (YAML)."""
+
+
+@campaign_grp.command("run")
+@click.argument("spec_path", metavar="SPEC.yaml", type=click.Path())
+@click.option("--run", "runs", multiple=True, help="Only these runs (repeatable).")
+@click.option("--force", "force", multiple=True, metavar="STAGE", help="Recompute STAGE and downstream (repeatable; 'all' for every stage).")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a stage parameter for every run.")
+@click.pass_obj
+def campaign_run(obj, spec_path, runs, force, sets):
+    """Validate SPEC.yaml, then process its rig and runs."""
+    from dicvd.spec import load_spec
+    spec = load_spec(spec_path)       # refuses a bad spec before any work
+    store = _store(obj, spec)
+    import tasks  # noqa: F401
+    from tasks.stage import REGISTRY
+    for r in runs:
+        if r not in [x["name"] for x in spec["runs"]]:
+            raise DicvdError(f"--run {r!r}: not in {spec_path}; runs: {[x['name'] for x in spec['runs']]}")
+    for f in force:
+        if f != "all" and f not in REGISTRY:
+            raise DicvdError(f"--force {f!r}: no such stage; stages are {sorted(REGISTRY)}")
+    parsed = _sets(spec, sets)
+    store.save_spec(spec)
+    from flows.campaign import campaign_flow
+    t0 = time.perf_counter()
+    states = campaign_flow(str(store.root), spec, sets=parsed,
+                           force=sorted(REGISTRY) if "all" in force else list(force),
+                           runs=list(runs) or None)
+    _print_states(states)
+    click.echo(f"campaign {spec['campaign']} done in {time.perf_counter() - t0:.1f} s; "
+               f"artifacts in {store.campaign_dir(spec['campaign'])}")
+    click.echo(f"browse: dicvd --store {store.root} ls {spec['campaign']}")
+
+
+@main.command("ls")
+@click.argument("campaign", required=False)
+@click.argument("run", required=False)
+@click.pass_obj
+def ls_cmd(obj, campaign, run):
+    """List campaigns, runs, or the stages of a run (status, cache state, timings, sizes)."""
+    store = _store(obj)
+    if campaign is None:
+        for c in store.campaigns():
+            click.echo(f"{c:<24} {len(store.runs(c))} runs")
+        return
+    runs = [run] if run else store.runs(campaign)
+    click.echo(f"{'run':<14} {'stage':<11} {'status':<9} {'cache':<7} {'time_s':>8} {'size':>9}  finished")
+    spec = None
+    try:
+        spec = store.load_spec(campaign)
+    except DicvdError:
+        pass
+    for r in runs:
+        for s in store.stages(campaign, r):
+            cache = _cache_state(store, spec, campaign, r, s)
+            t = f"{s.duration_s:.2f}" if s.duration_s is not None else "-"
+            click.echo(f"{r:<14} {s.stage:<11} {s.status:<9} {cache:<7} {t:>8} "
+                       f"{_fmt_bytes(s.bytes):>9}  {s.finished or '-'}")
+
+
+def _cache_state(store, spec, campaign, run, info) -> str:
+    """'fresh' if the stored fingerprint is what the current spec would compute, else 'stale'."""
+    if spec is None or info.status != "complete":
+        return "-"
+    import tasks  # noqa: F401
+    from storage.store import RIG_RUN
+    from tasks.stage import REGISTRY, StageRunner, merged_params
+    if info.stage not in REGISTRY:
+        return "?"
+    run_spec = spec["rig"] if run == RIG_RUN else next((x for x in spec["runs"] if x["name"] == run), None)
+    if run_spec is None:
+        return "?"
+    try:
+        ov = merged_params(spec, run_spec if run != RIG_RUN else None, None)
+        runner = StageRunner(store, campaign, run, run_spec, ov)
+        inputs = {}
+        for up in REGISTRY[info.stage].upstream:
+            up_run = RIG_RUN if REGISTRY[up].campaign_level else run
+            inputs[up] = {"stage": up, "fingerprint": store.manifest(campaign, up_run, up)["fingerprint"]}
+        fp, _, _ = runner.fingerprint(info.stage, inputs)
+    except (DicvdError, OSError):
+        return "?"
+    return "fresh" if fp == info.fingerprint else "stale"
+
+
+@main.command("show")
+@click.argument("campaign")
+@click.argument("run")
+@click.argument("stage_name", metavar="STAGE")
+@click.option("--rows", default=5, show_default=True, help="Rows of each table to print.")
+@click.pass_obj
+def show_cmd(obj, campaign, run, stage_name, rows):
+    """Print a stage's manifest and the head of its tables."""
+    store = _store(obj)
+    m = store.manifest(campaign, run, stage_name)
+    click.echo(json.dumps(m, indent=2))
+    from storage.tables import read_table
+    import pandas as pd
+    d = store.stage_dir(campaign, run, stage_name)
+    for p in sorted(d.rglob("*.parquet")):
+        df = read_table(p)
+        click.echo(f"\n{p.relative_to(d)}  ({len(df)} rows; units {df.attrs['units']})")
+        with pd.option_context("display.width", 160, "display.max_columns", 20):
+            click.echo(df.head(rows).to_string())
+
+
+@main.command("demo")
+@click.option("--data", "data_dir", type=click.Path(), default="./dicvd-demo",
+              show_default=True, help="Where the simulated campaign's recordings are written.")
+@click.option("--seed", default=0, show_default=True)
+@click.pass_context
+def demo_cmd(ctx, data_dir, seed):
+    """Simulate a small test campaign and process it end to end."""
+    from dicvd.sim.scenarios import write_demo_campaign
+    data_dir = Path(data_dir)
+    spec_path = data_dir / "campaign.yaml"
+    if not spec_path.exists():
+        click.echo(f"simulating the demo campaign into {data_dir} ...")
+        t0 = time.perf_counter()
+        write_demo_campaign(data_dir, seed=seed)
+        click.echo(f"  written in {time.perf_counter() - t0:.1f} s")
+    else:
+        click.echo(f"using the simulated campaign in {data_dir} (delete it to simulate anew)")
+    ctx.invoke(campaign_run, spec_path=str(spec_path), runs=(), force=(), sets=())
+    store = _store(ctx.obj)
+    from dicvd.spec import load_spec
+    spec = load_spec(spec_path)
+    click.echo("\nreports:")
+    for r in spec["runs"]:
+        rep = store.stage_dir(spec["campaign"], r["name"], "report") / "report.html"
+        click.echo(f"  {rep}")
+    click.echo(f"\nnext: dicvd --store {store.root} ls {spec['campaign']}      (stages, cache state, timings)")
+    click.echo(f"      dicvd --store {store.root} show {spec['campaign']} {spec['runs'][0]['name']} ingest")
+
+
+@main.command("sim")
+@click.argument("scenario")
+@click.option("--out", "out_dir", type=click.Path(), required=True, help="Folder to write the recordings into.")
+@click.option("--seed", default=0, show_default=True)
+@click.option("--set", "sets", multiple=True, metavar="KEY=VALUE", help="Override a scenario parameter.")
+def sim_cmd(scenario, out_dir, seed, sets):
+    """Write a simulated run (images, DAQ, reference sensors, truth, campaign.yaml)."""
+    import yaml
+    from dicvd.sim.scenarios import SCENARIOS, write_scenario
+    if scenario not in SCENARIOS:
+        raise DicvdError(f"no scenario {scenario!r}; scenarios are {sorted(SCENARIOS)}")
+    overrides = {}
+    for item in sets:
+        if "=" not in item:
+            raise DicvdError(f"--set {item!r}: write it as key=value")
+        k, v = item.split("=", 1)
+        overrides[k] = yaml.safe_load(v)
+    spec = write_scenario(scenario, Path(out_dir), seed=seed, overrides=overrides)
+    click.echo(f"wrote {scenario} to {out_dir}; process it with: dicvd campaign run {spec}")
+
+
+@main.command("rig")
+@click.argument("rigfile", type=click.Path())
+def rig_cmd(rigfile):
+    """Print the rig design figures of RIGFILE (depth of field, resolution, maximum speed, footprint)."""
+    from dicvd.rig import format_rig_report, load_rig, rig_report
+    click.echo(format_rig_report(rig_report(load_rig(rigfile))))
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

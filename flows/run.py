@@ -1,0 +1,50 @@
+"""The run flow: one recorded (or live) run through the stages of the design card.
+
+    calibrate (campaign rig, shared by every run)
+        │
+    ingest ── frames.zarr, daq.parquet, reference/*.parquet
+        │
+    report ── report.html per run
+
+Measurement stages (side-slip, slip ratio, terrain) go between ingest and report as they land;
+this file stays the readable DAG.
+"""
+from __future__ import annotations
+
+from prefect import flow
+
+import tasks  # noqa: F401 -- registers the stages
+from storage.store import RIG_RUN, Store
+from tasks.stage import StageRunner, merged_params
+
+
+def rig_runner(store: Store, spec: dict, sets, force, start_at, rerun) -> StageRunner:
+    return StageRunner(store, spec["campaign"], RIG_RUN, spec["rig"], merged_params(spec, None, sets),
+                       force, start_at, rerun)
+
+
+@flow(name="dicvd-run", log_prints=False)
+def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
+             force: list[str] | None = None, start_at: str | None = None,
+             calibration: dict | None = None, rerun: list[str] | None = None) -> dict:
+    """Process one run of a campaign; returns {stage: Prefect state name}.
+
+    ``sets`` are parameter overrides {stage: {param: value}} on top of the spec's.
+
+    ``calibration`` (and ``rerun``) come from the campaign flow, which calibrates the rig once.
+    """
+    store = Store(store_root)
+    run_spec = next(r for r in spec["runs"] if r["name"] == run)
+    done = set(rerun or ())
+    states = {}
+    if calibration is None:
+        rig = rig_runner(store, spec, sets, force, start_at, done)
+        calibration = rig("calibrate")
+        states.update(rig.states)
+    runner = StageRunner(store, spec["campaign"], run, run_spec, merged_params(spec, run_spec, sets),
+                         force, start_at, done)
+
+    ingest = runner("ingest")
+    runner("report", ingest, calibration)
+
+    return {**states, **runner.states}

@@ -1,0 +1,69 @@
+"""report: one self-contained HTML page per run, and the same summary as a Prefect artifact."""
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from dicvd.report import Section, channels_figure, frame_timing_figure, html_report
+from storage.frames import FrameStore
+from storage.tables import read_table
+from tasks.stage import stage
+
+
+@dataclass(frozen=True)
+class ReportParams:
+    max_channels: int = 6           # DAQ channels plotted
+
+
+def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
+    items = {"fingerprint": ref["fingerprint"], "version": manifest.get("version"),
+             "duration_s": manifest.get("timings", {}).get("duration_s")}
+    items.update({f"param {k}": v for k, v in manifest.get("params", {}).items()})
+    items.update({k: (json.dumps(v) if isinstance(v, (dict, list)) else v)
+                  for k, v in ref.get("summary", {}).items()})
+    return Section(f"Stage {name}", items=items)
+
+
+@stage("report", version="1", params=ReportParams, upstream=("ingest", "calibrate"))
+def report(ctx) -> dict:
+    sections = []
+    ingest_dir = ctx.input_dir("ingest")
+    frames_path = ingest_dir / "frames.zarr"
+    if frames_path.exists():
+        fs = FrameStore(frames_path)
+        times = {}
+        for cam in fs.cameras:
+            meta = fs.meta(cam)
+            t = meta["t_daq_s"] if np.isfinite(meta["t_daq_s"]).all() else meta["t_device_ns"] * 1e-9
+            times[cam] = t
+        sections.append(Section("Frames", items={f"{c} frames": fs.n_frames(c) for c in fs.cameras},
+                                figures=[frame_timing_figure(times)]))
+    daq_path = ingest_dir / "daq.parquet"
+    if daq_path.exists():
+        daq = read_table(daq_path)
+        sections.append(Section("DAQ", items={"samples": len(daq), "channels": ", ".join(daq.columns),
+                                              "units": json.dumps(daq.attrs["units"])},
+                                figures=[channels_figure(daq, max_channels=ctx.params.max_channels)]))
+    for name in ("calibrate", "ingest"):
+        ref = ctx.inputs[name]
+        manifest = ctx.store.manifest(ref["campaign"], ref["run"], name)
+        sections.append(_stage_section(name, ref, manifest))
+    html = html_report(f"dicvd report: {ctx.campaign} / {ctx.run}", sections,
+                       subtitle=ctx.spec.get("notes", ""))
+    (ctx.out / "report.html").write_text(html)
+    _prefect_artifact(ctx, sections)
+    return {"report": "report.html", "sections": [s.heading for s in sections]}
+
+
+def _prefect_artifact(ctx, sections) -> None:
+    """The report's tables as a Prefect markdown artifact, so the Prefect UI shows them too."""
+    from prefect.artifacts import create_markdown_artifact
+    lines = [f"# {ctx.campaign} / {ctx.run}", "", f"HTML report: `{ctx.store.stage_dir(ctx.campaign, ctx.run, 'report') / 'report.html'}`"]
+    for s in sections:
+        lines += ["", f"## {s.heading}", "", "| key | value |", "|---|---|"]
+        lines += [f"| {k} | {v} |" for k, v in s.items.items()]
+    key = re.sub(r"[^a-z0-9-]", "-", f"dicvd-{ctx.campaign}-{ctx.run}-report".lower())
+    create_markdown_artifact(markdown="\n".join(lines), key=key, description="dicvd run report")

@@ -1,0 +1,377 @@
+"""Seeded road height fields z = h(x, y) in mm, and displacement PSD / ISO 8608 classification.
+
+Roads: flat, sinusoid (thesis section 7.4: 60 mm amplitude, 1800 mm wavelength), Belgian
+paving on a low-frequency profile, ISO 8608 random roads of class A-H. All are functions of
+world (x, y) in mm evaluable at arbitrary float coordinates (``height_mm``), plus a fast
+``raster`` on a regular grid that the renderers interpolate.
+
+ISO 8608 (1995): Gd(n) = Gd(n0) (n / n0)^-w with n0 = 0.1 cycles/m and w = 2; class means of
+Gd(n0) are 16, 64, 256, ... 262144 x 1e-6 m^3 for classes A ... H, with class limits at the
+geometric midpoints (32, 128, ... x 1e-6 m^3).
+
+Random roads are sums of cosines with random phases (the usual synthesis, e.g. Cebon 1999):
+each component has amplitude sqrt(2 Gd(n_i) dn_i), so every line y = const has exactly the
+target PSD; each component also gets a small random lateral wavenumber so the road varies
+across its width like a real one.
+
+Examples
+--------
+>>> road = iso8608_road("C", seed=3)
+>>> x = np.arange(0.0, 200_000.0, 20.0)
+>>> n, g = displacement_psd(road.height_mm(x, np.zeros_like(x)), spacing_mm=20.0)
+>>> iso8608_class(n, g)[0]
+'C'
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import signal
+
+from dicvd.errors import DicvdError
+from dicvd.sim.textures import PavingLayout, brick_random
+
+__all__ = [
+    "HeightField",
+    "Flat",
+    "Sinusoid",
+    "CosineSum",
+    "BelgianPaving",
+    "flat",
+    "sinusoid",
+    "iso8608_road",
+    "belgian_paving",
+    "displacement_psd",
+    "iso8608_class",
+    "ISO8608_GD0_M3",
+    "ISO8608_N0_CYC_M",
+]
+
+ISO8608_N0_CYC_M = 0.1
+#: geometric-mean Gd(n0) of each ISO 8608 class, m^3 (= m^2 / (cycles/m))
+ISO8608_GD0_M3 = {c: 16e-6 * 4 ** i for i, c in enumerate("ABCDEFGH")}
+
+
+class HeightField:
+    """Base class: ``height_mm(x_mm, y_mm)`` and a ``raster`` for renderers.
+
+    Subclasses set ``bounds_mm`` (global min, max height) and ``max_slope`` (an upper bound of
+    |grad h|), which the ray marcher uses to bracket intersections and choose its step.
+    """
+
+    bounds_mm: tuple[float, float] = (0.0, 0.0)
+    max_slope: float = 0.0
+    #: smallest horizontal feature worth resolving (mm), sets the raster step
+    feature_mm: float = 1.0
+
+    def height_mm(self, x_mm, y_mm) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def raster(self, x0_mm: float, y0_mm: float, step_mm: float, nx: int, ny: int) -> np.ndarray:
+        """Heights (ny, nx) float32 at x0 + i * step, y0 + j * step (row j, column i)."""
+        x = x0_mm + step_mm * np.arange(nx)
+        y = y0_mm + step_mm * np.arange(ny)
+        xx, yy = np.meshgrid(x, y)
+        return np.asarray(self.height_mm(xx, yy), dtype=np.float32)
+
+    def profile_mm(self, length_mm: float, spacing_mm: float, y_mm: float = 0.0, x0_mm: float = 0.0):
+        """(x, h) along a line y = const: handy for PSDs."""
+        x = x0_mm + np.arange(0.0, length_mm, spacing_mm)
+        return x, np.asarray(self.height_mm(x, np.full_like(x, y_mm)), dtype=float)
+
+
+@dataclass(frozen=True)
+class Flat(HeightField):
+    """Plane z = ``z_mm``."""
+
+    z_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "bounds_mm", (float(self.z_mm), float(self.z_mm)))
+
+    def height_mm(self, x_mm, y_mm) -> np.ndarray:
+        return np.full(np.broadcast(np.asarray(x_mm), np.asarray(y_mm)).shape, float(self.z_mm))
+
+
+@dataclass(frozen=True)
+class Sinusoid(HeightField):
+    """h = amplitude sin(2 pi s / wavelength + phase), s the distance along ``direction_deg`` from x."""
+
+    amplitude_mm: float = 60.0
+    wavelength_mm: float = 1800.0
+    direction_deg: float = 0.0
+    phase_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (np.isfinite(self.amplitude_mm) and self.amplitude_mm >= 0):
+            raise DicvdError(f"Sinusoid: amplitude_mm must be >= 0, got {self.amplitude_mm!r}")
+        if not (np.isfinite(self.wavelength_mm) and self.wavelength_mm > 0):
+            raise DicvdError(f"Sinusoid: wavelength_mm must be positive, got {self.wavelength_mm!r}")
+        a = abs(float(self.amplitude_mm))
+        object.__setattr__(self, "bounds_mm", (-a, a))
+        object.__setattr__(self, "max_slope", 2 * np.pi * a / self.wavelength_mm)
+        object.__setattr__(self, "feature_mm", self.wavelength_mm / 40.0)
+
+    def height_mm(self, x_mm, y_mm) -> np.ndarray:
+        d = np.radians(self.direction_deg)
+        s = np.asarray(x_mm, float) * np.cos(d) + np.asarray(y_mm, float) * np.sin(d)
+        return self.amplitude_mm * np.sin(2 * np.pi * s / self.wavelength_mm + np.radians(self.phase_deg))
+
+
+@dataclass(frozen=True, eq=False)
+class CosineSum(HeightField):
+    """h = sum_i a_i cos(2 pi (n_i x + m_i y) + phi_i); n, m in cycles/mm, a in mm."""
+
+    amplitude_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    n_cyc_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    m_cyc_mm: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    phase_rad: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        a = np.abs(np.asarray(self.amplitude_mm, float))
+        bound = float(a.sum())
+        # The sum of |a| is a hard bound but very loose for many random phases; 6 sigma of the
+        # Gaussian-like sum is plenty and keeps the ray-marching bracket tight.
+        sigma = float(np.sqrt(0.5 * np.sum(a ** 2)))
+        b = min(bound, 6.0 * sigma)
+        object.__setattr__(self, "bounds_mm", (-b, b))
+        k = 2 * np.pi * np.hypot(self.n_cyc_mm, self.m_cyc_mm)
+        object.__setattr__(self, "max_slope", float(min(np.sum(a * k), 6.0 * np.sqrt(0.5 * np.sum((a * k) ** 2)))))
+        nmax = float(np.max(np.hypot(self.n_cyc_mm, self.m_cyc_mm))) if a.size else 0.0
+        object.__setattr__(self, "feature_mm", 0.25 / nmax if nmax > 0 else 100.0)
+
+    def height_mm(self, x_mm, y_mm) -> np.ndarray:
+        x = np.asarray(x_mm, float)
+        y = np.asarray(y_mm, float)
+        shape = np.broadcast(x, y).shape
+        xf = np.broadcast_to(x, shape).ravel()
+        yf = np.broadcast_to(y, shape).ravel()
+        out = np.zeros(xf.size)
+        chunk = max(1, 2_000_000 // max(len(self.amplitude_mm), 1))
+        for s in range(0, xf.size, chunk):
+            ph = (2 * np.pi * (np.outer(xf[s:s + chunk], self.n_cyc_mm) + np.outer(yf[s:s + chunk], self.m_cyc_mm))
+                  + self.phase_rad)
+            out[s:s + chunk] = np.cos(ph) @ self.amplitude_mm
+        return out.reshape(shape)
+
+    def raster(self, x0_mm: float, y0_mm: float, step_mm: float, nx: int, ny: int) -> np.ndarray:
+        # cos(a + b) = cos a cos b - sin a sin b turns the grid into two matrix products:
+        # O((nx + ny) K) cosines instead of O(nx ny K).
+        x = x0_mm + step_mm * np.arange(nx)
+        y = y0_mm + step_mm * np.arange(ny)
+        ax = 2 * np.pi * np.outer(x, self.n_cyc_mm) + self.phase_rad
+        by = 2 * np.pi * np.outer(y, self.m_cyc_mm)
+        amp = self.amplitude_mm
+        g = np.cos(by) @ (np.cos(ax) * amp).T - np.sin(by) @ (np.sin(ax) * amp).T
+        return g.astype(np.float32)
+
+
+def flat(z_mm: float = 0.0) -> Flat:
+    """A flat road at height ``z_mm``."""
+    return Flat(float(z_mm))
+
+
+def sinusoid(amplitude_mm: float = 60.0, wavelength_mm: float = 1800.0, *, direction_deg: float = 0.0,
+             phase_deg: float = 0.0) -> Sinusoid:
+    """The thesis' artificial sinusoidal terrain (60 mm amplitude, 1800 mm wavelength) by default.
+
+    Examples
+    --------
+    >>> float(sinusoid().height_mm(450.0, 0.0))
+    60.0
+    """
+    return Sinusoid(float(amplitude_mm), float(wavelength_mm), float(direction_deg), float(phase_deg))
+
+
+def _cosine_sum_from_psd(gd_fn, seed: int, n_min_cyc_m: float, n_max_cyc_m: float, n_components: int,
+                         lateral: float, stream: int) -> CosineSum:
+    rng = np.random.default_rng([int(seed), stream])
+    # log-spaced bins with one jittered line per bin: constant resolution per octave and no exact
+    # periodicity of the profile
+    edges = np.geomspace(n_min_cyc_m, n_max_cyc_m, n_components + 1)
+    dn = np.diff(edges)
+    n = edges[:-1] + dn * rng.uniform(0.0, 1.0, n_components)
+    amp_m = np.sqrt(2.0 * gd_fn(n) * dn)
+    phase = rng.uniform(0.0, 2 * np.pi, n_components)
+    m = n * lateral * rng.uniform(-1.0, 1.0, n_components)
+    return CosineSum(amp_m * 1000.0, n / 1000.0, m / 1000.0, phase)
+
+
+def iso8608_road(road_class: str = "B", seed: int = 0, *, gd0_m3: float | None = None,
+                 n_min_cyc_m: float = 0.01, n_max_cyc_m: float = 20.0, n_components: int = 1200,
+                 waviness: float = 2.0, lateral: float = 0.3) -> CosineSum:
+    """ISO 8608 random road of class A-H (Gd(n0) at the class mean unless ``gd0_m3`` is given).
+
+    Parameters
+    ----------
+    road_class : str
+        'A' ... 'H'.
+    seed : int
+        Seed of the random phases (same seed -> same road).
+    gd0_m3 : float, optional
+        Displacement PSD at n0 = 0.1 cycles/m in m^3; overrides the class mean.
+    n_min_cyc_m, n_max_cyc_m : float
+        Spatial-frequency band synthesised (ISO 8608 classifies 0.011 - 2.83 cycles/m).
+    n_components : int
+        Number of cosines.
+    waviness : float
+        Exponent w of Gd(n) = Gd(n0) (n / n0)^-w (ISO 8608: 2).
+    lateral : float
+        Ratio of the lateral to the longitudinal wavenumber bound: 0 gives a road that is
+        constant across its width.
+    """
+    key = str(road_class).upper()
+    if key not in ISO8608_GD0_M3:
+        raise DicvdError(f"iso8608_road: road_class must be one of A-H, got {road_class!r}")
+    gd0 = ISO8608_GD0_M3[key] if gd0_m3 is None else float(gd0_m3)
+    if not gd0 > 0:
+        raise DicvdError(f"iso8608_road: gd0_m3 must be positive, got {gd0_m3!r}")
+    if not 0 < n_min_cyc_m < n_max_cyc_m:
+        raise DicvdError(f"iso8608_road: need 0 < n_min_cyc_m < n_max_cyc_m, got {n_min_cyc_m!r}, {n_max_cyc_m!r}")
+    if int(n_components) < 1:
+        raise DicvdError(f"iso8608_road: n_components must be >= 1, got {n_components!r}")
+    return _cosine_sum_from_psd(lambda n: gd0 * (n / ISO8608_N0_CYC_M) ** (-waviness), seed, n_min_cyc_m,
+                                n_max_cyc_m, int(n_components), float(lateral), stream=11)
+
+
+@dataclass(frozen=True, eq=False)
+class BelgianPaving(HeightField):
+    """Crowned granite setts with recessed joints (running bond) on a low-frequency profile.
+
+    Each brick: a random seat height (``seat_jitter_mm``, per-brick hash), a random tilt, and a
+    crown of ``crown_mm`` (a flattened dome); joints ``joint_depth_mm`` deep with rounded
+    edges. The layout is shared with :func:`dicvd.sim.textures.belgian_paving`.
+    """
+
+    layout: PavingLayout = PavingLayout()
+    seed: int = 0
+    crown_mm: float = 8.0
+    joint_depth_mm: float = 10.0
+    seat_jitter_mm: float = 4.0
+    tilt_deg: float = 1.5
+    base: HeightField | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("crown_mm", "joint_depth_mm", "seat_jitter_mm", "tilt_deg"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise DicvdError(f"BelgianPaving: {name} must be >= 0, got {v!r}")
+        lo, hi = (0.0, 0.0) if self.base is None else self.base.bounds_mm
+        t = np.tan(np.radians(self.tilt_deg)) * max(self.layout.pitch_x_mm, self.layout.pitch_y_mm)
+        object.__setattr__(self, "bounds_mm", (lo - self.joint_depth_mm - self.seat_jitter_mm - t - 1.0,
+                                               hi + self.crown_mm + self.seat_jitter_mm + t + 1.0))
+        # joint walls: depth over about 2 mm of rounding
+        object.__setattr__(self, "max_slope", self.joint_depth_mm / 2.0 + (0 if self.base is None else self.base.max_slope))
+        object.__setattr__(self, "feature_mm", 1.0)
+
+    def bricks_mm(self, x_mm, y_mm) -> np.ndarray:
+        """The paving relief alone (without the low-frequency base)."""
+        lay = self.layout
+        row, col, ax, ay = lay.brick_coords(x_mm, y_mm)
+        half_j = lay.joint_mm / 2
+        # local coordinates in [-1, 1] across the brick's top face
+        bx = (ax - lay.pitch_x_mm / 2) / (lay.pitch_x_mm / 2 - half_j)
+        by = (ay - lay.pitch_y_mm / 2) / (lay.pitch_y_mm / 2 - half_j)
+        r = brick_random(row, col, self.seed, stream=2)
+        tx = brick_random(row, col, self.seed, stream=3) - 0.5
+        ty = brick_random(row, col, self.seed, stream=4) - 0.5
+        seat = self.seat_jitter_mm * (r - 0.5) * 2
+        tilt = np.tan(np.radians(self.tilt_deg)) * 2 * (tx * (ax - lay.pitch_x_mm / 2) + ty * (ay - lay.pitch_y_mm / 2))
+        # crown: flattened dome, 1 - |b|^4 per axis (setts are flat-topped with worn edges)
+        crown = self.crown_mm * (1 - np.clip(np.abs(bx), 0, 1) ** 4) * (1 - np.clip(np.abs(by), 0, 1) ** 4)
+        top = seat + tilt + crown
+        # joint: distance (mm) into the joint past the brick edge; smooth step over 2 mm
+        dx = np.minimum(ax, lay.pitch_x_mm - ax)
+        dy = np.minimum(ay, lay.pitch_y_mm - ay)
+        into = np.clip((half_j + 1.0 - np.minimum(dx, dy)) / 2.0, 0.0, 1.0)
+        w = into * into * (3 - 2 * into)
+        return top * (1 - w) - self.joint_depth_mm * w
+
+    def height_mm(self, x_mm, y_mm) -> np.ndarray:
+        h = self.bricks_mm(x_mm, y_mm)
+        if self.base is not None:
+            h = h + self.base.height_mm(x_mm, y_mm)
+        return h
+
+    def raster(self, x0_mm: float, y0_mm: float, step_mm: float, nx: int, ny: int) -> np.ndarray:
+        x = x0_mm + step_mm * np.arange(nx)
+        y = y0_mm + step_mm * np.arange(ny)
+        xx, yy = np.meshgrid(x, y)
+        h = self.bricks_mm(xx, yy).astype(np.float32)
+        if self.base is not None:
+            h += self.base.raster(x0_mm, y0_mm, step_mm, nx, ny)
+        return h
+
+
+def belgian_paving(seed: int = 0, *, layout: PavingLayout = PavingLayout(), crown_mm: float = 8.0,
+                   joint_depth_mm: float = 10.0, seat_jitter_mm: float = 4.0,
+                   base_class: str | None = "B", base_n_max_cyc_m: float = 1.0) -> BelgianPaving:
+    """Belgian paving on a low-frequency profile (ISO 8608 ``base_class`` below ``base_n_max_cyc_m``).
+
+    Examples
+    --------
+    >>> road = belgian_paving(0)
+    >>> x, h = road.profile_mm(20_000.0, 2.0, y_mm=30.0)
+    >>> n, g = displacement_psd(h, 2.0, segment_m=5.0)
+    >>> band = (n > 5) & (n < 30)
+    >>> peaks = n[band][np.argsort(g[band])[-1]]
+    >>> bool(abs(peaks - 7.32) < 0.3 or abs(peaks - 14.65) < 0.3)
+    True
+    """
+    base = None
+    if base_class is not None:
+        base = iso8608_road(base_class, seed=seed, n_min_cyc_m=0.01, n_max_cyc_m=base_n_max_cyc_m, n_components=300)
+    return BelgianPaving(layout, int(seed), float(crown_mm), float(joint_depth_mm), float(seat_jitter_mm), 1.5, base)
+
+
+def displacement_psd(profile_mm, spacing_mm: float, *, segment_m: float = 20.0, detrend: str = "linear"):
+    """One-sided displacement PSD of a road profile (Welch, Hann window).
+
+    Parameters
+    ----------
+    profile_mm : array
+        Heights along the track, equally spaced.
+    spacing_mm : float
+        Sample spacing.
+    segment_m : float
+        Welch segment length (sets the frequency resolution 1 / segment_m cycles/m).
+
+    Returns
+    -------
+    n_cyc_m : ndarray
+        Spatial frequencies, cycles/m (DC dropped).
+    gd_m3 : ndarray
+        PSD in m^3 (m^2 per cycle/m), comparable with ISO 8608's Gd(n).
+    """
+    h = np.asarray(profile_mm, float) / 1000.0
+    if h.ndim != 1 or h.size < 16:
+        raise DicvdError(f"displacement_psd: profile_mm must be a 1-D profile of >= 16 samples, got shape {h.shape}")
+    if not spacing_mm > 0:
+        raise DicvdError(f"displacement_psd: spacing_mm must be positive, got {spacing_mm!r}")
+    fs = 1000.0 / spacing_mm  # samples per metre
+    nperseg = int(min(h.size, max(16, round(segment_m * fs))))
+    n, g = signal.welch(h, fs=fs, window="hann", nperseg=nperseg, detrend=detrend, scaling="density")
+    return n[1:], g[1:]
+
+
+def iso8608_class(n_cyc_m, gd_m3, *, band_cyc_m: tuple[float, float] = (0.011, 2.83), waviness: float = 2.0):
+    """Classify a displacement PSD into ISO 8608 A-H.
+
+    Fits Gd(n0) with the waviness fixed (least squares in log space over ``band_cyc_m``) and
+    returns ``(class_letter, gd0_m3)``; class limits are the geometric midpoints between class
+    means (A < 32e-6 <= B < 128e-6 <= C ...).
+    """
+    n = np.asarray(n_cyc_m, float)
+    g = np.asarray(gd_m3, float)
+    sel = (n >= band_cyc_m[0]) & (n <= band_cyc_m[1]) & (g > 0)
+    if sel.sum() < 3:
+        raise DicvdError(f"iso8608_class: fewer than 3 PSD points in band {band_cyc_m} cycles/m; "
+                         "use a longer profile or a finer segment")
+    # log Gd(n) = log Gd0 - w log(n / n0): mean of the residual is the LS estimate of log Gd0
+    log_gd0 = float(np.mean(np.log(g[sel]) + waviness * np.log(n[sel] / ISO8608_N0_CYC_M)))
+    gd0 = float(np.exp(log_gd0))
+    k = int(np.clip(np.floor(np.log(gd0 / 32e-6) / np.log(4.0)) + 1, 0, 7))
+    return "ABCDEFGH"[k], gd0

@@ -74,6 +74,8 @@ __all__ = [
     "brake_slip_profile",
     "rolling_radius_profile",
     "wheel_states",
+    "WheelModel",
+    "braked_wheel",
     "KMH_PER_M_S",
 ]
 
@@ -1073,3 +1075,38 @@ def wheel_states(time_s, v_road_m_s: Profile | float, slip_ratio: Profile | floa
     bps = tuple(sorted(set(vr_p.breakpoints_s) | set(s_p.breakpoints_s) | set(r_p.breakpoints_s)))
     angle = cumulative_integral(omega, t, t0_s=t0_s, breakpoints_s=bps)
     return WheelStates(t, vr, vt, -(vr - vt) / vr, w, angle, re)
+
+
+@dataclass(frozen=True)
+class WheelModel:
+    """A wheel in continuous time: road speed, slip ratio, rolling radius and brake level profiles.
+
+    Sensors sample it on their own clocks through :meth:`states`.
+
+    Examples
+    --------
+    >>> wm = braked_wheel(constant_speed(20.0), slip_max=-0.1, t_start_s=0.5, t_ramp_s=1.0)
+    >>> round(float(wm.states([3.0]).slip_ratio[0]), 12)
+    -0.1
+    """
+
+    v_road_m_s: Profile
+    slip_ratio: Profile = field(default_factory=Constant)
+    rolling_radius_mm: Profile = field(default_factory=lambda: Constant(320.0))
+    brake_level: Profile = field(default_factory=Constant)
+    t0_s: float = 0.0
+
+    def states(self, time_s) -> WheelStates:
+        """:func:`wheel_states` at ``time_s`` (angle integrated from ``t0_s``)."""
+        return wheel_states(time_s, self.v_road_m_s, self.slip_ratio, self.rolling_radius_mm, t0_s=self.t0_s)
+
+
+def braked_wheel(v_road_m_s: Profile | float, params: WheelParams = WheelParams(), slip_max: float = -0.15,
+                 t_start_s: float = 0.5, t_ramp_s: float = 2.0, osc_amplitude: float = 0.0,
+                 osc_hz: float = 8.0) -> WheelModel:
+    """Tyre test rig wheel under gradually increasing braking (thesis section 6.3).
+
+    ``osc_amplitude`` (slip-ratio units) is the brake-misalignment oscillation at ``osc_hz``.
+    """
+    slip, level = brake_slip_profile(slip_max, t_start_s, t_ramp_s, osc_amplitude, osc_hz)
+    return WheelModel(_as_profile(v_road_m_s, "v_road_m_s"), slip, rolling_radius_profile(params, level), level)

@@ -1,0 +1,177 @@
+"""The artifact store: layout, names, atomic publish, locks, manifests, tables and frames."""
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import time
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dicvd.errors import DicvdError
+from storage.frames import FrameStore, FrameStoreConfig, FrameWriter
+from storage.store import Store
+from storage.tables import read_table, write_table
+
+MANIFEST = {"stage": "s", "version": "1", "fingerprint": "f" * 32, "params": {}, "inputs": {}}
+
+
+def snapshot(root):
+    """Every path under root with its size: 'changes nothing' is asserted against this."""
+    out = {}
+    for dirpath, dirs, files in os.walk(root):
+        for name in dirs + files:
+            p = os.path.join(dirpath, name)
+            out[os.path.relpath(p, root)] = os.path.getsize(p) if os.path.isfile(p) else -1
+    return out
+
+
+def publish(store, text="v1", fp="f" * 32, stage="s"):
+    with store.write_stage("c", "r", stage, {**MANIFEST, "stage": stage, "fingerprint": fp}) as out:
+        (out / "data.txt").write_text(text)
+
+
+def test_store_path_that_is_a_file_is_refused(tmp_path):
+    f = tmp_path / "store"
+    f.write_text("not a dir")
+    with pytest.raises(DicvdError, match=r"store path .*store is a file"):
+        Store(f)
+
+
+@pytest.mark.parametrize("name", ["a/b", "..", "../x", ".hidden", "", "a b", "x" * 200])
+def test_bad_campaign_and_run_names_are_refused(tmp_path, name):
+    store = Store(tmp_path / "st")
+    before = snapshot(store.root)
+    with pytest.raises(DicvdError, match="name .* is not allowed"):
+        store.run_dir(name, "r")
+    with pytest.raises(DicvdError, match="name .* is not allowed"):
+        store.run_dir("c", name)
+    assert snapshot(store.root) == before
+
+
+def test_publish_writes_manifest_with_outputs_timings_and_replaces_atomically(tmp_path):
+    store = Store(tmp_path / "st")
+    publish(store, "v1")
+    m = store.manifest("c", "r", "s")
+    assert m["status"] == "complete" and m["outputs"]["data.txt"]["bytes"] == 2
+    assert m["timings"]["duration_s"] >= 0
+    publish(store, "v22", fp="e" * 32)
+    assert (store.stage_dir("c", "r", "s") / "data.txt").read_text() == "v22"
+    assert store.is_current("c", "r", "s", "e" * 32) and not store.is_current("c", "r", "s", "f" * 32)
+    # only the published version remains on disk
+    assert len(list((store.run_dir("c", "r") / "stages" / ".versions").iterdir())) == 1
+
+
+def test_failed_write_keeps_previous_version(tmp_path):
+    store = Store(tmp_path / "st")
+    publish(store, "good")
+    with pytest.raises(RuntimeError):
+        with store.write_stage("c", "r", "s", {**MANIFEST, "fingerprint": "d" * 32}) as out:
+            (out / "data.txt").write_text("half")
+            raise RuntimeError("crash mid-write")
+    assert (store.stage_dir("c", "r", "s") / "data.txt").read_text() == "good"
+    assert store.manifest("c", "r", "s")["fingerprint"] == "f" * 32
+
+
+def test_corrupted_manifest_is_named(tmp_path):
+    store = Store(tmp_path / "st")
+    publish(store)
+    path = store.stage_dir("c", "r", "s") / "manifest.json"
+    path.write_text("{ not json")
+    with pytest.raises(DicvdError, match=r"manifest.json: corrupted manifest"):
+        store.manifest("c", "r", "s")
+    assert not store.is_current("c", "r", "s", "f" * 32)  # a corrupt stage is recomputed
+    assert [s.status for s in store.stages("c", "r")] == ["corrupt"]
+
+
+def test_missing_upstream_artifact_is_named(tmp_path):
+    store = Store(tmp_path / "st")
+    with pytest.raises(DicvdError, match=r"c/r: stage 'ingest' has no artifact"):
+        store.manifest("c", "r", "ingest")
+
+
+def _hold_lock(root, started, release):
+    store = Store(root)
+    with store.write_stage("c", "r", "s", MANIFEST) as out:
+        (out / "data.txt").write_text("from the first writer")
+        started.set()
+        release.wait(30)
+
+
+def test_second_writer_of_a_stage_waits_then_fails_clearly(tmp_path):
+    root = tmp_path / "st"
+    Store(root)
+    ctx = mp.get_context("spawn")
+    started, release = ctx.Event(), ctx.Event()
+    p = ctx.Process(target=_hold_lock, args=(root, started, release))
+    p.start()
+    try:
+        assert started.wait(60)
+        store = Store(root)
+        t0 = time.time()
+        with pytest.raises(DicvdError, match=r"stage 's' is being written by pid \d+ .*waited 1 s"):
+            with store.write_stage("c", "r", "s", MANIFEST, lock_timeout_s=1.0) as out:
+                (out / "data.txt").write_text("second")
+        assert time.time() - t0 >= 0.9
+    finally:
+        release.set()
+        p.join(30)
+    assert p.exitcode == 0
+    assert (Store(root).stage_dir("c", "r", "s") / "data.txt").read_text() == "from the first writer"
+    # once the first writer is done, the second gets in
+    publish(Store(root), "second")
+    assert (Store(root).stage_dir("c", "r", "s") / "data.txt").read_text() == "second"
+
+
+def test_catalog_lists_campaigns_runs_stages(tmp_path):
+    store = Store(tmp_path / "st")
+    publish(store, stage="report")
+    publish(store, stage="ingest")
+    assert store.campaigns() == ["c"] and store.runs("c") == ["r"]
+    infos = store.stages("c", "r")
+    assert [i.stage for i in infos] == ["ingest", "report"]  # design-card order
+    assert all(i.status == "complete" and i.bytes > 0 and i.duration_s is not None for i in infos)
+    with pytest.raises(DicvdError, match="no campaign 'zz'"):
+        store.runs("zz")
+
+
+def test_tables_keep_units_and_schema_version(tmp_path):
+    df = pd.DataFrame({"t_s": np.arange(5) * 0.01, "speed_m_s": np.linspace(1, 2, 5)})
+    p = write_table(df, tmp_path / "t.parquet", {"t_s": "s", "speed_m_s": "m/s"}, meta={"run": "r"})
+    back = read_table(p)
+    pd.testing.assert_frame_equal(back, df)
+    assert back.attrs["units"] == {"t_s": "s", "speed_m_s": "m/s"}
+    assert back.attrs["schema_version"] == 1 and back.attrs["meta"] == {"run": "r"}
+    with pytest.raises(ValueError, match="not in the table"):
+        write_table(df, tmp_path / "u.parquet", {"nope": "s"})
+
+
+@pytest.mark.parametrize("compressor", ["lz4", "none", "zstd"])
+def test_frames_roundtrip_in_whole_chunks(tmp_path, compressor):
+    rng = np.random.default_rng(1)
+    frames = rng.integers(0, 255, (37, 48, 64), dtype=np.uint8)
+    path = tmp_path / "frames.zarr"
+    with FrameWriter(path, "left", (48, 64), config=FrameStoreConfig(16, compressor)) as w:
+        for i in range(0, 37, 5):  # ragged appends are buffered into 16-frame chunks
+            w.append(frames[i:i + 5], frame_id=np.arange(i, min(i + 5, 37)) + 100,
+                     t_device_ns=np.arange(i, min(i + 5, 37)) * 10**6)
+    fs = FrameStore(path)
+    assert fs.cameras == ["left"] and fs.n_frames("left") == 37
+    assert np.array_equal(fs.frames("left"), frames)
+    assert fs.array("left").chunks == (16, 48, 64)
+    meta = fs.meta("left")
+    assert np.array_equal(meta["frame_id"], np.arange(37) + 100)
+    assert np.isnan(meta["t_daq_s"]).all() and (meta["status"] == 0).all()
+    assert [i for i, _ in fs.iter_chunks("left")] == [0, 16, 32]
+
+
+def test_frames_of_wrong_size_or_type_are_refused(tmp_path):
+    w = FrameWriter(tmp_path / "f.zarr", "left", (4, 4))
+    with pytest.raises(DicvdError, match=r"camera 'left': frame of size 5x4"):
+        w.append(np.zeros((4, 5), np.uint8))
+    with pytest.raises(DicvdError, match="pixel type float32"):
+        FrameWriter(tmp_path / "g.zarr", "left", (4, 4), dtype="float32")
+    with pytest.raises(DicvdError, match="compressor 'gzip' unknown"):
+        FrameWriter(tmp_path / "h.zarr", "left", (4, 4), config=FrameStoreConfig(16, "gzip"))

@@ -66,7 +66,8 @@ def main(ctx, store):
 
 def _sets(spec: dict, sets: tuple[str, ...]) -> dict:
     """Parse --set items and check them (with the spec's own params) against every run."""
-    import tasks  # noqa: F401 -- registers the stages
+    from tasks import register_all
+    register_all()
     from dicvd.spec import parse_set
     from tasks.stage import merged_params
 
@@ -94,7 +95,8 @@ def run_cmd(obj, campaign, run, stage_name, force, sets):
     run_spec = next((r for r in spec["runs"] if r["name"] == run), None)
     if run_spec is None:
         raise DicvdError(f"campaign {campaign!r} has no run {run!r}; runs: {[r['name'] for r in spec['runs']]}")
-    import tasks  # noqa: F401
+    from tasks import register_all
+    register_all()
     from tasks.stage import REGISTRY
     if stage_name and stage_name not in REGISTRY:
         raise DicvdError(f"--stage {stage_name!r}: no such stage; stages are {sorted(REGISTRY)}")
@@ -124,7 +126,8 @@ def campaign_run(obj, spec_path, runs, force, sets):
     from dicvd.spec import load_spec
     spec = load_spec(spec_path)       # refuses a bad spec before any work
     store = _store(obj, spec)
-    import tasks  # noqa: F401
+    from tasks import register_all
+    register_all()
     from tasks.stage import REGISTRY
     for r in runs:
         if r not in [x["name"] for x in spec["runs"]]:
@@ -175,7 +178,8 @@ def _cache_state(store, spec, campaign, run, info) -> str:
     """'fresh' if the stored fingerprint is what the current spec would compute, else 'stale'."""
     if spec is None or info.status != "complete":
         return "-"
-    import tasks  # noqa: F401
+    from tasks import register_all
+    register_all()
     from storage.store import RIG_RUN
     from tasks.stage import REGISTRY, StageRunner, merged_params
     if info.stage not in REGISTRY:

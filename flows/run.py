@@ -13,9 +13,11 @@ from __future__ import annotations
 
 from prefect import flow
 
-import tasks  # noqa: F401 -- registers the stages
+from tasks import register_all
 from storage.store import RIG_RUN, Store
 from tasks.stage import StageRunner, merged_params
+
+register_all()
 
 
 def rig_runner(store: Store, spec: dict, sets, force, start_at, rerun) -> StageRunner:

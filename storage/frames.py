@@ -32,6 +32,7 @@ META_FIELDS = {
     "t_daq_s": np.float64,
 }
 COMPRESSORS = ("lz4", "zstd", "none")
+GROW_CHUNKS = 64  # array grows by this many chunks at a time
 
 
 def _compressors(name: str):
@@ -91,12 +92,11 @@ class FrameWriter:
             dimension_names=("frame", "y", "x"),
             attributes={"camera": camera, "compressor": config.compressor, **(attrs or {})})
         meta = group.require_group(f"{camera}_meta")
-        self._meta = {k: meta.create_array(k, shape=(0,), chunks=(4096,), dtype=t,
-                                           fill_value=np.nan if t is np.float64 else 0)
-                      for k, t in META_FIELDS.items()}
+        self._meta_group = meta
         self._buf = np.empty((self.chunk, h, w), dtype)
-        self._buf_meta = {k: np.empty(self.chunk, t) for k, t in META_FIELDS.items()}
+        self._meta_parts: dict[str, list[np.ndarray]] = {k: [] for k in META_FIELDS}
         self._fill = 0
+        self._capacity = 0
         self.n_written = 0
 
     def append(self, frames, **meta) -> None:
@@ -115,9 +115,10 @@ class FrameWriter:
         while i < n:
             take = min(self.chunk - self._fill, n - i)
             self._buf[self._fill:self._fill + take] = frames[i:i + take]
-            for k, b in self._buf_meta.items():
-                b[self._fill:self._fill + take] = (meta[k][i:i + take] if k in meta
-                                                   else _default_meta(k, self.n_written + self._fill, take))
+            for k, parts in self._meta_parts.items():
+                first = self.n_written + self._fill
+                parts.append(np.asarray(meta[k][i:i + take], META_FIELDS[k]) if k in meta
+                             else _default_meta(k, first, take).astype(META_FIELDS[k]))
             self._fill += take
             i += take
             if self._fill == self.chunk:
@@ -127,17 +128,29 @@ class FrameWriter:
         if self._fill == 0:
             return
         start, stop = self.n_written, self.n_written + self._fill
-        self._images.resize((stop, *self.shape_hw))
+        if stop > self._capacity:
+            # Grow in big steps: every resize rewrites the array metadata, which costs as much as
+            # a chunk; the array is trimmed to the frames written in close().
+            self._capacity = max(stop, self._capacity + GROW_CHUNKS * self.chunk)
+            self._images.resize((self._capacity, *self.shape_hw))
         self._images[start:stop] = self._buf[:self._fill]
-        for k, arr in self._meta.items():
-            arr.resize((stop,))
-            arr[start:stop] = self._buf_meta[k][:self._fill]
         self.n_written = stop
         self._fill = 0
 
     def close(self) -> int:
-        """Write the last (possibly partial) chunk; return the number of frames stored."""
+        """Write the last (possibly partial) chunk and the frame metadata; return the frame count.
+
+        Metadata is kept in memory until here (16 bytes x 5 per frame) because rewriting its
+        small arrays at every chunk would cost more than the frames themselves.
+        """
         self._flush()
+        if self._images.shape[0] != self.n_written:
+            self._images.resize((self.n_written, *self.shape_hw))
+        for k, t in META_FIELDS.items():
+            data = np.concatenate(self._meta_parts[k]) if self._meta_parts[k] else np.empty(0, t)
+            self._meta_group.create_array(k, data=data, chunks=(max(1, min(len(data), 65536)),),
+                                          overwrite=True)
+        self._capacity = self.n_written
         return self.n_written
 
     def __enter__(self):

@@ -1,2 +1,9 @@
-"""Prefect tasks: one per stage, thin. Importing this package registers every stage."""
-from tasks import calibrate, ingest, report  # noqa: F401
+"""Prefect tasks: one per stage, thin.
+
+Importing this package imports nothing heavy, so :mod:`tasks.prefect_env` can configure Prefect
+first; :func:`register_all` imports the stage modules, which registers their stages.
+"""
+
+
+def register_all() -> None:
+    from tasks import calibrate, ingest, report  # noqa: F401

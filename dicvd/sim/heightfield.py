@@ -64,8 +64,10 @@ class HeightField:
 
     bounds_mm: tuple[float, float] = (0.0, 0.0)
     max_slope: float = 0.0
-    #: smallest horizontal feature worth resolving (mm), sets the raster step
+    #: horizontal march step (mm): smaller than any protrusion a ray could skip through
     feature_mm: float = 1.0
+    #: raster step (mm) the renderer interpolates bilinearly
+    raster_mm: float = 1.0
 
     def height_mm(self, x_mm, y_mm) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -113,7 +115,8 @@ class Sinusoid(HeightField):
         a = abs(float(self.amplitude_mm))
         object.__setattr__(self, "bounds_mm", (-a, a))
         object.__setattr__(self, "max_slope", 2 * np.pi * a / self.wavelength_mm)
-        object.__setattr__(self, "feature_mm", self.wavelength_mm / 40.0)
+        object.__setattr__(self, "feature_mm", self.wavelength_mm / 20.0)
+        object.__setattr__(self, "raster_mm", self.wavelength_mm / 200.0)
 
     def height_mm(self, x_mm, y_mm) -> np.ndarray:
         d = np.radians(self.direction_deg)
@@ -142,6 +145,7 @@ class CosineSum(HeightField):
         object.__setattr__(self, "max_slope", float(min(np.sum(a * k), 6.0 * np.sqrt(0.5 * np.sum((a * k) ** 2)))))
         nmax = float(np.max(np.hypot(self.n_cyc_mm, self.m_cyc_mm))) if a.size else 0.0
         object.__setattr__(self, "feature_mm", 0.25 / nmax if nmax > 0 else 100.0)
+        object.__setattr__(self, "raster_mm", 0.05 / nmax if nmax > 0 else 100.0)
 
     def height_mm(self, x_mm, y_mm) -> np.ndarray:
         x = np.asarray(x_mm, float)
@@ -265,7 +269,8 @@ class BelgianPaving(HeightField):
                                                hi + self.crown_mm + self.seat_jitter_mm + t + 1.0))
         # joint walls: depth over about 2 mm of rounding
         object.__setattr__(self, "max_slope", self.joint_depth_mm / 2.0 + (0 if self.base is None else self.base.max_slope))
-        object.__setattr__(self, "feature_mm", 1.0)
+        object.__setattr__(self, "feature_mm", 4.0)  # crowns and joints are > 10 mm wide
+        object.__setattr__(self, "raster_mm", 0.5)
 
     def bricks_mm(self, x_mm, y_mm) -> np.ndarray:
         """The paving relief alone (without the low-frequency base)."""

@@ -84,7 +84,16 @@ class Texture:
         self.name = name
         if not self.layers:
             raise DicvdError(f"Texture {name!r}: needs at least one layer")
-        self._pyramids = [_pyramid(layer.tile) for layer in self.layers]
+        # Tiles are looked up as uint16 (value = lo + scale * q): remap is about twice as fast
+        # on 16-bit data as on float32 and 1/65535 quantisation is far below the sensor's.
+        self._pyramids = []
+        self._affine = []
+        for layer in self.layers:
+            lo, hi = float(layer.tile.min()), float(layer.tile.max())
+            scale = (hi - lo) / 65535.0 if hi > lo else 1.0
+            q = np.rint((layer.tile - lo) / scale).astype(np.uint16) if hi > lo else np.zeros(layer.tile.shape, np.uint16)
+            self._pyramids.append(_pyramid(q))
+            self._affine.append((lo, scale))
 
     def __repr__(self) -> str:
         return f"Texture({self.name!r}, {len(self.layers)} layers)"
@@ -125,7 +134,7 @@ class Texture:
         x0, y0 = float(origin_mm[0]), float(origin_mm[1])
         acc = np.zeros(xy2.shape[:2], np.float32)
         mul = None
-        for layer, pyr in zip(self.layers, self._pyramids):
+        for layer, pyr, (lo, scale) in zip(self.layers, self._pyramids, self._affine):
             level = 0
             if footprint_mm > 0:
                 level = int(np.clip(np.floor(np.log2(max(footprint_mm / layer.texel_mm, 1.0))), 0, len(pyr) - 1))
@@ -137,18 +146,29 @@ class Texture:
             u0 = np.mod(ca * xo + sa * yo, tile.shape[1])
             v0 = np.mod(-sa * xo + ca * yo, tile.shape[0])
             M = np.array([[ca, sa, u0], [-sa, ca, v0]])
-            maps = cv2.transform(xy2, M)
-            lo, hi = float(maps.min()), float(maps.max())
-            if lo < -30000 or hi > 30000:
-                # remap stores coordinates as int16 internally: reduce far-away ones first
-                maps = np.ascontiguousarray(np.mod(maps, np.array(tile.shape[::-1], np.float32)))
-            val = cv2.remap(tile, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            coarse = footprint_mm > 0 and texel > 8 * footprint_mm and xy2 is xy and min(shape) >= 8
+            if coarse:
+                # a layer that is smooth at this sampling is read on a 1/4 grid and upsampled: same
+                # result to well below a grey level, a sixteenth of the lookups
+                sub = np.ascontiguousarray(xy2[::4, ::4])
+                q = cv2.remap(tile, cv2.transform(sub, M), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+                q = cv2.resize(q.astype(np.float32), (xy2.shape[1], xy2.shape[0]), interpolation=cv2.INTER_LINEAR)
+                maps = None
+            else:
+                maps = cv2.transform(xy2, M)
+            if maps is not None:
+                m_lo, m_hi = float(maps.min()), float(maps.max())
+                if m_lo < -30000 or m_hi > 30000:
+                    # remap stores coordinates as int16 internally: reduce far-away ones first
+                    maps = np.ascontiguousarray(np.mod(maps, np.array(tile.shape[::-1], np.float32)))
+                q = cv2.remap(tile, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
             if layer.mode == "mul":
-                val *= np.float32(layer.weight)
-                val += np.float32(1.0)
+                val = q * np.float32(layer.weight * scale)
+                val += np.float32(1.0 + layer.weight * lo)
                 mul = val if mul is None else mul * val
             else:
-                acc += np.float32(layer.weight) * val
+                acc += q * np.float32(layer.weight * scale)
+                acc += np.float32(layer.weight * lo)
         if mul is not None:
             acc *= mul
         np.clip(acc, 0.0, 1.0, out=acc)
@@ -195,7 +215,7 @@ def _pyramid(tile: np.ndarray, levels: int = 6) -> list[np.ndarray]:
             break
         pad = 4
         padded = np.pad(cur, pad, mode="wrap")
-        down = cv2.pyrDown(padded)
+        down = cv2.pyrDown(padded)  # keeps the dtype (uint16 tiles stay uint16)
         cur = np.ascontiguousarray(down[pad // 2: pad // 2 + h // 2, pad // 2: pad // 2 + w // 2])
         pyr.append(cur)
     return pyr

@@ -1,0 +1,442 @@
+"""Ground-camera renderer: a textured plane or height field seen from any 6-DoF pose.
+
+One frame is rendered by casting the camera's (cached, distortion-inverted) pixel rays at
+``supersample`` x ``supersample`` sub-pixel positions, intersecting them with the surface,
+looking the world-space texture up at the hit points, averaging the sub-samples (box
+anti-aliasing) and the sub-poses of the exposure (motion blur), then applying illumination,
+vignetting, gain, shot and read noise and quantisation.
+
+Because the rays are normalised to z = 1 in the camera frame, the ray parameter at the hit is
+the depth Z itself; ``GroundFrame.depth_mm`` holds it at the pixel centres for the mid-exposure
+pose, which is the truth the stereo and tracking tests compare against.
+
+Examples
+--------
+>>> from dicvd.sim.camera import Camera, Pose
+>>> from dicvd.sim import textures, heightfield
+>>> cam = Camera.from_fov(160, 120, 62.0)
+>>> frame = render_ground(cam, Pose.looking_down(300.0), heightfield.flat(), textures.asphalt(0), seed=1)
+>>> frame.image.shape, frame.image.dtype, round(float(frame.depth_mm[60, 80]), 6)
+((120, 160), dtype('uint8'), 300.0)
+"""
+
+from __future__ import annotations
+
+import functools
+from collections import OrderedDict
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import cv2
+import numpy as np
+
+from dicvd.errors import DicvdError
+from dicvd.sim.camera import Camera, Pose, StereoRig
+from dicvd.sim.heightfield import Flat, HeightField
+from dicvd.sim.textures import Texture, remap_points
+
+__all__ = [
+    "Imaging",
+    "GroundFrame",
+    "render_ground",
+    "render_stereo",
+    "exposure_poses",
+    "intersect_surface",
+    "drift_gain",
+    "IDEAL",
+]
+
+
+@dataclass(frozen=True)
+class Imaging:
+    """Sensor and illumination model of a frame.
+
+    Parameters
+    ----------
+    supersample : int
+        Sub-samples per pixel side (anti-aliasing); 2 is enough for textures at >= 0.25 mm.
+    illumination : float
+        Fraction of full scale a white (reflectance 1) surface reaches at unit gain.
+    read_noise_dn : float
+        Std of the Gaussian read noise in DN of the output scale (8-bit: 0-255).
+    full_well_e : float
+        Electrons at full scale; sets the shot noise (Poisson, Gaussian approximation).
+        ``0`` switches shot noise off.
+    vignetting : float
+        0 = none, 1 = natural cos^4 fall-off of the lens.
+    shading : bool
+        Lambertian shading of height fields under a world-fixed light (sun).
+    light_elevation_deg, light_azimuth_deg : float
+        Direction of that light (azimuth from +x towards +y).
+    ambient : float
+        Share of diffuse sky light in the shading (never fully dark faces).
+    bit_depth : int
+        8 (uint8) or 16 (uint16 output scaled to 0-65535).
+    """
+
+    supersample: int = 2
+    illumination: float = 0.85
+    read_noise_dn: float = 1.0
+    full_well_e: float = 10000.0
+    vignetting: float = 0.3
+    shading: bool = True
+    light_elevation_deg: float = 55.0
+    light_azimuth_deg: float = 30.0
+    ambient: float = 0.35
+    bit_depth: int = 8
+
+    def __post_init__(self) -> None:
+        if int(self.supersample) != self.supersample or self.supersample < 1:
+            raise DicvdError(f"Imaging: supersample must be an integer >= 1, got {self.supersample!r}")
+        if self.bit_depth not in (8, 16):
+            raise DicvdError(f"Imaging: bit_depth must be 8 or 16, got {self.bit_depth!r}")
+        for name in ("illumination", "read_noise_dn", "full_well_e", "vignetting", "ambient"):
+            v = getattr(self, name)
+            if not (np.isfinite(v) and v >= 0):
+                raise DicvdError(f"Imaging: {name} must be >= 0, got {v!r}")
+        if not 0 < self.light_elevation_deg <= 90:
+            raise DicvdError(f"Imaging: light_elevation_deg must be in (0, 90], got {self.light_elevation_deg!r}")
+
+    @property
+    def light_dir(self) -> np.ndarray:
+        el, az = np.radians([self.light_elevation_deg, self.light_azimuth_deg])
+        return np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+
+
+#: noise-free, unshaded, unvignetted imaging for accuracy tests
+IDEAL = Imaging(read_noise_dn=0.0, full_well_e=0.0, vignetting=0.0, shading=False)
+
+
+@dataclass(frozen=True, eq=False)
+class GroundFrame:
+    """A rendered frame with its truth.
+
+    Attributes
+    ----------
+    image : ndarray (H, W) uint8 or uint16
+    depth_mm : ndarray (H, W) float64
+        Z in the camera frame at each pixel centre, mid-exposure pose.
+    points_world_mm : ndarray (H, W, 3) float64
+        World points seen at the pixel centres (mid-exposure pose).
+    pose : Pose
+        The mid-exposure pose.
+    """
+
+    image: np.ndarray
+    depth_mm: np.ndarray
+    points_world_mm: np.ndarray
+    pose: Pose
+
+
+def exposure_poses(pose_at: Callable[[float], Pose], t_s: float, exposure_s: float, n_sub: int = 5) -> list[Pose]:
+    """Sub-poses at ``n_sub`` instants evenly spread over an exposure centred on ``t_s``.
+
+    Examples
+    --------
+    >>> poses = exposure_poses(lambda t: Pose.looking_down(300.0, x_mm=1000.0 * t), 0.0, 0.002, 3)
+    >>> [round(float(p.t_world_mm[0]), 3) for p in poses]
+    [-0.667, 0.0, 0.667]
+    """
+    if exposure_s < 0:
+        raise DicvdError(f"exposure_poses: exposure_s must be >= 0, got {exposure_s!r}")
+    if int(n_sub) < 1:
+        raise DicvdError(f"exposure_poses: n_sub must be >= 1, got {n_sub!r}")
+    if exposure_s == 0 or n_sub == 1:
+        return [pose_at(t_s)]
+    # midpoints of n_sub equal slices of the exposure: box shutter, centred on t_s
+    ts = t_s + exposure_s * ((np.arange(n_sub) + 0.5) / n_sub - 0.5)
+    return [pose_at(float(t)) for t in ts]
+
+
+def drift_gain(t_s, amplitude: float = 0.08, period_s: float = 7.0, phase_deg: float = 0.0):
+    """Slow illumination drift (clouds, auto-exposure hunting): 1 + a sin(2 pi t / T + phase)."""
+    return 1.0 + amplitude * np.sin(2 * np.pi * np.asarray(t_s, float) / period_s + np.radians(phase_deg))
+
+
+# ---- height raster cache: consecutive frames overlap, so rasterise the surface once in tiles ----
+
+_TILE = 256
+_raster_cache: "OrderedDict[tuple, np.ndarray]" = OrderedDict()
+_RASTER_CACHE_TILES = 192
+
+
+def _raster_region(surface: HeightField, step_mm: float, x0: float, y0: float, x1: float, y1: float):
+    """Raster covering [x0, x1] x [y0, y1] on the global grid of ``step_mm``; returns (grid, gx0, gy0)."""
+    ext = _TILE * step_mm
+    i0, i1 = int(np.floor(x0 / ext)), int(np.floor(x1 / ext))
+    j0, j1 = int(np.floor(y0 / ext)), int(np.floor(y1 / ext))
+    if (i1 - i0 + 1) * (j1 - j0 + 1) > 400:
+        raise DicvdError(f"pose: the camera sees {x1 - x0:.0f} x {y1 - y0:.0f} mm of ground; rays too close to "
+                         "the horizon (tilt the camera towards the ground or narrow the field of view)")
+    rows = []
+    for j in range(j0, j1 + 1):
+        row = []
+        for i in range(i0, i1 + 1):
+            key = (id(surface), step_mm, i, j)
+            tile = _raster_cache.get(key)
+            if tile is None:
+                tile = surface.raster(i * ext, j * ext, step_mm, _TILE, _TILE)
+                _raster_cache[key] = tile
+                if len(_raster_cache) > _RASTER_CACHE_TILES:
+                    _raster_cache.popitem(last=False)
+            else:
+                _raster_cache.move_to_end(key)
+            row.append(tile)
+        rows.append(np.hstack(row))
+    grid = np.vstack(rows)
+    # keep the surface alive as long as its tiles are cached (ids are only unique among live objects)
+    _keepalive[id(surface)] = surface
+    return np.ascontiguousarray(grid), i0 * ext, j0 * ext
+
+
+_keepalive: dict = {}
+
+
+class _Lookup:
+    """Bilinear h(x, y) on a raster, coordinates local to the camera centre (float32)."""
+
+    def __init__(self, grid, gx0, gy0, step, cx, cy):
+        self.grid = grid
+        self.step = step
+        # map coordinate = (x_local + cx - gx0) / step
+        self.ou = np.float32((cx - gx0) / step)
+        self.ov = np.float32((cy - gy0) / step)
+        self.inv = np.float32(1.0 / step)
+
+    def __call__(self, xl, yl):
+        mu = xl * self.inv + self.ou
+        mv = yl * self.inv + self.ov
+        if mu.ndim == 2 and mu.shape[0] < 32767 and mu.shape[1] < 32767:
+            return cv2.remap(self.grid, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return remap_points(self.grid, mu, mv, wrap=False)
+
+
+def _march(lookup, cz, dx, dy, dz, t_a, t_b, n_steps: int, n_refine: int):
+    """First root of f(t) = cz + t dz - h(t dx, t dy) on [t_a, t_b] per ray (2-D arrays).
+
+    Hand-written: a fixed-step march to bracket the first crossing (f > 0 above the surface),
+    then Illinois-modified regula falsi. Returns (t, ok) with ok False where no crossing found.
+    """
+    ts = [t_a + (t_b - t_a) * np.float32(k / n_steps) for k in range(n_steps + 1)]
+    fs = np.stack([cz + t * dz - lookup(t * dx, t * dy) for t in ts])
+    below = fs <= 0
+    ok = below.any(axis=0)
+    k = np.argmax(below, axis=0)  # first step under the surface
+    km = np.maximum(k - 1, 0)
+    T = np.stack(ts)
+    hi_t = np.take_along_axis(T, k[None], 0)[0]
+    hi_f = np.take_along_axis(fs, k[None], 0)[0]
+    lo_t = np.take_along_axis(T, km[None], 0)[0]
+    lo_f = np.take_along_axis(fs, km[None], 0)[0]
+    lo_f = np.where(k == 0, np.float32(1e-6), lo_f)  # already under at the start: root at t_a
+    side = np.zeros(lo_t.shape, np.int8)
+    for _ in range(n_refine):
+        denom = lo_f - hi_f
+        safe = denom > 1e-12
+        t_m = np.where(safe, lo_t + lo_f * (hi_t - lo_t) / np.where(safe, denom, 1), 0.5 * (lo_t + hi_t))
+        f_m = cz + t_m * dz - lookup(t_m * dx, t_m * dy)
+        above = f_m > 0
+        lo_t = np.where(above, t_m, lo_t)
+        hi_t = np.where(above, hi_t, t_m)
+        # Illinois: halve the stale end's f when the same end moved twice in a row
+        lo_f = np.where(above, f_m, np.where(side == -1, lo_f * np.float32(0.5), lo_f))
+        hi_f = np.where(above, np.where(side == 1, hi_f * np.float32(0.5), hi_f), f_m)
+        side = np.where(above, 1, -1).astype(np.int8)
+    denom = lo_f - hi_f
+    safe = denom > 1e-12
+    t = np.where(safe, lo_t + lo_f * (hi_t - lo_t) / np.where(safe, denom, 1), 0.5 * (lo_t + hi_t))
+    return t.astype(np.float32), ok
+
+
+def _world_rays(camera: Camera, pose: Pose, supersample: int) -> np.ndarray:
+    rays = camera.ray_grid(supersample)
+    return cv2.transform(rays.astype(np.float32), pose.R_world_cam.astype(np.float32))
+
+
+def _check_pose(pose: Pose, surface: HeightField, dz: np.ndarray) -> None:
+    c = pose.t_world_mm
+    h_c = float(np.asarray(surface.height_mm(np.array([c[0]]), np.array([c[1]]))).ravel()[0])
+    if not c[2] > h_c:
+        raise DicvdError(f"pose: camera centre z = {c[2]:.1f} mm is not above the ground (h = {h_c:.1f} mm "
+                         "there); raise the camera")
+    if float(dz.max()) >= -1e-6:
+        frac = float(np.mean(dz >= -1e-6))
+        raise DicvdError(f"pose: {100 * frac:.1f} % of the pixel rays never reach the ground (horizon in view); "
+                         "tilt the camera towards the ground or narrow the field of view")
+
+
+def intersect_surface(camera: Camera, pose: Pose, surface: HeightField, supersample: int = 1,
+                      seed_depth_mm: np.ndarray | None = None):
+    """Depth Z (mm, camera frame) where each sub-pixel ray first meets the surface.
+
+    Returns ``(depth (H*s, W*s) float32, world_rays (H*s, W*s, 3) float32, lookup)``; a hit
+    point is ``pose.t_world_mm + depth * world_ray``. ``seed_depth_mm`` (a coarser solution,
+    e.g. at s = 1) narrows the search.
+    """
+    d = _world_rays(camera, pose, supersample)
+    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+    _check_pose(pose, surface, dz)
+    cx, cy, cz = (float(v) for v in pose.t_world_mm)
+    if isinstance(surface, Flat):
+        t = (np.float32(surface.z_mm - cz) / dz).astype(np.float32)
+        return t, d, None
+    lo, hi = surface.bounds_mm
+    hi = min(hi, cz - 1e-3)
+    t_far = np.float32(lo - cz) / dz
+    far_x, far_y = t_far * dx, t_far * dy
+    near_t = np.float32(hi - cz) / dz
+    near_x, near_y = near_t * dx, near_t * dy
+    xs = np.concatenate([far_x.ravel()[:: 97], near_x.ravel()[:: 97], far_x[[0, 0, -1, -1], [0, -1, 0, -1]],
+                         near_x[[0, 0, -1, -1], [0, -1, 0, -1]]])
+    ys = np.concatenate([far_y.ravel()[:: 97], near_y.ravel()[:: 97], far_y[[0, 0, -1, -1], [0, -1, 0, -1]],
+                         near_y[[0, 0, -1, -1], [0, -1, 0, -1]]])
+    # footprint bounds: every hit lies between the near and far bracket planes; edges of the
+    # image bound it (rays are monotone across the grid for a sane lens)
+    fx0, fx1 = float(min(far_x.min(), near_x.min())), float(max(far_x.max(), near_x.max()))
+    fy0, fy1 = float(min(far_y.min(), near_y.min())), float(max(far_y.max(), near_y.max()))
+    del xs, ys
+    gsd = float(np.median(near_t)) / camera.fx_px / supersample
+    step = float(2.0 ** np.round(np.log2(max(gsd, surface.raster_mm, 0.25))))
+    grid, gx0, gy0 = _raster_region(surface, step, cx + fx0 - 2 * step, cy + fy0 - 2 * step,
+                                    cx + fx1 + 2 * step, cy + fy1 + 2 * step)
+    lookup = _Lookup(grid, gx0, gy0, step, cx, cy)
+    # tighten the bracket with the heights actually present under the footprint
+    lo_l, hi_l = float(grid.min()) - 0.5, min(float(grid.max()) + 0.5, cz - 1e-3)
+    t_a = (np.float32(hi_l - cz) / dz).astype(np.float32)
+    t_b = (np.float32(lo_l - cz) / dz).astype(np.float32)
+    travel = float(np.max((t_b - t_a) * np.hypot(dx, dy)))
+    n_full = int(np.clip(np.ceil(travel / max(surface.feature_mm, step)), 1, 32))
+    if seed_depth_mm is not None:
+        seed = cv2.resize(seed_depth_mm.astype(np.float32), (dz.shape[1], dz.shape[0]), interpolation=cv2.INTER_LINEAR)
+        delta = (t_b - t_a) / np.float32(n_full) + np.float32(step)
+        a = np.maximum(seed - delta, t_a)
+        b = np.minimum(seed + delta, t_b)
+        t, ok = _march(lookup, np.float32(cz), dx, dy, dz, a, b, 1, 4)
+        # the narrowed bracket may miss the first crossing at occlusion edges: redo those rays fully
+        above_start = (np.float32(cz) + a * dz - lookup(a * dx, a * dy)) > 0
+        bad = ~(ok & (above_start | (a <= t_a)))
+        if np.any(bad):
+            idx = np.nonzero(bad)
+            sub = [v[idx][None, :] for v in (dx, dy, dz, t_a, t_b)]
+            tb, _ = _march(lookup, np.float32(cz), *sub, n_full, 5)
+            t[idx] = tb[0]
+        return t, d, lookup
+    t, ok = _march(lookup, np.float32(cz), dx, dy, dz, t_a, t_b, n_full, 5)
+    return t, d, lookup
+
+
+@functools.lru_cache(maxsize=8)
+def _vignette(camera: Camera, supersample: int, strength: float) -> np.ndarray | None:
+    if strength <= 0:
+        return None
+    r = camera.ray_grid(supersample)
+    cos4 = 1.0 / (1.0 + r[..., 0] ** 2 + r[..., 1] ** 2) ** 2
+    return (1.0 - strength * (1.0 - cos4)).astype(np.float32)
+
+
+def _shade(imaging: Imaging, lookup, xl, yl, flat: bool) -> np.ndarray | float:
+    L = imaging.light_dir
+    if flat or lookup is None:
+        return float(imaging.ambient + (1 - imaging.ambient) * L[2])
+    # surface normal from central differences of the raster: n ~ (-hx, -hy, 1)
+    e = np.float32(lookup.step)
+    hx = (lookup(xl + e, yl) - lookup(xl - e, yl)) / (2 * e)
+    hy = (lookup(xl, yl + e) - lookup(xl, yl - e)) / (2 * e)
+    ndotl = (-hx * L[0] - hy * L[1] + L[2]) / np.sqrt(hx * hx + hy * hy + 1)
+    return np.float32(imaging.ambient) + np.float32(1 - imaging.ambient) * np.maximum(ndotl, 0)
+
+
+def _finish(radiance: np.ndarray, imaging: Imaging, gain: float, rng: np.random.Generator) -> np.ndarray:
+    """Radiance (reflectance x shading, float32 at pixel resolution) -> noisy quantised image."""
+    full = 255.0 if imaging.bit_depth == 8 else 65535.0
+    s = radiance * np.float32(gain * imaging.illumination * full)
+    var = np.zeros_like(s)
+    if imaging.full_well_e > 0:
+        var += np.maximum(s, 0) * np.float32(full / imaging.full_well_e)
+    scale = full / 255.0  # read noise is given in 8-bit DN
+    if imaging.read_noise_dn > 0:
+        var += np.float32((imaging.read_noise_dn * scale) ** 2)
+    if imaging.full_well_e > 0 or imaging.read_noise_dn > 0:
+        s += np.sqrt(var) * rng.standard_normal(s.shape, dtype=np.float32)
+    out = np.clip(np.rint(s), 0, full)
+    return out.astype(np.uint8 if imaging.bit_depth == 8 else np.uint16)
+
+
+def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None):
+    """Radiance at the supersampled grid (float32) and the depth there."""
+    ss = imaging.supersample
+    t, d, lookup = intersect_surface(camera, pose, surface, ss, seed_depth_mm=seed_depth)
+    xl = t * d[..., 0]
+    yl = t * d[..., 1]
+    gsd = float(np.median(t)) / camera.fx_px / ss
+    xy = np.dstack([xl, yl])
+    c = pose.t_world_mm
+    rad = texture.sample_local(xy, (float(c[0]), float(c[1])), footprint_mm=gsd)
+    if imaging.shading:
+        rad *= _shade(imaging, lookup, xl, yl, isinstance(surface, Flat))
+    return rad
+
+
+def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
+                  imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0) -> GroundFrame:
+    """Render one ground-camera frame.
+
+    Parameters
+    ----------
+    camera : Camera
+    pose : Pose or sequence of Pose
+        A single pose, or the sub-poses across the exposure (see :func:`exposure_poses`),
+        averaged with equal weight for motion blur; the truth is for the middle one.
+    surface : HeightField
+        :func:`dicvd.sim.heightfield.flat` or any height field.
+    texture : Texture
+        World-space reflectance.
+    imaging : Imaging
+        Sensor / light model (``IDEAL`` for noise-free).
+    gain : float
+        Frame gain (illumination drift: pass :func:`drift_gain` of the frame time).
+    seed : int
+        Seed of the noise; the same inputs and seed give the same image bit for bit.
+
+    Returns
+    -------
+    GroundFrame
+    """
+    poses = [pose] if isinstance(pose, Pose) else list(pose)
+    if not poses:
+        raise DicvdError("render_ground: pose sequence is empty")
+    if not (np.isfinite(gain) and gain >= 0):
+        raise DicvdError(f"render_ground: gain must be >= 0, got {gain!r}")
+    ss = imaging.supersample
+    mid = poses[len(poses) // 2]
+    # truth at pixel centres for the mid-exposure pose (also seeds the supersampled search)
+    depth_mid, d_mid, _ = intersect_surface(camera, mid, surface, 1)
+    acc = None
+    for p in poses:
+        seed_depth = depth_mid if p is mid else None
+        rad = _sample_pose(camera, p, surface, texture, imaging, seed_depth)
+        acc = rad if acc is None else acc + rad
+    acc /= np.float32(len(poses))
+    vig = _vignette(camera, ss, imaging.vignetting)
+    if vig is not None:
+        acc *= vig
+    if ss > 1:
+        acc = cv2.resize(acc, (camera.width_px, camera.height_px), interpolation=cv2.INTER_AREA)
+    rng = np.random.default_rng([int(seed), 7])
+    image = _finish(acc, imaging, gain, rng)
+    depth = depth_mid.astype(np.float64)
+    pts = mid.t_world_mm + depth[..., None] * d_mid.astype(np.float64)
+    return GroundFrame(image, depth, pts, mid)
+
+
+def render_stereo(rig: StereoRig, left_pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
+                  imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0) -> tuple[GroundFrame, GroundFrame]:
+    """Render a synchronised stereo pair (left pose given; right pose from the rig).
+
+    The two sensors get independent noise (seeds derived from ``seed``).
+    """
+    lp = [left_pose] if isinstance(left_pose, Pose) else list(left_pose)
+    rp = [rig.right_pose(p) for p in lp]
+    left = render_ground(rig.left, lp, surface, texture, imaging=imaging, gain=gain, seed=int(seed) * 2 + 0)
+    right = render_ground(rig.right, rp, surface, texture, imaging=imaging, gain=gain, seed=int(seed) * 2 + 1)
+    return left, right

@@ -12,6 +12,7 @@ Examples
 """
 from __future__ import annotations
 
+import dataclasses
 import re
 from pathlib import Path
 
@@ -20,6 +21,8 @@ import yaml
 from dicvd.errors import DicvdError
 from dicvd.ingest.units import QUANTITY as UNIT_DIMENSION
 from dicvd.ingest.units import UNITS
+from dicvd.ingest.daq import TriggerParams
+from dicvd.ingest.reference import SyncParams
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -226,12 +229,14 @@ def _daq(c: _Checker, key, daq) -> dict:
     if Path(out["file"]).suffix.lower() not in (".csv", ".parquet", ".mf4", ".mdf", ".tdms"):
         c.fail(f"{key}.file", f"{Path(out['file']).name}: DAQ files must be .csv, .parquet, .mf4 or .tdms")
     if "trigger" in d:
-        t = c.mapping(f"{key}.trigger", d["trigger"], {"channel", "threshold", "hysteresis", "debounce_s"},
-                      required=("channel",))
-        out["trigger"] = {"channel": str(t["channel"]),
-                          "threshold": c.number(f"{key}.trigger.threshold", t.get("threshold", 2.5)),
-                          "hysteresis": c.number(f"{key}.trigger.hysteresis", t.get("hysteresis", 0.5), True),
-                          "debounce_s": c.number(f"{key}.trigger.debounce_s", t.get("debounce_s", 0.0), True)}
+        allowed = {f.name for f in dataclasses.fields(TriggerParams)}
+        t = c.mapping(f"{key}.trigger", d["trigger"], allowed, required=("channel",))
+        for k, v in t.items():
+            if k not in ("channel", "edge"):
+                c.number(f"{key}.trigger.{k}", v, positive=k != "threshold")
+        if t.get("edge", "rising") not in ("rising", "falling"):
+            c.fail(f"{key}.trigger.edge", f"{t['edge']!r}; use rising or falling")
+        out["trigger"] = dict(t)
     return out
 
 
@@ -247,9 +252,11 @@ def _reference(c: _Checker, key, ref) -> dict:
                        "clock_offset_s": c.number(f"{k}.clock_offset_s", s.get("clock_offset_s", 0.0)),
                        "channels": c.channels(f"{k}.channels", s["channels"])}
         if "sync" in s:
-            sy = c.mapping(f"{k}.sync", s["sync"], {"channel", "daq_channel"},
-                           required=("channel", "daq_channel"))
-            out[sensor]["sync"] = {"channel": str(sy["channel"]), "daq_channel": str(sy["daq_channel"])}
+            allowed = {f.name for f in dataclasses.fields(SyncParams)}
+            sy = c.mapping(f"{k}.sync", s["sync"], allowed, required=("channel", "daq_channel"))
+            if sy.get("method", "auto") not in ("auto", "pulses", "xcorr"):
+                c.fail(f"{k}.sync.method", f"{sy['method']!r}; use auto, pulses or xcorr")
+            out[sensor]["sync"] = dict(sy)
     return out
 
 

@@ -1,14 +1,18 @@
 """ingest: a recorded run's frames, DAQ log and reference sensors into the store.
 
-Outputs: ``frames.zarr`` (one array per camera, DAQ time per frame when a trigger is logged),
-``daq.parquet`` and ``reference/<sensor>.parquet`` on the DAQ time base, ``sync.json`` (trigger
-edges against frames: missing/extra pulses by frame index).
+Outputs: ``frames.zarr`` (one array per camera, with the DAQ time of each frame when a trigger is
+logged), ``daq.parquet`` and ``reference/<sensor>.parquet`` on the DAQ time base, and
+``sync.json`` (trigger edges against frames: missing and extra pulses by frame index).
+Everything is read and validated before the first frame is written; the stage directory is only
+published when all of it is complete.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from dicvd.errors import DicvdError
 from tasks.stage import stage
 
 
@@ -16,6 +20,7 @@ from tasks.stage import stage
 class IngestParams:
     chunk_frames: int = 16          # frames per zarr chunk (and per write)
     compressor: str = "lz4"         # lz4 | zstd | none
+    workers: int = 2                # image decoding threads
 
 
 def _sources(run: dict) -> list[Path]:
@@ -28,7 +33,46 @@ def _sources(run: dict) -> list[Path]:
 
 @stage("ingest", version="1", params=IngestParams, sources=_sources)
 def ingest(ctx) -> dict:
-    from dicvd.ingest.run import ingest_run
+    from dicvd.ingest.daq import read_daq, sync_frames
+    from dicvd.ingest.images import ingest_frames, probe_source
+    from dicvd.ingest.reference import read_references
     from storage.frames import FrameStoreConfig
-    return ingest_run(ctx.spec, ctx.out, FrameStoreConfig(ctx.params.chunk_frames, ctx.params.compressor),
-                      progress=ctx.progress)
+    from storage.tables import write_table
+
+    run, p = ctx.spec, ctx.params
+    if any("camera" in src for src in run["frames"].values()):
+        raise DicvdError(f"run {run['name']!r}: frames come from a live camera; record them with "
+                         f"`dicvd acquire {ctx.campaign} {run['name']} ...` instead of ingest")
+    # 1. read and validate every input before writing anything
+    infos = {cam: probe_source(src, what=f"frames.{cam}") for cam, src in run["frames"].items()}
+    daq = read_daq(run["daq"], what="daq") if "daq" in run else None
+    refs = read_references(run.get("reference", {}), daq)
+    sync, t_daq = None, None
+    if daq is not None and daq.trigger is not None:
+        n = next(iter(infos.values())).n_frames
+        sync = sync_frames(daq, n_frames=n, fps=run.get("fps"))
+        t_daq = {cam: sync.t_daq_s for cam in infos}
+    # 2. write
+    summaries = ingest_frames(run["frames"], ctx.out / "frames.zarr",
+                              config=FrameStoreConfig(p.chunk_frames, p.compressor),
+                              progress=ctx.progress, t_daq_s=t_daq, workers=p.workers)
+    if daq is not None:
+        write_table(daq.table, ctx.out / "daq.parquet", daq.units, meta={"file": str(daq.file)})
+    for sensor, ref in refs.items():
+        write_table(ref.table, ctx.out / "reference" / f"{sensor}.parquet", ref.units,
+                    meta={"file": str(ref.file), "sync": asdict(ref.sync)})
+    sync_info = None
+    if sync is not None:
+        sync_info = {"ok": sync.ok, "report": sync.report(), "method": sync.method,
+                     "missing_pulse_frames": list(sync.missing_pulse_frames),
+                     "extra_pulse_after_frame": list(sync.extra_pulse_after_frame),
+                     "ambiguous_frames": list(sync.ambiguous_frames),
+                     "period_s": sync.period_s, "residual_rms_s": sync.residual_rms_s}
+        (ctx.out / "sync.json").write_text(json.dumps(sync_info, indent=2, default=float))
+    return {"cameras": {cam: {"frames": s.n_frames, "source": s.source, "kind": s.kind,
+                              "shape_hw": list(s.shape_hw), "dtype": s.dtype,
+                              "mb_per_s": round(s.mb_per_s, 1)} for cam, s in summaries.items()},
+            "daq_channels": list(daq.table.columns) if daq is not None else [],
+            "daq_rate_hz": daq.sample_rate_hz if daq is not None else None,
+            "reference": {s: {"rows": len(r.table), "offset_s": r.sync.offset_s} for s, r in refs.items()},
+            "sync": sync_info and sync_info["report"], "sync_ok": sync_info and sync_info["ok"]}

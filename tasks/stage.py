@@ -19,6 +19,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -98,12 +99,43 @@ def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: 
         "host": {"python": platform.python_version(), "pid": os.getpid()},
     }
     t0 = time.perf_counter()
-    with store.write_stage(campaign, run, stage_name, manifest) as out:
-        ctx = StageContext(store, campaign, run, stage_name, p, out, inputs, spec)
-        summary = sdef.fn(ctx) or {}
-        (out / "summary.json").write_text(json.dumps(canonical(summary), indent=2))
+    bars = ProgressBars(f"{run}/{stage_name}")
+    try:
+        with store.write_stage(campaign, run, stage_name, manifest) as out:
+            ctx = StageContext(store, campaign, run, stage_name, p, out, inputs, spec, bars)
+            summary = sdef.fn(ctx) or {}
+            (out / "summary.json").write_text(json.dumps(canonical(summary), indent=2))
+    finally:
+        bars.close()
     return make_ref(store, campaign, run, stage_name, fingerprint, summary,
                     duration_s=time.perf_counter() - t0)
+
+
+class ProgressBars:
+    """``progress(label, done, total)`` callback for stages: one tqdm bar per label on stderr.
+
+    Quiet when stderr is not a terminal unless DICVD_PROGRESS=1, so logs stay readable.
+    """
+
+    def __init__(self, prefix: str):
+        self.prefix = prefix
+        self.bars: dict = {}
+        env = os.environ.get("DICVD_PROGRESS")
+        self.enabled = env == "1" or (env is None and sys.stderr.isatty())
+
+    def __call__(self, label: str, done: int, total: int | None = None) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+        bar = self.bars.get(label)
+        if bar is None:
+            bar = self.bars[label] = tqdm(total=total, desc=f"{self.prefix} {label}", unit="frame",
+                                          leave=False, file=sys.stderr, mininterval=0.5)
+        bar.update(done - bar.n)
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
 
 
 def make_ref(store: Store, campaign, run, stage_name, fingerprint, summary, duration_s=None) -> dict:

@@ -43,20 +43,19 @@ def _sources(rig: dict) -> list[Path]:
 
 @stage("calibrate", version="1", params=CalibrateParams, sources=_sources, campaign_level=True)
 def calibrate(ctx) -> dict:
-    from dicvd.calib import io as calib_io
-    from dicvd.calib.mono import MonoParams, calibrate_mono_images
-    from dicvd.calib.stereo import StereoParams, calibrate_stereo_images
-    from dicvd.calib.targets import TargetSpec
-
     rig, p = ctx.spec, ctx.params
     cal = rig.get("calibration")
     if not cal:
         return {"source": "none", "note": "no rig.calibration in the spec: measurements that need "
                                           "intrinsics will refuse to run"}
     if "file" in cal:
+        from dicvd.calib import io as calib_io
         result = calib_io.load_calibration(cal["file"])
         source = cal["file"]
     else:
+        from dicvd.calib.mono import MonoParams, calibrate_mono_images
+        from dicvd.calib.stereo import StereoParams, calibrate_stereo_images
+        from dicvd.calib.targets import TargetSpec
         target = TargetSpec.from_dict(cal["target"])
         mono = MonoParams(k3=p.k3, fix_aspect_ratio=p.fix_aspect_ratio, zero_tangent=p.zero_tangent,
                           min_views=p.min_views, exclude_outliers=p.exclude_outliers)

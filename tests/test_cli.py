@@ -1,0 +1,150 @@
+"""The dicvd command end to end on a tiny recorded run: campaign run, run, ls, show, bad input."""
+from __future__ import annotations
+
+import copy
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from storage.frames import FrameStore
+from storage.store import Store
+from storage.tables import read_table
+from tests.recorded import EDGE_S, FPS, N_FRAMES, make_run, spec_dict, write_spec
+from tests.test_store import snapshot
+
+
+@pytest.fixture
+def tiny(tmp_path):
+    make_run(tmp_path)
+    return tmp_path, write_spec(tmp_path)
+
+
+def test_campaign_run_ingests_and_reports(prefect, tiny, store_root):
+    folder, spec = tiny
+    r = run_cli("campaign", "run", spec, store=store_root)
+    assert r.exit_code == 0, r.output
+    store = Store(store_root)
+    fs = FrameStore(store.run_dir("tiny", "run01") / "frames.zarr")   # the run-level link
+    assert fs.n_frames("left") == N_FRAMES
+    t = fs.meta("left")["t_daq_s"]
+    np.testing.assert_allclose(t, EDGE_S + np.arange(N_FRAMES) / FPS, atol=1e-9)  # edge per frame
+    daq = read_table(store.run_dir("tiny", "run01") / "daq.parquet")
+    assert "wheel_speed_deg_s" in daq.columns and daq.attrs["units"]["wheel_speed_deg_s"] == "deg/s"
+    np.testing.assert_allclose(daq["wheel_speed_deg_s"], 1800.0)          # 300 rpm
+    ref = read_table(store.run_dir("tiny", "run01") / "reference" / "correvit.parquet")
+    np.testing.assert_allclose(ref["speed_m_s"], 10.0)                     # 36 km/h
+    np.testing.assert_allclose(ref["t_s"] - ref["t_sensor_s"], 0.01)       # stated clock offset
+    assert (store.stage_dir("tiny", "run01", "report") / "report.html").stat().st_size > 1000
+    # second time: all Cached
+    r = run_cli("campaign", "run", spec, store=store_root)
+    assert r.exit_code == 0 and r.output.count("Cached") == 3, r.output
+    # ls shows stages with cache state, timings and sizes
+    r = run_cli("ls", "tiny", store=store_root)
+    assert r.exit_code == 0
+    lines = [ln.split() for ln in r.output.splitlines()[1:]]
+    assert [(ln[0], ln[1], ln[2], ln[3]) for ln in lines] == [
+        ("_rig", "calibrate", "complete", "fresh"), ("run01", "ingest", "complete", "fresh"),
+        ("run01", "report", "complete", "fresh")]
+    r = run_cli("show", "tiny", "run01", "ingest", store=store_root)
+    assert r.exit_code == 0 and '"stage": "ingest"' in r.output and "speed_m_s" in r.output
+
+
+def test_run_with_set_and_force(prefect, tiny, store_root):
+    folder, spec = tiny
+    assert run_cli("campaign", "run", spec, store=store_root).exit_code == 0
+    store = Store(store_root)
+    ingest_fp = store.manifest("tiny", "run01", "ingest")["fingerprint"]
+    r = run_cli("run", "tiny", "run01", "--set", "report.max_channels=2", store=store_root)
+    assert r.exit_code == 0, r.output
+    assert "ingest       Cached" in r.output and "report       Completed" in r.output
+    assert store.manifest("tiny", "run01", "report")["params"] == {"max_channels": 2}
+    r = run_cli("run", "tiny", "run01", "--stage", "report", "--force", store=store_root)
+    assert r.exit_code == 0, r.output
+    assert "ingest       Stored" in r.output and "report       Completed" in r.output
+    r = run_cli("run", "tiny", "run01", "--stage", "ingest", "--force", store=store_root)
+    assert "ingest       Completed" in r.output and "report       Completed" in r.output
+    assert "calibrate    Stored" in r.output
+    assert store.manifest("tiny", "run01", "ingest")["fingerprint"] == ingest_fp
+    # a changed source file invalidates ingest
+    (folder / "run01" / "correvit.csv").write_text((folder / "run01" / "correvit.csv").read_text())
+    r = run_cli("run", "tiny", "run01", store=store_root)
+    assert "ingest       Completed" in r.output
+
+
+def bad(store_root, *args):
+    store_root.mkdir(parents=True, exist_ok=True)
+    before = snapshot(store_root)
+    r = run_cli(*args, store=store_root)
+    assert r.exit_code == 2, r.output
+    lines = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+    assert len(lines) == 1, r.output
+    assert snapshot(store_root) == before, "a refused command changed the store"
+    return lines[0]
+
+
+def test_bad_cli_input_is_one_line_naming_the_input(prefect, tiny, store_root, tmp_path):
+    folder, spec = tiny
+    assert run_cli("campaign", "run", spec, store=store_root).exit_code == 0
+    assert "'x/y' is not allowed" in bad(store_root, "run", "x/y", "run01")
+    assert "'..' is not allowed" in bad(store_root, "run", "tiny", "..")
+    assert "no run 'run02'" in bad(store_root, "run", "tiny", "run02")
+    assert "no campaign 'nope'" in bad(store_root, "run", "nope", "run01")
+    msg = bad(store_root, "run", "tiny", "run01", "--set", "report.bogus=1")
+    assert "'report' has no parameter 'bogus'" in msg and "max_channels" in msg
+    assert "stage 'trak', which does not exist" in bad(store_root, "run", "tiny", "run01", "--set", "trak.x=1")
+    assert "stage.param=value" in bad(store_root, "run", "tiny", "run01", "--set", "nodot")
+    assert "--stage 'bogus'" in bad(store_root, "run", "tiny", "run01", "--stage", "bogus")
+    # a corrupted manifest of an upstream stage, when starting downstream of it
+    m = Store(store_root).stage_dir("tiny", "run01", "ingest") / "manifest.json"
+    m.write_text("{")
+    assert "manifest.json: corrupted manifest" in bad(store_root, "run", "tiny", "run01", "--stage", "report")
+    # a store path that is a file
+    f = tmp_path / "afile"
+    f.write_text("x")
+    r = run_cli("ls", store=f)
+    assert r.exit_code == 2 and "is a file" in r.output
+
+
+def test_missing_upstream_artifact(prefect, tiny, store_root):
+    folder, spec = tiny
+    assert run_cli("campaign", "run", spec, store=store_root).exit_code == 0
+    import os
+    os.unlink(Store(store_root).stage_dir("tiny", "run01", "ingest"))
+    msg = bad(store_root, "run", "tiny", "run01", "--stage", "report")
+    assert "stage 'ingest' has no artifact" in msg
+
+
+@pytest.mark.parametrize("mutate, key", [
+    (lambda s: s["runs"][0]["daq"]["trigger"].update(treshold=2.5), "runs[0].daq.trigger.treshold"),
+    (lambda s: s["runs"][0].update(frame={}), "runs[0].frame"),
+    (lambda s: s["runs"][0]["daq"].update(file="run01/nope.csv"), "runs[0].daq.file"),
+    (lambda s: s["runs"][0]["frames"]["left"].update(images="run01/none"), "runs[0].frames.left.images"),
+    (lambda s: s["runs"][0]["reference"]["correvit"]["channels"]["speed"].update(unit="kmh"),
+     "runs[0].reference.correvit.channels.speed.unit"),
+    (lambda s: s["runs"][0]["reference"]["correvit"]["channels"]["speed"].update(unit="deg"),
+     "runs[0].reference.correvit.channels.speed.unit"),
+    (lambda s: s.update(campaign="a/b"), "campaign"),
+    (lambda s: s["runs"].append(copy.deepcopy(s["runs"][0])), "runs"),
+])
+def test_bad_spec_refused_before_any_work(tiny, store_root, mutate, key):
+    folder, _ = tiny
+    spec = spec_dict(folder)
+    mutate(spec)
+    path = write_spec(folder, spec)
+    msg = bad(store_root, "campaign", "run", path)
+    assert f": {key}:" in msg, msg
+    assert not (store_root / "campaigns").exists()
+
+
+def test_bad_recorded_data_refused_and_store_unchanged(prefect, tiny, store_root):
+    folder, spec = tiny
+    (folder / "run01" / "cam0" / "000005.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    store_root.mkdir()
+    r = run_cli("campaign", "run", spec, store=store_root)
+    assert r.exit_code == 2 and "000005.png" in r.output, r.output
+    store = Store(store_root)
+    assert store.manifest("tiny", "run01", "ingest", missing_ok=True) is None
+    versions = store.run_dir("tiny", "run01") / "stages" / ".versions"
+    assert not versions.exists() or not any(versions.iterdir())

@@ -1,0 +1,329 @@
+"""Rendered calibration targets with known truth (chessboard, symmetric and asymmetric circle grids).
+
+Images are rendered by inverse mapping, so lens distortion is exact: every output sub-pixel
+sample is turned into its ray with the camera's distortion model inverted
+(:meth:`dicvd.sim.camera.Camera.ray_grid`, cached per camera), the ray is intersected with
+the target plane, and the target pattern is evaluated at the hit point; ``supersample`` x
+``supersample`` samples per pixel are averaged (box-filter anti-aliasing), then an optional
+Gaussian blur (lens PSF) and Gaussian noise are added. Everything is seeded: the same call
+gives the same bytes.
+
+Target frame: the object points of :func:`dicvd.calib.targets.object_points` (Z = 0, mm);
+poses are OpenCV's target-to-camera ``X_cam = R(rvec) X_target + tvec``.
+
+Example
+-------
+>>> from dicvd.calib.targets import TargetSpec
+>>> views = simulate_mono_views(TargetSpec("chessboard", 9, 6, 20.0), n_views=2, seed=1)  # doctest: +SKIP
+>>> views.images.shape, views.points_px.shape                                            # doctest: +SKIP
+((2, 480, 640), (2, 54, 2))
+"""
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from dicvd.calib.targets import TargetSpec, object_points
+from dicvd.errors import DicvdError
+from dicvd.sim.camera import Camera, StereoRig
+
+__all__ = ["TargetLook", "TargetViews", "StereoTargetViews", "target_pattern", "target_extent_mm",
+           "render_target", "random_target_poses", "simulate_mono_views", "simulate_stereo_views",
+           "default_target_camera", "default_target_rig", "project_target"]
+
+
+@dataclass(frozen=True)
+class TargetLook:
+    """Grey levels (0-255) and sizes of the printed target and its surroundings."""
+
+    white: float = 215.0
+    black: float = 35.0
+    background: float = 95.0
+    margin_squares: float = 1.0      # white border around the pattern, in squares / spacings
+    circle_radius: float = 0.3       # symmetric grid: radius as a fraction of the spacing
+    acircle_radius: float = 0.35     # asymmetric grid: radius as a fraction of s (neighbours s*sqrt(2) apart)
+
+
+@dataclass(frozen=True, eq=False)
+class TargetViews:
+    """Rendered views of a target by one camera with their truth.
+
+    ``images`` (N, H, W) uint8; ``rvecs``/``tvecs`` (N, 3) target-to-camera (mm);
+    ``points_px`` (N, n, 2) exact projections of the object points (with distortion).
+    """
+
+    images: np.ndarray
+    camera: Camera
+    target: TargetSpec
+    rvecs: np.ndarray
+    tvecs: np.ndarray
+    points_px: np.ndarray
+
+    @property
+    def names(self) -> list[str]:
+        return [f"sim{k:03d}" for k in range(len(self.images))]
+
+
+@dataclass(frozen=True, eq=False)
+class StereoTargetViews:
+    """Simultaneous left/right views; ``rig`` holds the truth (X_right = R X_left + t_mm)."""
+
+    left: TargetViews
+    right: TargetViews
+    rig: StereoRig
+
+
+def default_target_camera(*, right: bool = False) -> Camera:
+    """A Flea3-like 640x480 camera with a ~4 mm lens and visible barrel distortion (truth for tests)."""
+    if right:
+        return Camera(548.0, 547.0, 316.5, 243.0, 640, 480, k1=-0.26, k2=0.07, p1=-0.0006, p2=0.0009)
+    return Camera(540.0, 538.5, 324.0, 236.5, 640, 480, k1=-0.28, k2=0.09, p1=0.0008, p2=-0.0005)
+
+
+def default_target_rig(baseline_mm: float = 120.0) -> StereoRig:
+    """Near-parallel stereo rig of two :func:`default_target_camera` cameras, slightly toed in."""
+    rvec = np.radians([0.4, -2.0, 0.3])
+    R, _ = cv2.Rodrigues(rvec)
+    t = R @ np.array([-baseline_mm, 0.0, 0.0]) + np.array([0.0, 0.8, 1.5])
+    t = t / np.linalg.norm(t) * baseline_mm
+    return StereoRig(default_target_camera(), default_target_camera(right=True), R, t)
+
+
+def target_extent_mm(target: TargetSpec, look: TargetLook = TargetLook()) -> tuple[float, float, float, float]:
+    """(x_min, x_max, y_min, y_max) of the printed board (pattern + white margin), target frame."""
+    s = float(target.square_mm)
+    m = look.margin_squares * s
+    if target.kind == "chessboard":
+        return (-s - m, target.cols * s + m, -s - m, target.rows * s + m)
+    x_max = (2 * (target.cols - 1) + 1) * s if target.kind == "acircles" else (target.cols - 1) * s
+    pad = s + m  # one spacing around the outer circle centres plus the margin
+    return (-pad, x_max + pad, -pad, (target.rows - 1) * s + pad)
+
+
+def target_pattern(target: TargetSpec, x_mm: np.ndarray, y_mm: np.ndarray,
+                   look: TargetLook = TargetLook()) -> np.ndarray:
+    """Grey level of the target at target-frame points (same shape as ``x_mm``), background outside."""
+    x = np.asarray(x_mm)
+    y = np.asarray(y_mm)
+    s = float(target.square_mm)
+    x0, x1, y0, y1 = target_extent_mm(target, look)
+    on_board = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
+    dark = np.zeros(x.shape, bool)
+    if target.kind == "chessboard":
+        a = np.floor(x / s)
+        b = np.floor(y / s)
+        in_squares = (a >= -1) & (a <= target.cols - 1) & (b >= -1) & (b <= target.rows - 1)
+        # Square (a, b) is black when a + b is even, so inner corner (0, 0) is a black/white saddle.
+        dark = in_squares & (((a + b) % 2) == 0)
+    elif target.kind == "circles":
+        ci = np.clip(np.round(x / s), 0, target.cols - 1)
+        cj = np.clip(np.round(y / s), 0, target.rows - 1)
+        r = look.circle_radius * s
+        dark = (x - ci * s) ** 2 + (y - cj * s) ** 2 < r * r
+    else:  # acircles: circle j of row i at ((2 j + i % 2) s, i s)
+        i = np.clip(np.round(y / s), 0, target.rows - 1)
+        off = i % 2
+        j = np.clip(np.round((x / s - off) / 2.0), 0, target.cols - 1)
+        r = look.acircle_radius * s
+        dark = (x - (2 * j + off) * s) ** 2 + (y - i * s) ** 2 < r * r
+    dt = x.dtype if x.dtype.kind == "f" else np.dtype(float)
+    out = np.where(dark, dt.type(look.black), dt.type(look.white))
+    return np.where(on_board, out, dt.type(look.background))
+
+
+def render_target(target: TargetSpec, camera: Camera, rvec, tvec, *, supersample: int = 3,
+                  noise_sigma: float = 1.5, blur_sigma_px: float = 0.5, rng: np.random.Generator | None = None,
+                  look: TargetLook = TargetLook()) -> np.ndarray:
+    """Render one view of the target as uint8 (H, W).
+
+    Example
+    -------
+    >>> img = render_target(TargetSpec("chessboard", 9, 6, 20.0), default_target_camera(),
+    ...                     [0.0, 0.0, 0.0], [-80.0, -50.0, 400.0], rng=np.random.default_rng(0))  # doctest: +SKIP
+    """
+    rx, ry = _ray_xy(camera, int(supersample))  # ray (rx, ry, 1) of every sub-pixel sample
+    R, _ = cv2.Rodrigues(np.asarray(rvec, float).reshape(3))
+    t = np.asarray(tvec, float).reshape(3)
+    # Hit point of ray r on the plane through t with normal n = R[:, 2]: lam r with lam = n.t / n.r.
+    # Its target-frame coordinates are R^T (lam r - t), i.e. x = lam (r.R0) - t.R0, y likewise; every
+    # dot product with r is linear in (rx, ry), so the whole grid costs a few float32 passes.
+    n, r0, r1 = R[:, 2], R[:, 0], R[:, 1]
+    denom = (rx * np.float32(n[0]) + ry * np.float32(n[1])) + np.float32(n[2])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = np.float32(n @ t) / denom
+    valid = np.isfinite(lam) & (lam > 0)
+    lam = np.where(valid, lam, np.float32(0.0))
+    xb = lam * ((rx * np.float32(r0[0]) + ry * np.float32(r0[1])) + np.float32(r0[2])) - np.float32(r0 @ t)
+    yb = lam * ((rx * np.float32(r1[0]) + ry * np.float32(r1[1])) + np.float32(r1[2])) - np.float32(r1 @ t)
+    grey = target_pattern(target, xb, yb, look)
+    grey = np.where(valid, grey, np.float32(look.background))
+    h, w = camera.height_px, camera.width_px
+    s = int(supersample)
+    img = grey.reshape(h, s, w, s).mean(axis=(1, 3), dtype=np.float64)
+    if blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+    if noise_sigma > 0:
+        if rng is None:
+            raise DicvdError("render_target: pass rng=np.random.default_rng(seed) when noise_sigma > 0")
+        img = img + rng.normal(0.0, noise_sigma, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+@functools.lru_cache(maxsize=8)
+def _ray_xy(camera: Camera, supersample: int) -> tuple[np.ndarray, np.ndarray]:
+    rays = camera.ray_grid(supersample)
+    rx = np.ascontiguousarray(rays[..., 0], np.float32)
+    ry = np.ascontiguousarray(rays[..., 1], np.float32)
+    rx.setflags(write=False)
+    ry.setflags(write=False)
+    return rx, ry
+
+
+def project_target(target: TargetSpec, camera: Camera, rvec, tvec) -> np.ndarray:
+    """Exact (distorted) pixel positions (n, 2) of the object points."""
+    pts, _ = cv2.projectPoints(object_points(target).astype(float), np.asarray(rvec, float),
+                               np.asarray(tvec, float), camera.K, camera.dist)
+    return pts.reshape(-1, 2)
+
+
+def _rot(rx, ry, rz):
+    cx, sx, cy, sy, cz, sz = np.cos(rx), np.sin(rx), np.cos(ry), np.sin(ry), np.cos(rz), np.sin(rz)
+    Rx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    Ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    Rz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    return Rx @ Ry @ Rz
+
+
+@functools.lru_cache(maxsize=16)
+def _corner_radius(camera: Camera) -> float:
+    """Largest undistorted normalised radius seen in the image (at its corners)."""
+    w, h = camera.width_px - 1, camera.height_px - 1
+    rays = camera.pixel_rays(np.array([[0.0, 0.0], [w, 0.0], [0.0, h], [w, h]]))
+    return float(np.hypot(rays[:, 0], rays[:, 1]).max())
+
+
+def _fits(target, camera, R, t, look, margin_px) -> bool:
+    x0, x1, y0, y1 = target_extent_mm(target, look)
+    # Sample the board outline densely: distortion bends straight edges.
+    e = np.linspace(0, 1, 9)
+    outline = np.concatenate([np.column_stack([x0 + (x1 - x0) * e, np.full(9, y0)]),
+                              np.column_stack([x0 + (x1 - x0) * e, np.full(9, y1)]),
+                              np.column_stack([np.full(9, x0), y0 + (y1 - y0) * e]),
+                              np.column_stack([np.full(9, x1), y0 + (y1 - y0) * e])])
+    pts = np.column_stack([outline, np.zeros(len(outline))]) @ R.T + t
+    if np.any(pts[:, 2] <= 10.0):
+        return False
+    # Only trust projections inside the undistorted field where the polynomial model is monotone.
+    xn = pts[:, :2] / pts[:, 2:3]
+    r_max = 1.25 * _corner_radius(camera)
+    if np.any(np.hypot(xn[:, 0], xn[:, 1]) > r_max):
+        return False
+    uv = camera.project(pts)
+    return bool(np.all((uv[:, 0] >= margin_px) & (uv[:, 0] <= camera.width_px - 1 - margin_px)
+                       & (uv[:, 1] >= margin_px) & (uv[:, 1] <= camera.height_px - 1 - margin_px)))
+
+
+def random_target_poses(target: TargetSpec, camera: Camera, n: int, rng: np.random.Generator, *,
+                        fill_range: tuple[float, float] = (0.45, 0.8), max_tilt_deg: float = 35.0,
+                        max_roll_deg: float = 15.0, margin_px: float = 4.0, rig: StereoRig | None = None,
+                        edge_fraction: float = 0.7, look: TargetLook = TargetLook(),
+                        max_tries: int = 20000) -> tuple[np.ndarray, np.ndarray]:
+    """Random plausible target poses (rvecs, tvecs, each (n, 3)) with the whole board in view.
+
+    The board width covers a random ``fill_range`` fraction of the image width, is tilted up to
+    ``max_tilt_deg`` about the camera x and y axes (tilt is what makes focal length observable)
+    and turned up to ``max_roll_deg`` in plane (small, so the grid numbering stays unambiguous),
+    and is placed anywhere it fits so corners reach the image edges, where distortion is
+    largest. A fraction ``edge_fraction`` of the views is then slid parallel to the image plane,
+    in a random direction, as far as it still fits, so the corners of the image get covered too
+    (the polynomial distortion model is worst constrained there). With ``rig`` the board must
+    also fit the right camera.
+    """
+    x0, x1, y0, y1 = target_extent_mm(target, look)
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
+    width_mm = x1 - x0
+    rvecs, tvecs = [], []
+    tries = 0
+    while len(rvecs) < n:
+        tries += 1
+        if tries > max_tries:
+            raise DicvdError(f"random_target_poses: could not place the {target.describe()} target in view "
+                             f"after {max_tries} tries; use a smaller target or a smaller fill_range")
+        tilt = np.radians(max_tilt_deg)
+        R = _rot(rng.uniform(-tilt, tilt), rng.uniform(-tilt, tilt), np.radians(rng.uniform(-max_roll_deg, max_roll_deg)))
+        fill = rng.uniform(*fill_range)
+        z = camera.fx_px * width_mm / (fill * camera.width_px)
+        u = rng.uniform(0, camera.width_px - 1)
+        v = rng.uniform(0, camera.height_px - 1)
+        ray = camera.pixel_rays(np.array([[u, v]]))[0]
+        t = ray * z - R @ centre
+        if not _fits(target, camera, R, t, look, margin_px):
+            continue
+        if rig is not None and not _fits(target, rig.right, rig.R @ R, rig.R @ t + rig.t_mm, look, margin_px):
+            continue
+        if rng.uniform() < edge_fraction:
+            # Into a random image corner, sideways then up/down: the corners are the hardest part
+            # of the image to cover and where the distortion is largest.
+            sx, sy = rng.choice([-1.0, 1.0], size=2)
+            t = _push_to_edge(target, camera, R, t, 0.0 if sx > 0 else np.pi, rig, look, margin_px)
+            t = _push_to_edge(target, camera, R, t, np.pi / 2 if sy > 0 else -np.pi / 2, rig, look, margin_px)
+        rvecs.append(cv2.Rodrigues(R)[0].ravel())
+        tvecs.append(t)
+    return np.array(rvecs), np.array(tvecs)
+
+
+def _push_to_edge(target, camera, R, t, angle, rig, look, margin_px) -> np.ndarray:
+    """Slide the board along (cos a, sin a, 0) in the camera frame to the last position where it fits."""
+    d = np.array([np.cos(angle), np.sin(angle), 0.0])
+
+    def ok(step):
+        tt = t + step * d
+        if not _fits(target, camera, R, tt, look, margin_px):
+            return False
+        return rig is None or _fits(target, rig.right, rig.R @ R, rig.R @ tt + rig.t_mm, look, margin_px)
+
+    lo, hi = 0.0, float(t[2])
+    if ok(hi):
+        return t + hi * d
+    for _ in range(20):  # bisection to ~1e-6 of the depth
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(mid) else (lo, mid)
+    return t + lo * d
+
+
+def _render_views(target, camera, rvecs, tvecs, rng, **kw) -> TargetViews:
+    imgs = np.stack([render_target(target, camera, r, t, rng=rng, **kw) for r, t in zip(rvecs, tvecs)])
+    pts = np.stack([project_target(target, camera, r, t) for r, t in zip(rvecs, tvecs)])
+    return TargetViews(imgs, camera, target, np.asarray(rvecs), np.asarray(tvecs), pts)
+
+
+def simulate_mono_views(target: TargetSpec, camera: Camera | None = None, n_views: int = 12, seed: int = 0, *,
+                        supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
+                        look: TargetLook = TargetLook(), **pose_kw) -> TargetViews:
+    """``n_views`` rendered views of ``target`` at random poses (seeded, reproducible)."""
+    camera = default_target_camera() if camera is None else camera
+    rng = np.random.default_rng(seed)
+    rv, tv = random_target_poses(target, camera, n_views, rng, look=look, **pose_kw)
+    return _render_views(target, camera, rv, tv, rng, supersample=supersample, noise_sigma=noise_sigma,
+                         blur_sigma_px=blur_sigma_px, look=look)
+
+
+def simulate_stereo_views(target: TargetSpec, rig: StereoRig | None = None, n_views: int = 12, seed: int = 0, *,
+                          supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
+                          look: TargetLook = TargetLook(), **pose_kw) -> StereoTargetViews:
+    """Simultaneous left/right views of ``target``, fully visible in both cameras."""
+    rig = default_target_rig() if rig is None else rig
+    rng = np.random.default_rng(seed)
+    rv, tv = random_target_poses(target, rig.left, n_views, rng, rig=rig, look=look, **pose_kw)
+    rvr, tvr = [], []
+    for r, t in zip(rv, tv):
+        Rl, _ = cv2.Rodrigues(r)
+        rvr.append(cv2.Rodrigues(rig.R @ Rl)[0].ravel())
+        tvr.append(rig.R @ t + rig.t_mm)
+    kw = dict(supersample=supersample, noise_sigma=noise_sigma, blur_sigma_px=blur_sigma_px, look=look)
+    left = _render_views(target, rig.left, rv, tv, rng, **kw)
+    right = _render_views(target, rig.right, np.array(rvr), np.array(tvr), rng, **kw)
+    return StereoTargetViews(left, right, rig)

@@ -1,0 +1,215 @@
+"""Planar slip-angle method (thesis section 5.2): direction of travel of the tracked ground features.
+
+The camera looks down at the road; when the vehicle moves in the road plane all features move
+in one direction with one speed. RANSAC with a one-feature model (the flow vector of a random
+feature) finds the largest group moving together (within ``angle_tol_deg`` in direction and
+``magnitude_tol`` in length); the model is then the *mean* of that group's flow (thesis 5.2.1).
+The image velocity becomes the camera velocity with the mount height and the focal length,
+then the vehicle velocity with the mount rotation; the slip angle is ``atan2(vy, vx)`` over
+the full circle.
+
+It assumes planar motion: roll, pitch and heave leak into the result (thesis fig. 5.4), which
+the pose and stereo methods correct.
+
+Example
+-------
+>>> flow = np.tile([[0.0, 12.0]], (50, 1)); flow[:5] = [[9.0, -3.0]]   # 10 % outliers
+>>> mean, inl = direction_ransac(flow)
+>>> np.round(mean, 6).tolist(), int(inl.sum())
+([0.0, 12.0], 45)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from dicvd.errors import DicvdError
+from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, as_intrinsics,
+                                  iter_frames, undistort_px)
+from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, as_mount, camera_to_vehicle, empty_row, motion_row,
+                                    rows_to_frame)
+
+__all__ = ["PlanarParams", "direction_ransac", "PlanarOdometry", "estimate_planar", "run_pipeline"]
+
+
+@dataclass(frozen=True)
+class PlanarParams:
+    """Parameters of the planar method.
+
+    Parameters
+    ----------
+    angle_tol_deg : float
+        RANSAC inlier tolerance on the flow direction.
+    magnitude_tol : float
+        RANSAC inlier tolerance on the flow length, relative.
+    min_px_tol : float
+        Floor of the vector tolerance in pixels (tiny flows).
+    n_hypotheses : int
+        RANSAC iterations (one-point model; 64 find a 50 % inlier set with certainty).
+    min_inliers : int
+        Fewer inliers: flagged sample.
+    seed : int
+        RANSAC random stream (results are reproducible).
+    track, sampling : TrackParams, SamplingParams
+    """
+
+    angle_tol_deg: float = 2.0
+    magnitude_tol: float = 0.05
+    min_px_tol: float = 0.3
+    n_hypotheses: int = 64
+    min_inliers: int = 12
+    seed: int = 0
+    track: TrackParams = field(default_factory=TrackParams)
+    sampling: SamplingParams = field(default_factory=SamplingParams)
+
+
+def direction_ransac(flow_px: np.ndarray, angle_tol_deg: float = 2.0, magnitude_tol: float = 0.05,
+                     min_px_tol: float = 0.3, n_hypotheses: int = 64,
+                     rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Direction of travel by RANSAC on flow vectors; ``(mean_flow_px (2,), inliers (N,))``.
+
+    Each hypothesis is one feature's flow; a feature agrees when its direction is within
+    ``angle_tol_deg`` (compared over the full circle, no folding) and its length within
+    ``magnitude_tol`` (relative, at least ``min_px_tol``). All hypotheses are scored at once
+    (an (n_hypotheses, N) array), the best one's inliers are averaged, and the inliers are
+    taken once more around that mean.
+
+    Examples
+    --------
+    >>> f = np.array([[-1.0, -1.7320508]] * 20 + [[1.0, 0.0]] * 3)   # -120 deg travel
+    >>> m, inl = direction_ransac(f)
+    >>> round(float(np.degrees(np.arctan2(m[1], m[0]))), 4), int(inl.sum())
+    (-120.0, 20)
+    """
+    f = np.asarray(flow_px, dtype=np.float64).reshape(-1, 2)
+    n = f.shape[0]
+    if n == 0:
+        return np.full(2, np.nan), np.zeros(0, bool)
+    rng = np.random.default_rng(0) if rng is None else rng
+    ang = np.arctan2(f[:, 1], f[:, 0])
+    mag = np.hypot(f[:, 0], f[:, 1])
+    tol = np.radians(angle_tol_deg)
+
+    def agree(h):
+        # h: (H, 2) hypothesis flows -> (H, N) agreement
+        hm = np.hypot(h[:, 0], h[:, 1])[:, None]
+        dang = np.angle(np.exp(1j * (ang[None, :] - np.arctan2(h[:, 1], h[:, 0])[:, None])))  # full circle
+        dmag = np.abs(mag[None, :] - hm)
+        near = np.hypot(f[None, :, 0] - h[:, 0, None], f[None, :, 1] - h[:, 1, None]) <= min_px_tol
+        # direction + length test; a tiny flow has no reliable direction, so a vector distance too
+        return ((np.abs(dang) <= tol) & (dmag <= np.maximum(magnitude_tol * hm, min_px_tol))) | near
+
+    hyp = rng.choice(n, size=min(n_hypotheses, n), replace=False)
+    inl = agree(f[hyp])
+    best = inl[int(np.argmax(inl.sum(axis=1)))]
+    mean = f[best].mean(axis=0)
+    # Re-take the inliers around the mean model (less dependent on the one drawn feature).
+    best = agree(mean[None, :])[0]
+    if np.any(best):
+        mean = f[best].mean(axis=0)
+    return mean, best
+
+
+class PlanarOdometry(KeyFrameOdometry):
+    """Planar method as a frame-by-frame pipeline (KISS-ICP style).
+
+    Examples
+    --------
+    >>> odo = PlanarOdometry(np.array([[500., 0, 160], [0, 500, 120], [0, 0, 1]]), np.zeros(5), Mount(300.0))
+    >>> odo.register_frame(np.zeros((240, 320), np.uint8), 0.0)["reason"][:11]
+    'textureless'
+    """
+
+    columns = SAMPLE_COLUMNS
+
+    def __init__(self, K: np.ndarray, dist: np.ndarray, mount: Mount, params: PlanarParams = PlanarParams()):
+        super().__init__(params.track, params.sampling)
+        self.K, self.dist, self.mount, self.params = K, dist, mount, params
+        self._rng = np.random.default_rng(params.seed)
+
+    def estimate(self, res: TrackResult, t0_s: float, t1_s: float, image, right):
+        p = self.params
+        u0 = undistort_px(res.pts0, self.K, self.dist)
+        u1 = undistort_px(res.pts1, self.K, self.dist)
+        flow = u1 - u0
+        mean, inl = direction_ransac(flow, p.angle_tol_deg, p.magnitude_tol, p.min_px_tol, p.n_hypotheses, self._rng)
+        k = int(np.count_nonzero(inl))
+        if k < p.min_inliers:
+            return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers}", len(res), k), inl
+        dt = t1_s - t0_s
+        # A ground point at depth Z moves by -f T / Z when the camera translates by T.
+        z_m = self.mount.height_mm / 1000.0
+        v_cam = np.array([-mean[0] * z_m / self.K[0, 0], -mean[1] * z_m / self.K[1, 1], 0.0]) / dt
+        v_body, w_body = camera_to_vehicle(v_cam, np.zeros(3), self.mount)
+        resid = float(np.sqrt(np.mean(np.sum((flow[inl] - mean) ** 2, axis=1))))
+        row = motion_row(t0_s, t1_s, v_body, np.full(3, np.nan), n_features=len(res), n_inliers=k,
+                         residual=resid, flow_px=float(np.hypot(*mean)))
+        row["vz_m_s"] = np.nan  # not observable from planar flow
+        return row, inl
+
+
+def run_pipeline(odo: KeyFrameOdometry, frames, t_s, right_frames=None) -> pd.DataFrame:
+    """Feed frames (stack or chunks) through a pipeline and collect its samples."""
+    rows = []
+    if right_frames is None:
+        for img, t in iter_frames(frames, t_s):
+            r = odo.register_frame(img, t)
+            if r is not None:
+                rows.append(r)
+    else:
+        for (img, t), (rimg, _) in zip(iter_frames(frames, t_s), iter_frames(right_frames, t_s), strict=True):
+            if rimg.shape != img.shape:
+                raise DicvdError(f"stereo frames: left {img.shape} and right {rimg.shape} differ in size")
+            r = odo.register_frame(img, t, rimg)
+            if r is not None:
+                rows.append(r)
+    df = rows_to_frame(rows, odo.columns)
+    if odo.n_frames < 2:
+        raise DicvdError(f"side-slip: {odo.n_frames} frame(s); need at least 2 overlapping frames")
+    if not df["quality_ok"].any():
+        reasons = df["reason"].str.split(":").str[0].value_counts().to_dict() if len(df) else {}
+        why = reasons or "no motion reached the sampling threshold"
+        raise DicvdError(f"side-slip: no usable sample in {odo.n_frames} frames ({why}); check exposure/focus, "
+                         "the texture of the road, or lower sampling.min_motion_px")
+    return df
+
+
+def estimate_planar(frames, t_s, camera, mount, params: PlanarParams = PlanarParams()) -> pd.DataFrame:
+    """Planar slip angle and speed from a ground-facing camera.
+
+    Parameters
+    ----------
+    frames : ndarray [N, H, W] uint8, or iterable of [n, H, W] chunks (or of (chunk, t_s) pairs)
+    t_s : array_like (N,) or None
+        Frame times on the DAQ time base.
+    camera : object with ``K`` and ``dist`` (sim ``Camera``, a calibration) or ``(K, dist)``
+    mount : :class:`~dicvd.sideslip.vehicle.Mount`, dict (rig.yaml ``mount``) or object with
+        ``height_mm`` and ``rpy_deg``
+    params : PlanarParams
+
+    Returns
+    -------
+    DataFrame
+        One row per sample: ``t_s`` (mid-interval), ``t0_s``, ``t1_s``, ``vx_m_s``,
+        ``vy_m_s``, ``vz_m_s`` (NaN), ``speed_m_s``, ``slip_angle_deg``, rates (NaN),
+        ``flow_px``, ``n_features``, ``n_inliers``, ``residual`` (px), ``tracker``,
+        ``quality_ok``, ``reason``. Flagged samples have NaN values and a reason.
+
+    Raises
+    ------
+    DicvdError
+        Bad input, or no usable sample in the whole run.
+
+    Examples
+    --------
+    >>> estimate_planar(np.zeros((3, 48, 64), np.uint8), [0, .01, .02], (np.eye(3) * 50, None), Mount(300))
+    Traceback (most recent call last):
+    ...
+    dicvd.errors.DicvdError: side-slip: no usable sample in 3 frames ({'textureless': 3}); check exposure/focus, the texture of the road, or lower sampling.min_motion_px
+    """
+    K, dist = as_intrinsics(camera)
+    odo = PlanarOdometry(K, dist, as_mount(mount), params)
+    return run_pipeline(odo, frames, t_s)

@@ -1,0 +1,301 @@
+"""Camera-to-vehicle transform, slip angle and offset calibration from a zero-slip segment.
+
+Every estimator measures the motion of the *camera* (OpenCV frame: x right, y down, z along
+the optical axis). This module turns it into the motion of the *vehicle origin* in the vehicle
+frame (x forward, y left, z up) with the rig's mounting transform, and computes the slip angle
+``atan2(vy, vx)`` over the full circle (no folding: 60 deg and -120 deg come out as such).
+
+The mount follows the rig.yaml / campaign-spec convention (and :class:`dicvd.sim.motion.Mount`):
+``height_mm`` above the ground, ``rpy_deg`` rotating camera axes into vehicle axes
+(``R_body_cam = Rz(yaw) Ry(pitch) Rx(roll)``), optional ``x_mm``/``y_mm`` offsets of the
+optical centre from the vehicle origin. The default ``(180, 0, -90)`` looks straight down with
+the top of the image pointing forward.
+
+Example
+-------
+>>> m = Mount(300.0)
+>>> v, w = camera_to_vehicle(np.array([0.0, -10.0, 0.0]), np.zeros(3), m)   # camera moving image-up
+>>> np.round(v, 9).tolist(), float(slip_angle_deg(v[0], v[1]))
+([10.0, 0.0, 0.0], 0.0)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from dicvd.errors import DicvdError
+
+__all__ = [
+    "Mount",
+    "as_mount",
+    "rotation_rpy_deg",
+    "camera_to_vehicle",
+    "slip_angle_deg",
+    "wrap_deg",
+    "OffsetCalibration",
+    "calibrate_offset",
+    "apply_offset",
+    "SAMPLE_COLUMNS",
+    "STEREO_COLUMNS",
+    "empty_row",
+]
+
+
+def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """``Rz(yaw) @ Ry(pitch) @ Rx(roll)`` (same convention as the simulator and the INS).
+
+    Examples
+    --------
+    >>> np.round(rotation_rpy_deg(0, 0, 90) @ [1.0, 0, 0], 12).tolist()
+    [0.0, 1.0, 0.0]
+    """
+    r, p, y = np.radians([roll_deg, pitch_deg, yaw_deg])
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
+    R = rz @ ry @ rx
+    return np.where(np.abs(R) < 1e-15, 0.0, R)
+
+
+@dataclass(frozen=True)
+class Mount:
+    """Camera-to-vehicle mounting of a ground-facing camera (the left camera of a stereo rig).
+
+    Parameters
+    ----------
+    height_mm : float
+        Height of the optical centre above the (nominal, flat) ground.
+    rpy_deg : tuple of 3 floats
+        Rotation camera axes -> vehicle axes, ``R_body_cam = Rz(y) Ry(p) Rx(r)``.
+    x_mm, y_mm : float
+        Position of the optical centre relative to the vehicle origin (x forward, y left).
+        The vehicle origin is on the ground below it when both are 0.
+
+    Examples
+    --------
+    >>> Mount(350.0).R_body_cam @ [0.0, 0.0, 1.0]   # optical axis points down
+    array([ 0.,  0., -1.])
+    """
+
+    height_mm: float = 300.0
+    rpy_deg: tuple = (180.0, 0.0, -90.0)
+    x_mm: float = 0.0
+    y_mm: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not np.isfinite(self.height_mm) or self.height_mm <= 0:
+            raise DicvdError(f"Mount: height_mm must be > 0 (camera above the ground), got {self.height_mm!r}")
+        rpy = tuple(float(v) for v in self.rpy_deg)
+        if len(rpy) != 3 or not all(np.isfinite(rpy)):
+            raise DicvdError(f"Mount: rpy_deg must be three finite angles, got {self.rpy_deg!r}")
+        object.__setattr__(self, "rpy_deg", rpy)
+
+    @property
+    def R_body_cam(self) -> np.ndarray:
+        return rotation_rpy_deg(*self.rpy_deg)
+
+    @property
+    def t_body_cam_m(self) -> np.ndarray:
+        """Optical centre in the vehicle frame (m), the lever arm of the rotation correction."""
+        return np.array([self.x_mm, self.y_mm, self.height_mm]) / 1000.0
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "Mount":
+        """From rig.yaml / campaign-spec ``mount:`` (``height_mm``, ``rpy_deg``, optional ``xyz_mm``).
+
+        Examples
+        --------
+        >>> Mount.from_dict({"height_mm": 320, "rpy_deg": [180, 0, -90]}).height_mm
+        320.0
+        """
+        if "height_mm" not in d:
+            raise DicvdError(f"mount: 'height_mm' missing (keys are {sorted(d)}); add the camera height above the ground")
+        xyz = d.get("xyz_mm", (d.get("x_mm", 0.0), d.get("y_mm", 0.0), 0.0))
+        return cls(float(d["height_mm"]), tuple(d.get("rpy_deg", (180.0, 0.0, -90.0))), float(xyz[0]), float(xyz[1]))
+
+
+def as_mount(mount) -> Mount:
+    """A :class:`Mount` from a Mount, a dict, or any object with ``height_mm`` and ``rpy_deg``
+    (e.g. :class:`dicvd.sim.motion.Mount`)."""
+    if isinstance(mount, Mount):
+        return mount
+    if isinstance(mount, dict):
+        return Mount.from_dict(mount)
+    if hasattr(mount, "height_mm") and hasattr(mount, "rpy_deg"):
+        return Mount(float(mount.height_mm), tuple(mount.rpy_deg), float(getattr(mount, "x_mm", 0.0)),
+                     float(getattr(mount, "y_mm", 0.0)))
+    raise DicvdError(f"mount: expected a Mount, a dict with height_mm/rpy_deg, got {type(mount).__name__}")
+
+
+def camera_to_vehicle(v_cam_m_s: np.ndarray, omega_cam_rad_s: np.ndarray, mount: Mount):
+    """Camera velocity and angular velocity (camera frame) -> vehicle-origin velocity and rates (vehicle frame).
+
+    The camera point moves with ``v_origin + omega x r_cam``; removing the lever-arm term makes
+    the slip angle that of the vehicle origin even when roll and pitch swing the camera
+    (thesis fig. 5.4). With ``omega = 0`` (planar method) it is a plain rotation.
+
+    Returns
+    -------
+    v_body_m_s, omega_body_rad_s : ndarray (3,)
+    """
+    R = mount.R_body_cam
+    w = R @ np.asarray(omega_cam_rad_s, dtype=float)
+    v = R @ np.asarray(v_cam_m_s, dtype=float) - np.cross(w, mount.t_body_cam_m)
+    return v, w
+
+
+def slip_angle_deg(vx_m_s, vy_m_s):
+    """``degrees(atan2(vy, vx))`` in (-180, 180], positive to the left; NaN where the speed is 0.
+
+    Examples
+    --------
+    >>> round(float(slip_angle_deg(-0.5, -0.8660254037844386)), 9)
+    -120.0
+    """
+    vx = np.asarray(vx_m_s, dtype=float)
+    vy = np.asarray(vy_m_s, dtype=float)
+    out = np.degrees(np.arctan2(vy, vx))
+    return np.where(np.hypot(vx, vy) > 0, out, np.nan)
+
+
+def wrap_deg(a_deg):
+    """Wrap angles to (-180, 180].
+
+    Examples
+    --------
+    >>> wrap_deg(np.array([190.0, -180.0, 540.0])).tolist()
+    [-170.0, 180.0, 180.0]
+    """
+    a = np.asarray(a_deg, dtype=float)
+    w = np.mod(a + 180.0, 360.0) - 180.0
+    return np.where(w == -180.0, 180.0, w)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sample rows
+# ---------------------------------------------------------------------------------------------
+SAMPLE_COLUMNS = ("t_s", "t0_s", "t1_s", "vx_m_s", "vy_m_s", "vz_m_s", "speed_m_s", "slip_angle_deg",
+                  "roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s", "flow_px", "n_features", "n_inliers",
+                  "residual", "tracker", "quality_ok", "reason")
+STEREO_COLUMNS = SAMPLE_COLUMNS[:11] + ("roll_deg", "pitch_deg", "height_mm") + SAMPLE_COLUMNS[11:]
+_VALUE_COLUMNS = ("vx_m_s", "vy_m_s", "vz_m_s", "speed_m_s", "slip_angle_deg", "roll_rate_deg_s",
+                  "pitch_rate_deg_s", "yaw_rate_deg_s", "roll_deg", "pitch_deg", "height_mm")
+
+
+def empty_row(t0_s: float, t1_s: float, reason: str, n_features: int = 0, n_inliers: int = 0,
+              flow_px: float = np.nan, tracker: str = "") -> dict:
+    """A flagged sample: every measured value NaN, ``quality_ok`` False and why."""
+    row = {"t_s": 0.5 * (t0_s + t1_s), "t0_s": t0_s, "t1_s": t1_s, "flow_px": flow_px, "n_features": n_features,
+           "n_inliers": n_inliers, "residual": np.nan, "tracker": tracker, "quality_ok": False, "reason": reason}
+    row.update({c: np.nan for c in _VALUE_COLUMNS})
+    return row
+
+
+def motion_row(t0_s: float, t1_s: float, v_body_m_s, omega_body_rad_s, **extra) -> dict:
+    """A good sample from the vehicle-frame velocity (m/s) and angular velocity (rad/s)."""
+    v = np.asarray(v_body_m_s, dtype=float)
+    w = np.degrees(np.asarray(omega_body_rad_s, dtype=float))
+    row = {"t_s": 0.5 * (t0_s + t1_s), "t0_s": t0_s, "t1_s": t1_s, "vx_m_s": v[0], "vy_m_s": v[1],
+           "vz_m_s": v[2], "speed_m_s": float(np.hypot(v[0], v[1])), "slip_angle_deg": float(slip_angle_deg(v[0], v[1])),
+           "roll_rate_deg_s": w[0], "pitch_rate_deg_s": w[1], "yaw_rate_deg_s": w[2], "quality_ok": True, "reason": ""}
+    row.update(extra)
+    return row
+
+
+def rows_to_frame(rows: list[dict], columns=SAMPLE_COLUMNS) -> pd.DataFrame:
+    df = pd.DataFrame(rows, columns=list(columns))
+    for c in columns:
+        if c in ("tracker", "reason"):
+            df[c] = df[c].fillna("").astype(str)
+        elif c == "quality_ok":
+            df[c] = df[c].fillna(False).astype(bool)
+        elif c in ("n_features", "n_inliers"):
+            df[c] = df[c].fillna(0).astype(np.int64)
+        else:
+            df[c] = df[c].astype(float)
+    return df
+
+
+# ---------------------------------------------------------------------------------------------
+# Offset calibration
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class OffsetCalibration:
+    """Mount misalignment found on a zero-slip segment (thesis 5.2: straight line, level road).
+
+    Attributes
+    ----------
+    slip_offset_deg : float
+        Mean measured slip angle over the segment: the yaw misalignment of the camera.
+    pitch_offset_deg : float
+        ``atan2(mean vz, mean vx)``: the pitch misalignment (vertical velocity leaking from vx).
+    n_samples : int
+    std_deg : float
+        Spread of the slip angle over the segment.
+    """
+
+    slip_offset_deg: float = 0.0
+    pitch_offset_deg: float = 0.0
+    n_samples: int = 0
+    std_deg: float = float("nan")
+
+
+def calibrate_offset(samples: pd.DataFrame, t_start_s: float | None = None, t_end_s: float | None = None,
+                     min_samples: int = 3) -> OffsetCalibration:
+    """Offsets from the good samples of a zero-slip segment ``[t_start_s, t_end_s]``.
+
+    The slip offset is the direction of the mean velocity vector (robust to speed changes and
+    well defined on the full circle), not the mean of the angles.
+
+    Examples
+    --------
+    >>> df = pd.DataFrame({"t_s": [0.0, 1.0, 2.0], "vx_m_s": [1.0, 2.0, 1.0], "vy_m_s": [0.01, 0.02, 0.01],
+    ...                    "vz_m_s": [0.0, 0.0, 0.0], "slip_angle_deg": [0.57, 0.57, 0.57], "quality_ok": True})
+    >>> round(calibrate_offset(df).slip_offset_deg, 3)
+    0.573
+    """
+    sel = samples["quality_ok"].astype(bool).to_numpy()
+    t = samples["t_s"].to_numpy()
+    if t_start_s is not None:
+        sel &= t >= t_start_s
+    if t_end_s is not None:
+        sel &= t <= t_end_s
+    seg = samples[sel]
+    if len(seg) < min_samples:
+        raise DicvdError(f"calibrate_offset: only {len(seg)} good samples in the zero-slip segment "
+                         f"[{t_start_s}, {t_end_s}] s (need {min_samples}); choose a longer straight segment")
+    vx, vy = seg["vx_m_s"].to_numpy().mean(), seg["vy_m_s"].to_numpy().mean()
+    off = float(np.degrees(np.arctan2(vy, vx)))
+    pitch = 0.0
+    if "vz_m_s" in seg and np.isfinite(seg["vz_m_s"]).all():
+        pitch = float(np.degrees(np.arctan2(seg["vz_m_s"].to_numpy().mean(), vx)))
+    std = float(np.std(wrap_deg(seg["slip_angle_deg"].to_numpy() - off)))
+    return OffsetCalibration(off, pitch, int(len(seg)), std)
+
+
+def apply_offset(samples: pd.DataFrame, cal: OffsetCalibration) -> pd.DataFrame:
+    """Rotate the velocities (and rates) by the calibrated misalignment; returns a new frame.
+
+    A yaw misalignment rotates vx/vy (and roll/pitch rates) about z; the slip angle is
+    recomputed from the rotated velocities, so it stays correct over the full circle.
+    """
+    out = samples.copy()
+    a = np.radians(-cal.slip_offset_deg)
+    c, s = np.cos(a), np.sin(a)
+    vx, vy = out["vx_m_s"].to_numpy(), out["vy_m_s"].to_numpy()
+    out["vx_m_s"], out["vy_m_s"] = c * vx - s * vy, s * vx + c * vy
+    if cal.pitch_offset_deg and "vz_m_s" in out:
+        b = np.radians(cal.pitch_offset_deg)
+        vx2, vz = out["vx_m_s"].to_numpy(), out["vz_m_s"].to_numpy()
+        # rotate about y so that the mean velocity of the segment is level
+        out["vx_m_s"], out["vz_m_s"] = np.cos(b) * vx2 + np.sin(b) * vz, -np.sin(b) * vx2 + np.cos(b) * vz
+    if "roll_rate_deg_s" in out:
+        p, q = out["roll_rate_deg_s"].to_numpy(), out["pitch_rate_deg_s"].to_numpy()
+        out["roll_rate_deg_s"], out["pitch_rate_deg_s"] = c * p - s * q, s * p + c * q
+    out["slip_angle_deg"] = slip_angle_deg(out["vx_m_s"].to_numpy(), out["vy_m_s"].to_numpy())
+    out["speed_m_s"] = np.hypot(out["vx_m_s"].to_numpy(), out["vy_m_s"].to_numpy())
+    return out

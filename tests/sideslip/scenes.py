@@ -1,0 +1,120 @@
+"""Simulated ground-camera clips with exact truth for the side-slip tests and the benchmark.
+
+``dicvd.sim.scenarios`` (sideslip_flat, sideslip_rough, stereo_sideslip) is not in the tree yet,
+so the clips are put together here from the simulator's parts: ``sim.motion`` (straight run
+with a slip set point, ride response to Belgian paving), ``sim.ground`` (renderer, motion blur)
+and ``sim.camera`` (camera, stereo rig). Only the frames a test needs are rendered, and each
+clip is rendered once per session (``functools.lru_cache``).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+from dicvd.sim import heightfield, textures
+from dicvd.sim.camera import Camera, StereoRig
+from dicvd.sim.ground import Imaging, render_ground, render_stereo
+from dicvd.sim.motion import (Mount, Motion, Trajectory, body_response, camera_poses, constant_speed,
+                              straight_run)
+
+#: light sensor noise, no vignetting/shading (shading of a height field is kept for rough clips)
+IMAGING = Imaging(supersample=1, read_noise_dn=1.0, full_well_e=10000.0, vignetting=0.0, shading=False)
+
+
+@dataclass(frozen=True, eq=False)
+class Clip:
+    frames: np.ndarray          # [N, H, W] uint8 (left camera for stereo clips)
+    right: np.ndarray | None    # [N, H, W] right camera or None
+    t_s: np.ndarray             # frame times (s)
+    truth: Trajectory           # vehicle truth at the frame times
+    motion: Motion
+    camera: Camera
+    mount: Mount
+    rig: StereoRig | None
+    height_fn: object | None    # road height h(x, y) (rough clips)
+
+
+def _texture(name: str, seed: int):
+    return {"asphalt": textures.asphalt, "concrete": textures.concrete, "speckle": textures.speckle,
+            "paving": textures.belgian_paving}[name](seed)
+
+
+@functools.lru_cache(maxsize=64)
+def clip(speed_km_h: float = 20.0, slip_deg: float = 0.0, n_frames: int = 24, *, fps: float = 500.0,
+         size: tuple = (640, 480), hfov_deg: float = 62.0, height_mm: float = 300.0, rough: bool = False,
+         stereo: bool = False, baseline_mm: float = 100.0, texture: str = "asphalt", exposure_s: float = 1e-4,
+         n_sub: int = 1, t0_s: float = 0.5, mount_rpy_deg: tuple = (180.0, 0.0, -90.0), imaging: Imaging = IMAGING,
+         seed: int = 0, gain: float = 1.0) -> Clip:
+    """Render a straight run at a constant speed and slip set point (the thesis' gimbal test, 5.5).
+
+    ``rough=True`` drives over Belgian paving (``sim.heightfield.belgian_paving``) with the
+    body's heave/roll/pitch from ``sim.motion.body_response``.
+    """
+    cam = Camera.from_fov(size[0], size[1], hfov_deg)
+    mount = Mount(height_mm, mount_rpy_deg)
+    t = t0_s + np.arange(n_frames) / fps
+    motion = straight_run(constant_speed(speed_km_h), float(slip_deg))
+    if rough:
+        surface = heightfield.belgian_paving(seed)
+        motion = body_response(motion, surface.height_mm, t[-1] + 0.1)
+        tex = _texture("paving" if texture == "asphalt" else texture, seed)
+        height_fn = surface.height_mm
+    else:
+        surface = heightfield.flat()
+        tex = _texture(texture, seed)
+        height_fn = None
+    truth = motion.sample(t)
+    # sub-poses across each exposure (box shutter centred on the frame time): motion blur
+    off = exposure_s * ((np.arange(n_sub) + 0.5) / n_sub - 0.5) if n_sub > 1 else np.zeros(1)
+    sub = motion.sample((t[:, None] + off[None, :]).ravel())
+    poses = camera_poses(sub, mount)
+    rig = StereoRig.canonical(cam, baseline_mm) if stereo else None
+    left, right = [], []
+    for i in range(n_frames):
+        ps = poses[i * len(off):(i + 1) * len(off)]
+        ps = ps[0] if len(ps) == 1 else ps
+        if stereo:
+            fl, fr = render_stereo(rig, ps, surface, tex, imaging=imaging, seed=seed * 100003 + i, gain=gain)
+            left.append(fl.image)
+            right.append(fr.image)
+        else:
+            left.append(render_ground(cam, ps, surface, tex, imaging=imaging, seed=seed * 100003 + i, gain=gain).image)
+    frames = np.stack(left)
+    frames.setflags(write=False)
+    r = None
+    if stereo:
+        r = np.stack(right)
+        r.setflags(write=False)
+    return Clip(frames, r, t, truth, motion, cam, mount, rig, height_fn)
+
+
+def truth_at(c: Clip, t_s) -> Trajectory:
+    """Vehicle truth at arbitrary times (sample mid-points)."""
+    return c.motion.sample(np.asarray(t_s, dtype=float))
+
+
+def interval_truth(c: Clip, t0_s, t1_s, n: int = 9) -> dict:
+    """Truth averaged over each sample interval [t0, t1] (what a two-frame estimate measures).
+
+    Velocities: mean over the interval (Gauss-Legendre nodes), rates likewise; the slip angle
+    from the mean velocity.
+    """
+    t0 = np.asarray(t0_s, dtype=float)
+    t1 = np.asarray(t1_s, dtype=float)
+    x, w = np.polynomial.legendre.leggauss(n)
+    tt = 0.5 * (t0 + t1)[:, None] + 0.5 * (t1 - t0)[:, None] * x[None, :]
+    tr = c.motion.sample(tt.ravel())
+    out = {}
+    for k in ("vx_m_s", "vy_m_s", "vz_m_s", "roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s", "roll_deg",
+              "pitch_deg", "speed_m_s"):
+        out[k] = (getattr(tr, k).reshape(tt.shape) * w[None, :]).sum(axis=1) / 2.0
+    out["slip_angle_deg"] = np.degrees(np.arctan2(out["vy_m_s"], out["vx_m_s"]))
+    return out
+
+
+def angle_error_deg(measured_deg, truth_deg) -> np.ndarray:
+    d = np.asarray(measured_deg, dtype=float) - np.asarray(truth_deg, dtype=float)
+    return (d + 180.0) % 360.0 - 180.0

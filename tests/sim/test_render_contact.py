@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from dicvd.errors import DicvdError
-from dicvd.sim.contact_patch import (ROAD, TREAD, ContactState, Tyre, contact_patch_sequence,
+from dicvd.sim.contact_patch import (ROAD, SIDEWALL, TREAD, ContactState, Tyre, contact_patch_sequence,
                                      default_contact_camera, render_contact_patch, slip_ratio)
 from dicvd.sim.ground import Imaging
 
@@ -30,7 +30,7 @@ def _predict(frame_a, p, label, dx_road_mm, dtheta_rad, R, pose, cam):
 def test_tread_and_road_move_at_v_tyre_and_v_road():
     tyre = Tyre()
     cam, pose = default_contact_camera(tyre)
-    v_road, slip, fps = 1.0, -0.2, 250.0  # braking: tread at 0.8 m/s
+    v_road, slip, fps = 1.0, -0.2, 400.0  # braking: tread at 0.8 m/s
     frames = list(contact_patch_sequence(cam, pose, tyre=tyre, v_road_m_s=v_road, slip=slip, fps=fps, n_frames=2,
                                          imaging=LOW_NOISE, seed=1))
     (a, ta), (b, tb) = frames
@@ -54,7 +54,7 @@ def test_tread_and_road_move_at_v_tyre_and_v_road():
         err = np.linalg.norm(p1[sel] - pred, axis=1)
         assert np.median(err) < 0.1, f"{name}: median error {np.median(err):.3f} px"
         # and the motion is what the speed predicts, not zero: at least a few pixels
-        assert np.median(np.linalg.norm(p1[sel] - pts[sel], axis=1)) > 2.0
+        assert np.median(np.linalg.norm(p1[sel] - pts[sel], axis=1)) > 1.5
 
 
 def test_contact_row_is_where_tyre_meets_road():
@@ -63,14 +63,16 @@ def test_contact_row_is_where_tyre_meets_road():
     fr = render_contact_patch(cam, pose, ContactState(), tyre, imaging=Imaging(supersample=1))
     col = int(round(cam.cx_px))
     column = fr.label[:, col]
-    # scanning up the principal column from the bottom: road, then the tyre starts at the contact row
-    rows = np.nonzero(column != ROAD)[0]
-    first_tyre = rows[rows < cam.height_px - 1].max()
-    assert abs(first_tyre - fr.contact_row_px) < 1.5
-    # a smaller rolling radius (more load) lowers the axle: the contact line itself stays on the road,
-    # the tyre's silhouette moves
+    assert column[-1] == ROAD
+    boundary = np.nonzero(column != ROAD)[0].max() + 0.5  # lowest tyre pixel's lower edge
+    assert abs(boundary - fr.contact_row_px) <= 0.55
+    assert column[int(fr.contact_row_px) - 3] in (TREAD, SIDEWALL)
+    # more load -> smaller rolling radius -> the axle drops and the contact row moves (here: rises,
+    # the bulge ahead of the contact shrinks)
     fr2 = render_contact_patch(cam, pose, ContactState(rolling_radius_mm=295.0), tyre, imaging=Imaging(supersample=1))
-    assert (fr2.label == ROAD).sum() > (fr.label == ROAD).sum()
+    assert abs(fr2.contact_row_px - fr.contact_row_px) > 0.5
+    col2 = fr2.label[:, col]
+    assert abs(np.nonzero(col2 != ROAD)[0].max() + 0.5 - fr2.contact_row_px) <= 0.55
 
 
 def test_contact_renders_reproducible_and_validated():

@@ -915,10 +915,10 @@ class Mount:
         return np.array([self.x_mm, self.y_mm, self.height_mm])
 
     def to_dict(self) -> dict:
-        """``{height_mm, rpy_deg}`` for rig.yaml (plus x/y offsets when non-zero)."""
+        """``{height_mm, rpy_deg}`` for rig.yaml / campaign.yaml (plus ``xyz_mm`` when off the origin)."""
         d = {"height_mm": float(self.height_mm), "rpy_deg": [float(v) for v in self.rpy_deg]}
         if self.x_mm or self.y_mm:
-            d.update(x_mm=float(self.x_mm), y_mm=float(self.y_mm))
+            d["xyz_mm"] = [float(self.x_mm), float(self.y_mm), float(self.height_mm)]
         return d
 
 

@@ -248,6 +248,7 @@ class SlipRatioParams(RunParams):
     n_frames: int = 150
     fps: float = 100.0
     exposure_ms: float = 0.1
+    pixel_size_um: float = 5.6
     speed_km_h: float = 20.0
     slip_max: float = -0.15
     brake_start_s: float = 0.2
@@ -568,7 +569,7 @@ def _campaign_yaml(name: str, p: RunParams, mount: mo.Mount, run: dict, calibrat
     rig = {"file": "rig.yaml"}
     if calibration:
         rig["calibration"] = calibration
-    rig["mount"] = {"height_mm": float(mount.height_mm), "rpy_deg": [float(v) for v in mount.rpy_deg]}
+    rig["mount"] = mount.to_dict()
     if baseline_mm is not None:
         rig["stereo_baseline_mm"] = float(baseline_mm)
     return {"campaign": p.campaign or f"sim-{name.replace('_', '-')}", "description": description,
@@ -786,9 +787,94 @@ def _write_terrain(name: str, p: TerrainParams, root: Path, seed: int, progress:
 # Slip ratio
 # ---------------------------------------------------------------------------------------------
 def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, progress: Progress | None) -> dict:
-    from dicvd.sim import slipratio_scene
+    from dicvd.sim import contact_patch as cp
+    from dicvd.sim.camera import euler_deg_from_rotation
 
-    return slipratio_scene.write(name, p, root, seed, progress)
+    run = p.run_name
+    run_dir = root / run
+    run_dir.mkdir(parents=True)
+    ft = _frame_times(p)
+    t0_daq, t1_daq = 0.0, float(ft[-1] + 0.04)
+    # The truck keeps the rig's speed constant; the brake builds up gradually (thesis fig. 6.8).
+    v_road = mo.constant_speed(p.speed_km_h)
+    motion = mo.straight_run(v_road, 0.0)
+    wparams = mo.WheelParams(p.rolling_radius_mm, p.load_radius_mm, p.bounce_mm, p.bounce_hz)
+    wheel = mo.braked_wheel(v_road, wparams, p.slip_max, p.brake_start_s, p.brake_ramp_s, p.brake_osc, p.brake_osc_hz)
+    # Unloaded tyre radius a little above the rolling radius (the loaded tyre is flattened).
+    tyre = cp.Tyre(radius_mm=max(p.rolling_radius_mm + p.load_radius_mm + p.bounce_mm, p.rolling_radius_mm * 1.03))
+    _, pose = cp.default_contact_camera(tyre, focal_mm=p.focal_length_mm)
+    cam = _camera(p)
+    if p.height_mm != RunParams.height_mm:
+        pose = pose.translated([0.0, 0.0, p.height_mm - float(pose.t_world_mm[2])])
+    roll, pitch, yaw = euler_deg_from_rotation(pose.R_world_cam)
+    c = pose.t_world_mm
+    mount = mo.Mount(float(c[2]), (roll, pitch, yaw), float(c[0]), float(c[1]))
+    calibration = _write_calibration(p, root, cam, None, seed, progress) if p.calib_views else None
+
+    imaging = _imaging(p)
+    n_sub = _n_blur(p, float(v_road.value(0.0)), cam, float(np.linalg.norm(c)))
+    exp_s = p.exposure_ms / 1000.0
+    offs = exp_s * ((np.arange(n_sub) + 0.5) / n_sub - 0.5) if n_sub > 1 else np.zeros(1)
+    t_all = (ft[:, None] + offs[None, :]).ravel()
+    st_all = wheel.states(t_all)
+    road_all = mo.cumulative_integral(v_road.value, t_all) * 1000.0
+    road_tex = _texture(p.texture if p.texture != "auto" else "asphalt", "flat", seed)
+    # The tread is the renderer's default (built once and cached; a seeded tread costs ~5 s more).
+    tread_tex = None
+    w = _Writer(run_dir, "cam0", p, (cam.width_px, cam.height_px))
+    rows = np.empty(ft.size)
+    try:
+        for k in range(ft.size):
+            sl = slice(k * n_sub, (k + 1) * n_sub)
+            states = [cp.ContactState(float(r), float(np.degrees(a)), float(R))
+                      for r, a, R in zip(road_all[sl], st_all.angle_rad[sl], st_all.rolling_radius_mm[sl])]
+            fr = cp.render_contact_patch(cam, pose, states, tyre, road_tex, tread_tex, imaging=imaging,
+                                         seed=int(seed) * 1_000_003 + k)
+            rows[k] = fr.contact_row_px
+            w.write(fr.image)
+            if progress:
+                progress("frames", k + 1, ft.size)
+    finally:
+        w.close()
+
+    ws = se.wheel_speed(wheel, t0_daq, t1_daq, se.WheelSpeedParams(clock_offset_s=p.wheel_clock_offset_s,
+                                                                     arm_hz=p.brake_osc_hz), seed=seed)
+    gps = se.gps_speed(motion, t0_daq, t1_daq, se.GpsParams(clock_offset_s=p.gps_clock_offset_s,
+                                                             dropout_start_s=p.gps_dropout_start_s,
+                                                             dropout_s=p.gps_dropout_s), seed=seed)
+    wft_p = se.WftParams(clock_offset_s=p.wft_clock_offset_s, bounce_hz=p.bounce_hz)
+    wft = se.wft(wheel, t0_daq, t1_daq, wft_p, seed=seed)
+    for rec in (ws, gps, wft):
+        _write_csv(rec.data, run_dir / f"{rec.name}.csv")
+
+    # The DAQ logs the analog outputs of the wheel-speed and force channels plus the brake pressure.
+    def on_daq(rec: se.SensorRecord, col: str):
+        return lambda t: np.interp(t, rec.daq_time_s, rec.data[col].to_numpy())
+
+    brake_bar = lambda t: 40.0 * wheel.brake_level.value(t) * (1.0 + 0.05 * np.sin(2 * np.pi * p.brake_osc_hz * t))  # noqa: E731
+    log = _daq_log(p, ft, seed, analog={"wheel_rpm": (on_daq(ws, "wheel_rpm"), "rpm"),
+                                        "fx_N": (on_daq(wft, "fx"), "N"), "brake_bar": (brake_bar, "bar")})
+    _write_daq(log, run_dir)
+
+    st = wheel.states(ft)
+    fx_true, fz_true = se.wft_forces(wheel, ft, wft_p) if ft.size > 1 else (np.zeros(1), np.zeros(1))
+    tr = motion.sample(ft)
+    truth = pd.DataFrame({"frame": np.arange(ft.size), "t_s": ft, "v_road_m_s": st.v_road_m_s,
+                          "v_tyre_m_s": st.v_tyre_m_s, "slip_ratio": st.slip_ratio, "omega_rad_s": st.omega_rad_s,
+                          "wheel_angle_deg": np.degrees(st.angle_rad), "rolling_radius_mm": st.rolling_radius_mm,
+                          "road_offset_mm": mo.cumulative_integral(v_road.value, ft) * 1000.0,
+                          "contact_row_px": rows, "brake_level": wheel.brake_level.value(ft),
+                          "fx_N": fx_true, "speed_m_s": tr.speed_m_s,
+                          "trigger_recorded": ~np.isin(np.arange(ft.size), list(p.missing_pulses))})
+    truth.to_parquet(run_dir / "truth.parquet", index=False)
+    run_spec = {"name": run, "frames": {"left": w.spec(run)}, "fps": float(p.fps),
+                "daq": _daq_entry(p, run, log, {"wheel_speed": "wheel_rpm", "fx": "fx_N", "brake_pressure": "brake_bar"}),
+                "reference": {
+                    "wheel": _reference_entry(ws, run, {"wheel_speed": "wheel_rpm", "rolling_radius": "radius"}),
+                    "gps": _reference_entry(gps, run, {"speed": "speed"}),
+                    "wft": _reference_entry(wft, run, {"fx": "fx", "fz": "fz", "torque": "my"})},
+                "measurements": {"slip_ratio": {}}, "truth": f"{run}/truth.parquet"}
+    return {"run": run_spec, "cam": cam, "mount": mount, "calibration": calibration, "stereo": None}
 
 
 # ---------------------------------------------------------------------------------------------

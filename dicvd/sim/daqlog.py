@@ -43,6 +43,7 @@ __all__ = [
     "write_daq_tdms",
     "read_daq_log",
     "rising_edges_s",
+    "record_window_s",
     "FIXED_FILE_DATE",
     "TRIGGER_CHANNEL",
 ]
@@ -136,6 +137,22 @@ def trigger_signal(time_s: np.ndarray, pulse_times_s: Sequence[float], width_s: 
     return v
 
 
+def record_window_s(frame_times: np.ndarray, rate_hz: float, fps: float, *, duty: float = 0.1,
+                    pre_s: float = 0.02, post_s: float = 0.02) -> tuple[float, float]:
+    """First and last sample time of the record :func:`make_daq_log` writes (to log sensors over it).
+
+    Examples
+    --------
+    >>> record_window_s(np.array([0.02, 0.03]), 1000.0, 100.0)
+    (0.0, 0.051)
+    """
+    ft = np.asarray(frame_times, dtype=float)
+    n_high = max(1, int(round(duty / fps * rate_hz)))
+    k0 = int(np.floor((ft[0] - pre_s) * rate_hz + 1e-9))
+    k1 = int(np.ceil((ft[-1] + post_s) * rate_hz - 1e-9)) + n_high
+    return k0 / rate_hz, k1 / rate_hz
+
+
 def rising_edges_s(time_s: np.ndarray, volts: np.ndarray, threshold_v: float = 2.5) -> np.ndarray:
     """Times of the first sample at or above ``threshold_v`` after one below it (no hysteresis)."""
     hi = np.asarray(volts) >= threshold_v
@@ -200,9 +217,8 @@ def make_daq_log(frame_times: np.ndarray, rate_hz: float, fps: float, *, duty: f
         if np.any((ie > grid - n_high - 1) & (ie < grid + n_high + 1)):
             raise DicvdError(f"make_daq_log: extra pulse at {te} s overlaps a frame pulse; move it between frames")
         extras.append(ie / rate_hz)
-    k0 = int(np.floor((ft[0] - pre_s) * rate_hz))
-    k1 = int(np.ceil((ft[-1] + post_s) * rate_hz)) + n_high
-    t = np.arange(k0, k1 + 1) / rate_hz
+    t0, t1 = record_window_s(ft, rate_hz, fps, duty=duty, pre_s=pre_s, post_s=post_s)
+    t = np.arange(int(round(t0 * rate_hz)), int(round(t1 * rate_hz)) + 1) / rate_hz
     pulses = [ft[i] for i in range(ft.size) if i not in set(missing)] + extras
     trig = trigger_signal(t, pulses, width, rate_hz, high_v=high_v)
     if noise_v > 0:

@@ -675,7 +675,7 @@ def _write_sideslip(name: str, p: SideslipParams, root: Path, seed: int, progres
     run_dir = root / run
     run_dir.mkdir(parents=True)
     ft = _frame_times(p)
-    t0_daq, t1_daq = 0.0, float(ft[-1] + 0.04)
+    t0_daq, t1_daq = daqlog.record_window_s(ft, p.daq_rate_hz, p.fps, duty=p.trigger_duty, pre_s=0.02, post_s=0.02)
     motion, windows = _sideslip_motion(p, float(ft[0]), float(ft[-1]))
     surface, surface_params = _surface(p.surface, seed)
     if p.surface != "flat":
@@ -753,7 +753,7 @@ def _write_terrain(name: str, p: TerrainParams, root: Path, seed: int, progress:
     run_dir = root / run
     run_dir.mkdir(parents=True)
     ft = _frame_times(p)
-    t0_daq, t1_daq = 0.0, float(ft[-1] + 0.04)
+    t0_daq, t1_daq = daqlog.record_window_s(ft, p.daq_rate_hz, p.fps, duty=p.trigger_duty, pre_s=0.02, post_s=0.02)
     surface, params = _surface(p.variant, seed, p.amplitude_mm, p.wavelength_mm)
     motion = mo.straight_run(mo.constant_speed(p.speed_km_h), 0.0)
     if p.body_response and p.variant != "flat":
@@ -794,7 +794,7 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
     run_dir = root / run
     run_dir.mkdir(parents=True)
     ft = _frame_times(p)
-    t0_daq, t1_daq = 0.0, float(ft[-1] + 0.04)
+    t0_daq, t1_daq = daqlog.record_window_s(ft, p.daq_rate_hz, p.fps, duty=p.trigger_duty, pre_s=0.02, post_s=0.02)
     # The truck keeps the rig's speed constant; the brake builds up gradually (thesis fig. 6.8).
     v_road = mo.constant_speed(p.speed_km_h)
     motion = mo.straight_run(v_road, 0.0)

@@ -228,7 +228,7 @@ def show_cmd(obj, campaign, run, stage_name, rows):
 @click.pass_context
 def demo_cmd(ctx, data_dir, seed):
     """Simulate a small test campaign and process it end to end."""
-    from dicvd.sim.scenarios import write_demo_campaign
+    from dicvd.sim.demo import write_demo_campaign
     data_dir = Path(data_dir)
     spec_path = data_dir / "campaign.yaml"
     if not spec_path.exists():

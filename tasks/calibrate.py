@@ -41,18 +41,15 @@ def _sources(rig: dict) -> list[Path]:
     return out
 
 
-@stage("calibrate", version="1", params=CalibrateParams, sources=_sources, campaign_level=True)
+@stage("calibrate", version="2", params=CalibrateParams, sources=_sources, campaign_level=True)
 def calibrate(ctx) -> dict:
+    """Calibration from target images, a calibration file, or the rig file's nominal K (in that order)."""
+    from dicvd.calib import io as calib_io
+    from dicvd.calib import report as calib_report
+
     rig, p = ctx.spec, ctx.params
     cal = rig.get("calibration")
-    if not cal:
-        return {"source": "none", "note": "no rig.calibration in the spec: measurements that need "
-                                          "intrinsics will refuse to run"}
-    if "file" in cal:
-        from dicvd.calib import io as calib_io
-        result = calib_io.load_calibration(cal["file"])
-        source = cal["file"]
-    else:
+    if cal and "images" in cal:
         from dicvd.calib.mono import MonoParams, calibrate_mono_images
         from dicvd.calib.stereo import StereoParams, calibrate_stereo_images
         from dicvd.calib.targets import TargetSpec
@@ -61,20 +58,50 @@ def calibrate(ctx) -> dict:
                           min_views=p.min_views, exclude_outliers=p.exclude_outliers)
         left = _images(cal["images"]["left"])
         if "right" in cal["images"]:
-            right = _images(cal["images"]["right"])
-            result = calibrate_stereo_images(left, right, target, StereoParams(
+            result = calibrate_stereo_images(left, _images(cal["images"]["right"]), target, StereoParams(
                 mono=mono, refine_intrinsics=p.refine_intrinsics, alpha=p.alpha))
         else:
             result = calibrate_mono_images(left, target, mono, camera="left")
-        source = "images"
-    d = result.to_dict()
-    (ctx.out / "calibration.json").write_text(json.dumps(d, indent=2, default=float))
-    summary = {"source": str(source), "kind": "stereo" if "R" in d else "mono",
-               "rms_px": float(d.get("rms_px", d.get("rms", float("nan"))))}
-    if "stereo_baseline_mm" in rig and hasattr(result, "baseline_mm"):
-        want, got = rig["stereo_baseline_mm"], float(result.baseline_mm)
-        summary["baseline_mm"] = got
-        if abs(got - want) > 0.02 * want:
+        source = "target images"
+    elif cal:
+        result, source = calib_io.load_calibration(cal["file"]), cal["file"]
+    elif "file" in rig:
+        from dicvd.rig import load_rig
+        cam = load_rig(rig["file"]).cameras["left"]
+        from dicvd.calib.mono import Calibration
+        result = Calibration.from_dict({"camera_matrix": cam.K_array.tolist(),
+                                        "distortion_coefficients": list(cam.dist or [0.0] * 5),
+                                        "image_width": cam.width_px, "image_height": cam.height_px},
+                                       source=rig["file"])
+        source = (f"{rig['file']} (K and dist as given in the rig file)" if cam.K is not None else
+                  f"{rig['file']} (nominal K from lens and pixel size; distortion unknown)")
+    else:
+        return {"source": "none", "note": "no rig.calibration in the spec: measurements that need "
+                                          "intrinsics will refuse to run"}
+    calib_io.save_calibration(result, ctx.out / "calibration.json")
+    stereo = hasattr(result, "R1")
+    if stereo:
+        quality = calib_report.stereo_quality_report(result)
+        mono_views = {"left": result.left, "right": result.right}
+    else:
+        quality = calib_report.quality_report(result) if result.n_views else {}
+        mono_views = {"left": result} if result.n_views else {}
+    (ctx.out / "quality.json").write_text(json.dumps(quality, indent=1, default=float))
+    for cam, c in mono_views.items():
+        calib_report.plot_view_errors(c, ctx.out / f"view_errors_{cam}.png", title=f"{cam}: per-view RMS")
+        calib_report.plot_coverage(c, ctx.out / f"coverage_{cam}.png", title=f"{cam}: target coverage")
+    left = result.left if stereo else result
+    summary = {"source": str(source), "kind": "stereo" if stereo else "mono",
+               "rms_px": float(result.rms_px), "fx_px": float(left.K[0][0]), "fy_px": float(left.K[1][1]),
+               "cx_px": float(left.K[0][2]), "cy_px": float(left.K[1][2]),
+               "n_views": len(getattr(result, "view_names", ())),
+               "skipped_views": list(getattr(result, "skipped_views", ())),
+               "excluded_views": list(getattr(result, "excluded_views", ()))}
+    if stereo:
+        summary["baseline_mm"] = float(result.baseline_mm)
+        summary["epipolar"] = quality.get("epipolar", {})
+        want = rig.get("stereo_baseline_mm")
+        if want and abs(result.baseline_mm - want) > 0.02 * want:
             raise DicvdError(f"rig.stereo_baseline_mm is {want:g} mm but the calibration gives "
-                             f"{got:.1f} mm: check the target size (square_mm) or the rig")
+                             f"{result.baseline_mm:.1f} mm: check the target size (square_mm) or the rig")
     return summary

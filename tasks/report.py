@@ -27,7 +27,7 @@ def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
     return Section(f"Stage {name}", items=items)
 
 
-@stage("report", version="1", params=ReportParams, upstream=("ingest", "calibrate"))
+@stage("report", version="2", params=ReportParams, upstream=("ingest", "calibrate"))
 def report(ctx) -> dict:
     sections = []
     ingest_dir = ctx.input_dir("ingest")
@@ -47,6 +47,17 @@ def report(ctx) -> dict:
         sections.append(Section("DAQ", items={"samples": len(daq), "channels": ", ".join(daq.columns),
                                               "units": json.dumps(daq.attrs["units"])},
                                 figures=[channels_figure(daq, max_channels=ctx.params.max_channels)]))
+    cal_dir = ctx.input_dir("calibrate")
+    pngs = [f.read_bytes() for f in sorted(cal_dir.glob("*.png"))]
+    if (cal_dir / "calibration.json").exists():
+        s = ctx.inputs["calibrate"]["summary"]
+        sections.append(Section("Calibration", text=f"source: {s.get('source')}",
+                                items={k: v for k, v in s.items() if k != "source"}, figures=pngs))
+    sync_path = ingest_dir / "sync.json"
+    if sync_path.exists():
+        sync = json.loads(sync_path.read_text())
+        sections.append(Section("Trigger sync", text=sync["report"],
+                                items={k: v for k, v in sync.items() if k != "report"}))
     for name in ("calibrate", "ingest"):
         ref = ctx.inputs[name]
         manifest = ctx.store.manifest(ref["campaign"], ref["run"], name)

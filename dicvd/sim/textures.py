@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.fft import next_fast_len
 
 from dicvd.errors import DicvdError
 
@@ -465,8 +466,9 @@ def brick_random(row, col, seed: int, stream: int = 0) -> np.ndarray:
 @functools.lru_cache(maxsize=4)
 def _paving_tile(seed: int, layout: PavingLayout, texel_mm: float, bricks_x: int, rows_y: int):
     rng = np.random.default_rng([seed, 4])
-    nx = int(round(bricks_x * layout.pitch_x_mm / texel_mm))
-    ny = int(round(rows_y * layout.pitch_y_mm / texel_mm))
+    # FFT-friendly tile sizes (the grain noise is synthesised by FFT at the tile size)
+    nx = next_fast_len(int(round(bricks_x * layout.pitch_x_mm / texel_mm)))
+    ny = next_fast_len(int(round(rows_y * layout.pitch_y_mm / texel_mm)))
     # Texel size adjusted so the tile is exactly a whole number of bricks (so joints line up at the seam).
     tx = bricks_x * layout.pitch_x_mm / nx
     ty = rows_y * layout.pitch_y_mm / ny
@@ -529,9 +531,11 @@ def _tread_tile(seed: int, n_s: int, n_w: int, texel_mm: float, pitch_mm: float,
     lengths = rng.uniform(0.8, 1.2, n_pitch)
     edges = np.concatenate([[0.0], np.cumsum(lengths / lengths.sum() * circ)])
     slant = 0.35 * (ww - width / 2)
-    for e in edges[:-1]:
-        d = np.abs(np.mod(ss - e - slant + circ / 2, circ) - circ / 2)
-        groove = np.maximum(groove, np.clip((2.5 - d) / 1.0, 0, 1))
+    # distance to the nearest lateral groove centreline (edges include 0 and circ, so wrap is covered)
+    q = np.mod(ss - slant, circ)
+    idx = np.clip(np.searchsorted(edges, q), 1, len(edges) - 1)
+    d = np.minimum(q - edges[idx - 1], edges[idx] - q)
+    groove = np.maximum(groove, np.clip((2.5 - d) / 1.0, 0, 1))
     tile = base * (1 - groove) + 0.06 * groove
     # Wear marks and rubber grain: small light specks give the features SIFT/LK need.
     m = int(circ * width / 25.0)

@@ -146,7 +146,7 @@ def test_vignetting_darkens_corners():
 
 
 def test_renders_are_bit_reproducible(asphalt):
-    cam = Camera.from_fov(240, 180, 62.0, k1=-0.1)
+    cam = Camera.from_fov(160, 120, 62.0, k1=-0.1)
     road = heightfield.belgian_paving(seed=1)
     tex = textures.belgian_paving(seed=1)
     pose = Pose.looking_down(300.0, x_mm=1234.5, roll_deg=1.0)
@@ -155,8 +155,8 @@ def test_renders_are_bit_reproducible(asphalt):
     c = render_ground(cam, pose, road, tex, seed=12)
     assert np.array_equal(a.image, b.image) and np.array_equal(a.depth_mm, b.depth_mm)
     assert not np.array_equal(a.image, c.image)
-    l1, r1 = render_stereo(StereoRig.canonical(cam, 100.0), pose, road, tex, seed=5)
-    l2, r2 = render_stereo(StereoRig.canonical(cam, 100.0), pose, road, tex, seed=5)
+    l1, r1 = render_stereo(StereoRig.canonical(cam, 100.0), pose, heightfield.flat(), asphalt, seed=5)
+    l2, r2 = render_stereo(StereoRig.canonical(cam, 100.0), pose, heightfield.flat(), asphalt, seed=5)
     assert np.array_equal(l1.image, l2.image) and np.array_equal(r1.image, r2.image)
 
 

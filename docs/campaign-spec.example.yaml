@@ -1,34 +1,40 @@
 # A dicvd campaign spec: the user's contract with dicvd. Paths are relative to this file.
-campaign: demo-sideslip            # letters, digits, - _ . only (no / or ..)
+campaign: skidpad-2026-12          # letters, digits, . - _ only (no / or ..)
+description: steady-state circles, Correvit on the front bumper
 rig:
-  file: rig.yaml                   # cameras (size, fps, pixel size, lens), optional K/dist, stereo, mount
-  calibration:                     # either `file:` (an OpenCV-style YAML from a previous calibration) ...
-    images:                        # ... or target images, one folder per camera
+  file: rig.yaml                   # cameras (size, fps, pixel size, lens; optional K/dist), mount
+  calibration:                     # EITHER target images, one folder per camera ...
+    images:
       left: calib/left
-      right: calib/right           # only for a stereo rig
-    target: {type: chessboard, cols: 9, rows: 6, square_mm: 25.0}   # inner corners; or circles / acircles
-  mount:                           # camera-to-vehicle transform (vehicle: x forward, y left, z up)
+      # right: calib/right         # stereo rig: same number of views, same order
+    target: {type: chessboard, cols: 9, rows: 6, square_mm: 25.0}   # inner corners; or circles/acircles
+    # file: calib/rig_calibration.yaml   # ... OR a calibration file (dicvd or OpenCV intrinsics.yml)
+  mount:                           # camera -> vehicle (vehicle frame: x forward, y left, z up)
     height_mm: 300.0               # optical centre above the ground
-    rpy_deg: [180.0, 0.0, -90.0]   # camera frame -> vehicle frame, roll-pitch-yaw (xyz, extrinsic), degrees
-  stereo_baseline_mm: 120.0        # only for a stereo rig; checked against the calibration
+    rpy_deg: [180.0, 0.0, -90.0]   # roll, pitch, yaw (x-y-z extrinsic); this one: looking down, image x to the rear
+  # stereo_baseline_mm: 120.0      # stereo rig: checked against the calibration (2 %)
+defaults:                          # stage parameters for every run (dicvd run --set overrides them)
+  ingest: {compressor: lz4}
 runs:
   - name: run01
+    notes: 40 km/h, slip set points 0/2/5 deg
     frames:                        # per camera: {images: FOLDER} | {video: FILE} | {camera: GENICAM_ID}
-      left: {images: run01/cam0}
+      left: {images: run01/cam0}   # PNG/TIFF/BMP, 8 or 16 bit, sorted by name
     fps: 200.0                     # nominal frame rate (Hz)
     daq:
-      file: run01/daq.csv          # .csv, .parquet, .mf4 or .tdms
+      file: run01/daq.csv          # .csv, .parquet, .mf4 (ASAM MDF4) or .tdms (NI)
       time: {channel: time_s, unit: s}
-      trigger: {channel: trigger_V, threshold: 2.5, hysteresis: 0.5}
-      channels:                    # name in dicvd -> channel in the file, with its unit
+      trigger: {channel: trigger_V, threshold: 2.5, hysteresis: 0.5}   # one rising edge per frame
+      channels:                    # name in dicvd: {channel in the file, its unit}
         wheel_speed: {channel: wheel_rpm, unit: rpm}
     reference:                     # reference sensors, each from its own file and clock
       correvit:
         file: run01/correvit.csv
         time: {channel: t, unit: s}
-        clock_offset_s: 0.0        # added to the sensor's time to get DAQ time
+        clock_offset_s: -2.5       # added to the sensor's clock to give DAQ time ...
+        # sync: {channel: sync, daq_channel: sync_V}   # ... or found from a shared sync channel
         channels:
           speed: {channel: v, unit: km/h}
           slip_angle: {channel: angle, unit: deg}
-    measurements:
-      sideslip: {methods: [planar, pose]}
+    params:                        # stage parameters for this run only
+      ingest: {workers: 2}

@@ -1,0 +1,104 @@
+"""Cost of one simulated 640x480 frame (plane, height fields, stereo pair, contact patch), one core.
+
+Prints figures only (no assertions on time). Baselines measured in the same run:
+* floor: one plain cv2.remap of a 640x480 frame (the cheapest possible per-pixel lookup);
+* naive: a per-pixel-ray python loop (intersection + texture lookup one ray at a time) on a
+  32x24 crop, scaled to the full frame.
+Target: well under 0.1 s per frame on one core.
+
+Run: .venv/bin/python bench/bench_sim.py
+"""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+import numpy as np
+
+from dicvd.sim import heightfield, textures
+from dicvd.sim.camera import Camera, Pose, StereoRig
+from dicvd.sim.contact_patch import ContactState, Tyre, default_contact_camera, render_contact_patch
+from dicvd.sim.ground import Imaging, exposure_poses, render_ground, render_stereo
+
+
+def _cpu(fn, repeat: int = 5) -> float:
+    """Median process CPU time of fn() (the machine is shared, CPU time is the fair figure)."""
+    fn()  # warm caches (ray grids, textures, raster tiles)
+    ts = []
+    for _ in range(repeat):
+        t0 = time.process_time()
+        fn()
+        ts.append(time.process_time() - t0)
+    return float(np.median(ts))
+
+
+def main() -> None:
+    cv2.setNumThreads(1)
+    cam = Camera(530.0, 530.0, 319.5, 239.5, 640, 480, k1=-0.2, k2=0.05)
+    asphalt = textures.asphalt(0)
+    paving_tex = textures.belgian_paving(0)
+    frame = np.zeros((480, 640), np.float32)
+    mx, my = np.meshgrid(np.arange(640, dtype=np.float32) + 0.3, np.arange(480, dtype=np.float32) + 0.3)
+    floor = _cpu(lambda: cv2.remap(frame, mx, my, cv2.INTER_LINEAR), 20)
+
+    # naive per-ray loop on a 32x24 crop: project, intersect the plane, look the texture up
+    pose = Pose.looking_down(300.0)
+    uv = np.column_stack([mx[:24, :32].ravel(), my[:24, :32].ravel()])
+
+    def naive():
+        out = []
+        for p in uv:
+            r = cam.pixel_rays(p[None])[0]
+            d = pose.R_world_cam @ r
+            t = -pose.t_world_mm[2] / d[2]
+            x, y = pose.t_world_mm[:2] + t * d[:2]
+            out.append(asphalt.sample(np.array([x]), np.array([y]))[0])
+        return out
+
+    naive_full = _cpu(naive, 2) * (640 * 480) / (32 * 24)
+
+    cases = []
+    for ss in (1, 2):
+        im = Imaging(supersample=ss)
+        cases.append((f"plane, asphalt, ss={ss}",
+                      lambda im=im: render_ground(cam, Pose.looking_down(300.0, roll_deg=2.0), heightfield.flat(),
+                                                  asphalt, imaging=im)))
+    blur = exposure_poses(lambda t: Pose.looking_down(300.0, x_mm=10_000.0 * t), 0.0, 0.0005, 3)
+    cases.append(("plane, asphalt, ss=2, 3 blur sub-poses",
+                  lambda: render_ground(cam, blur, heightfield.flat(), asphalt)))
+    roads = [("ISO 8608 C", heightfield.iso8608_road("C", seed=1), asphalt),
+             ("sinusoid 60/1800", heightfield.sinusoid(), asphalt),
+             ("Belgian paving", heightfield.belgian_paving(0), paving_tex)]
+    for name, road, tex in roads:
+        for ss in (1, 2):
+            im = Imaging(supersample=ss)
+            # a moving camera so the raster cache sees new ground every frame, as in a run
+            state = {"x": 0.0}
+
+            def f(road=road, tex=tex, im=im, state=state):
+                state["x"] += 20.0
+                return render_ground(cam, Pose.looking_down(300.0, x_mm=state["x"]), road, tex, imaging=im)
+
+            cases.append((f"{name}, ss={ss}", f))
+    rig = StereoRig.canonical(cam, 120.0)
+    cases.append(("stereo pair, plane, ss=2", lambda: render_stereo(rig, Pose.looking_down(300.0), heightfield.flat(),
+                                                                   asphalt)))
+    tyre = Tyre()
+    ccam, cpose = default_contact_camera(tyre)
+    for ss in (1, 2):
+        cases.append((f"contact patch, ss={ss}",
+                      lambda ss=ss: render_contact_patch(ccam, cpose, ContactState(3.0, 1.0), tyre,
+                                                         imaging=Imaging(supersample=ss))))
+
+    print("dicvd.sim: one 640x480 frame, CPU time on one core (cv2.setNumThreads(1)), median of 5")
+    print(f"  floor: plain cv2.remap of a frame           {1000 * floor:8.2f} ms")
+    print(f"  naive per-ray python loop, full frame       {1000 * naive_full:8.0f} ms  (from a 32x24 crop)")
+    print("  target: well under 100 ms")
+    for name, fn in cases:
+        t = _cpu(fn)
+        print(f"  {name:<42s}{1000 * t:8.1f} ms   {t / floor:7.0f} x floor   {naive_full / t:6.0f} x faster than naive")
+
+
+if __name__ == "__main__":
+    main()

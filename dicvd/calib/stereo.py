@@ -60,7 +60,8 @@ class StereoCalibration:
     """A calibrated stereo rig (OpenCV conventions: X_right = R X_left + T, mm).
 
     ``per_view_rms_px`` is (n, 2): left and right RMS of each pair; ``view_names`` the left
-    names of the pairs used; ``skipped_views`` pairs where either camera missed the target.
+    names of the pairs used; ``skipped_views`` pairs where either camera missed the target;
+    ``excluded_views`` pairs dropped as outliers (``StereoParams(mono=MonoParams(exclude_outliers=True))``).
     ``left_points_px``/``right_points_px`` are the detections of the pairs used.
     """
 
@@ -81,6 +82,7 @@ class StereoCalibration:
     left_points_px: np.ndarray
     right_points_px: np.ndarray
     skipped_views: tuple[str, ...] = ()
+    excluded_views: tuple[str, ...] = ()
     roi1: tuple[int, int, int, int] = (0, 0, 0, 0)
     roi2: tuple[int, int, int, int] = (0, 0, 0, 0)
     flags: int = 0
@@ -107,6 +109,7 @@ class StereoCalibration:
             "rms": float(self.rms_px), "baseline_mm": self.baseline_mm, "flags": int(self.flags),
             "per_view_reprojection_errors": f(self.per_view_rms_px),
             "view_names": list(self.view_names), "skipped_views": list(self.skipped_views),
+            "excluded_views": list(self.excluded_views),
             "left_points": np.asarray(self.left_points_px, float).round(4).tolist(),
             "right_points": np.asarray(self.right_points_px, float).round(4).tolist(),
             "left": self.left.to_dict(), "right": self.right.to_dict(),
@@ -143,7 +146,8 @@ class StereoCalibration:
                    rms_px=float(d.get("rms", np.nan)),
                    per_view_rms_px=np.asarray(d.get("per_view_reprojection_errors", []), float).reshape(-1, 2),
                    view_names=tuple(d.get("view_names", [])), left_points_px=pl, right_points_px=pr,
-                   skipped_views=tuple(d.get("skipped_views", [])), roi1=roi1, roi2=roi2,
+                   skipped_views=tuple(d.get("skipped_views", [])),
+                   excluded_views=tuple(d.get("excluded_views", [])), roi1=roi1, roi2=roi2,
                    flags=int(d.get("flags", 0)))
 
 
@@ -222,11 +226,32 @@ def calibrate_stereo(left: Sequence[Detection], right: Sequence[Detection], targ
     flags = cv2.CALIB_USE_INTRINSIC_GUESS | mono_flags(params.mono) if params.refine_intrinsics \
         else cv2.CALIB_FIX_INTRINSIC
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, params.max_iter, params.eps)
-    R0, T0 = np.eye(3), np.zeros((3, 1))
-    out = cv2.stereoCalibrateExtended(
-        [obj] * len(pl), [p.reshape(-1, 1, 2) for p in pl], [p.reshape(-1, 1, 2) for p in pr],
-        cal_l.K.copy(), cal_l.dist.copy(), cal_r.K.copy(), cal_r.dist.copy(), size, R0, T0,
-        flags=flags, criteria=crit)
+
+    def run(pl, pr):
+        return cv2.stereoCalibrateExtended(
+            [obj] * len(pl), [p.reshape(-1, 1, 2) for p in pl], [p.reshape(-1, 1, 2) for p in pr],
+            cal_l.K.copy(), cal_l.dist.copy(), cal_r.K.copy(), cal_r.dist.copy(), size, np.eye(3),
+            np.zeros((3, 1)), flags=flags, criteria=crit)
+
+    excluded: list[str] = []
+    if params.mono.exclude_outliers:
+        # Pairs holding a view the mono step dropped as an outlier go too.
+        bad_names = set(cal_l.excluded_views)
+        right_of = {dl.name: dr.name for dl, dr in zip(left, right)}
+        bad_names |= {n for n in names if right_of.get(n) in set(cal_r.excluded_views)}
+        keep = [n not in bad_names for n in names]
+        if sum(keep) >= params.mono.min_views:
+            excluded = [n for n, k in zip(names, keep) if not k]
+            pl, pr, names = ([x for x, k in zip(seq, keep) if k] for seq in (pl, pr, names))
+    out = run(pl, pr)
+    if params.mono.exclude_outliers:
+        from dicvd.calib.report import flag_outlier_views
+        pair_err = np.sqrt(np.mean(np.asarray(out[-1], float).reshape(-1, 2) ** 2, axis=1))
+        bad = flag_outlier_views(pair_err, out[0])
+        if bad.any() and (~bad).sum() >= params.mono.min_views:
+            excluded += [n for n, b in zip(names, bad) if b]
+            pl, pr, names = ([x for x, b in zip(seq, bad) if not b] for seq in (pl, pr, names))
+            out = run(pl, pr)
     rms, K1, D1, K2, D2, R, T, E, F, _rvecs, _tvecs, per_view = out
     if params.refine_intrinsics:
         from dataclasses import replace
@@ -238,7 +263,7 @@ def calibrate_stereo(left: Sequence[Detection], right: Sequence[Detection], targ
                              P2=P2, Q=Q, rms_px=float(rms), per_view_rms_px=np.asarray(per_view, float).reshape(-1, 2),
                              view_names=tuple(names), left_points_px=np.stack(pl).astype(np.float32),
                              right_points_px=np.stack(pr).astype(np.float32), skipped_views=tuple(skipped),
-                             roi1=roi1, roi2=roi2, flags=int(flags))
+                             excluded_views=tuple(excluded), roi1=roi1, roi2=roi2, flags=int(flags))
 
 
 def calibrate_stereo_images(left_images: Sequence[np.ndarray | str | Path],

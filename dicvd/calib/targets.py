@@ -229,11 +229,12 @@ def _detect_chessboard(gray, spec, params) -> tuple[np.ndarray | None, str]:
 
 def _detect_circles(gray, spec) -> tuple[np.ndarray | None, str]:
     flags = cv2.CALIB_CB_ASYMMETRIC_GRID if spec.kind == "acircles" else cv2.CALIB_CB_SYMMETRIC_GRID
-    ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags)
+    # OpenCV's default blob detector merges blobs closer than 10 px (the far side of a tilted
+    # board: a wrong grid with centres 5-10 px off) and drops blobs over 5000 px^2 (close-ups);
+    # try a permissive detector first, then the default one.
+    ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags, blobDetector=_blob_detector())
     if not ok:
-        # The default blob detector misses large circles (maxArea 5000 px^2) on close-up views.
-        det = _blob_detector()
-        ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags, blobDetector=det)
+        ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags)
     if ok:
         return centres.reshape(-1, 2).astype(np.float32), spec.kind
     return None, ""
@@ -241,9 +242,9 @@ def _detect_circles(gray, spec) -> tuple[np.ndarray | None, str]:
 
 def _blob_detector():
     p = cv2.SimpleBlobDetector_Params()
-    p.minArea = 15
+    p.minArea = 8
     p.maxArea = 1e5
-    p.minDistBetweenBlobs = 5
+    p.minDistBetweenBlobs = 2
     return cv2.SimpleBlobDetector_create(p)
 
 

@@ -42,7 +42,7 @@ class TargetLook:
     white: float = 215.0
     black: float = 35.0
     background: float = 95.0
-    margin_squares: float = 1.0      # white border around the pattern, in squares / spacings
+    margin_squares: float = 0.5      # white border around the pattern, in squares / spacings
     circle_radius: float = 0.3       # symmetric grid: radius as a fraction of the spacing
     acircle_radius: float = 0.35     # asymmetric grid: radius as a fraction of s (neighbours s*sqrt(2) apart)
 

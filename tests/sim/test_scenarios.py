@@ -144,10 +144,17 @@ def test_video_and_16_bit(tmp_path):
     import cv2
 
     spec = write_scenario("sideslip_flat", tmp_path / "v", overrides={"n_frames": 4, "video": True, **TINY})
+    png = write_scenario("sideslip_flat", tmp_path / "p", overrides={"n_frames": 4, **TINY})
     run = yaml.safe_load(spec.read_text())["runs"][0]
     cap = cv2.VideoCapture(str(spec.parent / run["frames"]["left"]["video"]))
     n = 0
-    while cap.read()[0]:
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        # FFV1 is lossless: the video holds exactly the PNG frames of the same seed
+        ref = cv2.imread(str(png.parent / f"run01/cam0/{n:06d}.png"), cv2.IMREAD_GRAYSCALE)
+        assert np.array_equal(frame[..., 0], ref)
         n += 1
     assert n == 4
     spec = write_scenario("sideslip_flat", tmp_path / "b16", overrides={"n_frames": 2, "bit_depth": 16, **TINY})

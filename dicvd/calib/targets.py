@@ -232,19 +232,29 @@ def _detect_circles(gray, spec) -> tuple[np.ndarray | None, str]:
     # OpenCV's default blob detector merges blobs closer than 10 px (the far side of a tilted
     # board: a wrong grid with centres 5-10 px off) and drops blobs over 5000 px^2 (close-ups);
     # try a permissive detector first, then the default one.
-    ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags, blobDetector=_blob_detector())
-    if not ok:
-        ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags)
-    if ok:
-        return centres.reshape(-1, 2).astype(np.float32), spec.kind
+    for det in (_blob_detector(), None):
+        if det is None:
+            ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags)
+        else:
+            ok, centres = cv2.findCirclesGrid(gray, spec.pattern_size, flags=flags, blobDetector=det)
+        if ok and _plausible_grid(centres.reshape(-1, 2)):
+            return centres.reshape(-1, 2).astype(np.float32), spec.kind
     return None, ""
+
+
+def _plausible_grid(pts: np.ndarray) -> bool:
+    """Reject grids with two centres on one circle (a blob found twice), which findCirclesGrid can return."""
+    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+    np.fill_diagonal(d, np.inf)
+    nearest = d.min(axis=1)
+    return bool(nearest.min() > 0.4 * np.median(nearest))
 
 
 def _blob_detector():
     p = cv2.SimpleBlobDetector_Params()
     p.minArea = 8
     p.maxArea = 1e5
-    p.minDistBetweenBlobs = 2
+    p.minDistBetweenBlobs = 5
     return cv2.SimpleBlobDetector_create(p)
 
 

@@ -467,7 +467,7 @@ class KeyFrameOdometry:
 
     ``register_frame(image, t_s)`` returns a sample row (dict) when one completes, else
     ``None``. Subclasses implement :meth:`estimate` (the method proper) and may hook
-    :meth:`on_key` / :meth:`on_advance` (the stereo method keeps 3D points per feature).
+    :meth:`on_key` (the stereo method keeps 3D points per feature).
     """
 
     columns: tuple = ()
@@ -485,8 +485,9 @@ class KeyFrameOdometry:
     def estimate(self, res: TrackResult, t0_s: float, t1_s: float, image, right) -> tuple[dict, np.ndarray]:
         raise NotImplementedError
 
-    def on_key(self, image, right, n_kept: int) -> None:
-        """Called after a new key frame is set (``n_kept`` features carried over)."""
+    def on_key(self, image, right, kept: np.ndarray) -> None:
+        """Called after a new key frame is set; ``kept``: rows of the last result carried over
+        (they are the first ``len(kept)`` key features, newly detected ones follow)."""
 
     # -- helpers -------------------------------------------------------------------------------
     def _frame_reason(self, image: np.ndarray) -> str:
@@ -508,7 +509,7 @@ class KeyFrameOdometry:
             self.t_key = None
             return empty_row(t_s, t_s, f"textureless: {n} corners < {self.track_params.min_tracks}", n_features=n)
         self.t_key = t_s
-        self.on_key(image, right, 0)
+        self.on_key(image, right, np.zeros(0, np.int64))
         return None
 
     # -- main ----------------------------------------------------------------------------------
@@ -554,7 +555,7 @@ class KeyFrameOdometry:
             self.v_px_s = flow / dt
             kept = self.tracker.advance(res)
             self.t_key = t_s
-            self.on_key(image, right, len(kept))
+            self.on_key(image, right, kept)
             return row
         row, inliers = self.estimate(res, self.t_key, t_s, image, right)
         row.setdefault("n_features", n)
@@ -565,7 +566,7 @@ class KeyFrameOdometry:
             self.v_px_s = f / dt
         kept = self.tracker.advance(res, inliers)
         self.t_key = t_s
-        self.on_key(image, right, len(kept))
+        self.on_key(image, right, kept)
         return row
 
 

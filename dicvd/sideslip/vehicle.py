@@ -207,7 +207,8 @@ def motion_row(t0_s: float, t1_s: float, v_body_m_s, omega_body_rad_s, **extra) 
 
 
 def rows_to_frame(rows: list[dict], columns=SAMPLE_COLUMNS) -> pd.DataFrame:
-    df = pd.DataFrame(rows, columns=list(columns))
+    extra = [k for k in (rows[0] if rows else {}) if k.startswith("_")]
+    df = pd.DataFrame(rows, columns=list(columns) + extra)
     for c in columns:
         if c in ("tracker", "reason"):
             df[c] = df[c].fillna("").astype(str)

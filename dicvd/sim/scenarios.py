@@ -883,8 +883,10 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
 SCENARIOS: dict[str, Scenario] = {
     "sideslip_flat": Scenario("sideslip_flat", SideslipParams(), _write_sideslip,
                               "Ground camera over flat asphalt, speed ramp 5-30 km/h, slip set points 0/2/5/10 deg"),
-    "sideslip_rough": Scenario("sideslip_rough", SideslipParams(n_frames=100, surface="belgian",
-                                                                speed_start_km_h=5.0, speed_end_km_h=20.0,
+    # Height-field frames cost ~0.4 s each at 640x480 on one core: 60 frames at 100 fps keep the
+    # demo campaign (which includes this run) well under a minute.
+    "sideslip_rough": Scenario("sideslip_rough", SideslipParams(n_frames=60, fps=100.0, surface="belgian",
+                                                                speed_start_km_h=5.0, speed_end_km_h=15.0,
                                                                 slip_setpoints_deg=(0.0, 10.0)),
                                _write_sideslip, "Ground camera over Belgian paving with the body's ride response"),
     "stereo_sideslip": Scenario("stereo_sideslip", SideslipParams(n_frames=100, stereo=True,

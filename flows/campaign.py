@@ -26,3 +26,19 @@ def campaign_flow(store_root: str, spec: dict, sets: dict | None = None,
         out[name] = run_flow(store_root, spec, name, sets=sets, force=force,
                              calibration=calibration, rerun=sorted(rerun))
     return out
+
+
+@flow(name="dicvd-campaign-spec", log_prints=False)
+def campaign_from_spec(spec_path: str, store_root: str | None = None, sets: dict | None = None,
+                       force: list[str] | None = None, runs: list[str] | None = None) -> dict:
+    """Deployment entry point: validate the spec file, keep it with the campaign, process it."""
+    from dicvd.spec import load_spec
+    from storage.store import default_root
+    from tasks.stage import merged_params
+
+    spec = load_spec(spec_path)
+    for r in spec["runs"]:
+        merged_params(spec, r, sets)
+    store = Store(store_root or spec.get("store") or default_root())
+    store.save_spec(spec)
+    return campaign_flow(str(store.root), spec, sets=sets, force=force, runs=runs)

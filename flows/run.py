@@ -50,3 +50,13 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
     runner("report", ingest, calibration)
 
     return {**states, **runner.states}
+
+
+@flow(name="dicvd-run-stored", log_prints=False)
+def run_stored(campaign: str, run: str, store_root: str | None = None, sets: dict | None = None,
+               force: list[str] | None = None, start_at: str | None = None) -> dict:
+    """Deployment entry point: one run of a campaign whose spec is already in the store."""
+    from storage.store import default_root
+    store = Store(store_root or default_root())
+    return run_flow(str(store.root), store.load_spec(campaign), run, sets=sets, force=force,
+                    start_at=start_at)

@@ -13,7 +13,6 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
 _HOME = REPO / ".prefect-test"
 os.environ.setdefault("PREFECT_HOME", str(_HOME))
 for k, v in {"PREFECT_SERVER_ANALYTICS_ENABLED": "false", "DO_NOT_TRACK": "1",
@@ -40,11 +39,3 @@ def prefect():
 @pytest.fixture
 def store_root(tmp_path) -> Path:
     return tmp_path / "store"
-
-
-def run_cli(*args, store=None, env=None, input=None):
-    """Invoke the dicvd command in-process; returns the click Result."""
-    from click.testing import CliRunner
-    from flows.cli import main
-    argv = (["--store", str(store)] if store else []) + [str(a) for a in args]
-    return CliRunner().invoke(main, argv, env=env, input=input, catch_exceptions=False)

@@ -10,7 +10,7 @@ import time
 
 import pytest
 
-from conftest import REPO
+from tests.helpers import REPO
 from storage.store import Store
 from tests.toy_stages import toy_flow
 

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from conftest import run_cli
+from tests.helpers import run_cli
 from storage.frames import FrameStore
 from storage.store import Store
 from storage.tables import read_table

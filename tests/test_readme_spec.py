@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from conftest import REPO, run_cli
+from tests.helpers import REPO, run_cli
 from dicvd.spec import validate_spec
 from storage.frames import FrameStore
 from storage.store import Store

@@ -1,0 +1,780 @@
+"""Live acquisition from GenICam cameras (GigE Vision, USB3 Vision) through Aravis into zarr.
+
+One camera or a stereo pair on a shared trigger stream into ``frames.zarr`` through
+:class:`storage.frames.FrameWriter`, without losing frames to the disk:
+
+* a pool of ``n_buffers`` Aravis buffers is pushed to each stream; a *grabber* thread per camera
+  pops a filled buffer, copies its image out, pushes the buffer straight back and queues the copy
+  (Aravis' pop releases the GIL, so grabbers, writers and the stream threads run concurrently);
+* a *writer* thread per camera takes frames off its queue and appends them to the writer, which
+  writes whole zarr chunks (DESIGN.md: one frame per write is 20x slower). The grabber never waits
+  on the disk: if the writer falls ``max_queue_mb`` behind, frames are dropped *and reported*
+  (``n_queue_overruns``) rather than stalling the stream into buffer underruns;
+* the main thread only watches the stop conditions (``n_frames``, ``seconds``, ``stop_event``,
+  Ctrl-C), reports progress and shuts down cleanly: it stops the grabbers, stops acquisition,
+  drains the frames Aravis still holds, and closes the writers, so every frame received so far
+  is stored.
+
+Dropped and incomplete frames are never silent. Frame ids (16-bit GigE Vision block ids
+``1..65535`` are unwrapped into a monotonic counter, stored as ``frame_id``) are put back in
+order (buffers with missing packets can complete late), and every gap in the id sequence is a
+dropped frame: listed in the summary and, with ``fill_dropped`` (default), stored as a black
+placeholder frame of status ``missing`` so that frame *index* = trigger count, which the DAQ
+matching relies on. Frames whose buffer status is not success (missing packets, timeout, size
+mismatch, aborted) are stored with their partial data, flagged in ``status``
+(:data:`storage.frames.FRAME_STATUS`) and listed as incomplete. Stream statistics
+(``stream.get_statistics()`` and all ``get_info_*`` counters: underruns, missing packets,
+resends...) are in the summary.
+
+Aravis is imported lazily (PyGObject, ``gi.require_version('Aravis', '0.8')``). Device ids are
+Aravis ids (``Aravis-Fake-GV01``, ``Basler-...``), an IP address, or ``Fake_1`` for Aravis'
+built-in fake camera (its interface is enabled on demand). Opening a GigE camera by id uses the
+host interface its discovery answer came in on; on a host with several interfaces a camera bound
+to loopback (``arv-fake-gv-camera-0.8 -i 127.0.0.1``) may answer through another one and then
+stream nowhere, so open it by address (``127.0.0.1``), which picks the interface by route.
+
+Examples
+--------
+>>> summary = acquire("Fake_1", "frames.zarr", n_frames=500,
+...                   config=CameraConfig(width_px=640, height_px=480, frame_rate_hz=500))  # doctest: +SKIP
+>>> summary.frames_stored, summary.cameras["left"].dropped_frame_ids                     # doctest: +SKIP
+(500, ())
+"""
+from __future__ import annotations
+
+import heapq
+import queue
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+from dicvd.errors import DicvdError
+from storage.frames import FRAME_STATUS, FrameStoreConfig, FrameWriter
+
+PIXEL_FORMATS = {"Mono8": np.uint8, "Mono16": np.uint16}
+TRIGGER_MODES = ("free", "software", "hardware")
+STATUS_CODE = {v: k for k, v in FRAME_STATUS.items()}
+# placeholder gaps larger than this are reported but not filled (a camera reset or a wrong unwrap
+# must not write millions of black frames)
+MAX_FILL_GAP = 100_000
+
+
+def _aravis():
+    try:
+        import gi
+        gi.require_version("Aravis", "0.8")
+        from gi.repository import Aravis
+    except (ImportError, ValueError) as e:
+        raise DicvdError(f"Aravis is not available ({e}); install gir1.2-aravis-0.8 and PyGObject "
+                         "(pip install 'dicvd[camera]')") from None
+    return Aravis
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Camera and stream settings, applied to every camera of an acquisition.
+
+    width_px, height_px, offset_x_px, offset_y_px : region of interest (None keeps the device's).
+    pixel_format : ``Mono8`` (stored uint8) or ``Mono16`` (stored uint16).
+    exposure_us, gain_db : None keeps the device's.
+    frame_rate_hz : free-run frame rate; in ``software`` trigger mode the rate of the software
+        trigger (default 100 Hz).
+    trigger : ``free`` (free run), ``software`` (dicvd fires TriggerSoftware on all cameras at
+        once: a shared trigger for a stereo pair), ``hardware`` (an external line, e.g. the DAQ's
+        trigger output, on ``trigger_source`` with ``trigger_activation``).
+    n_buffers : Aravis buffers per stream (also the reorder window for late frames).
+    packet_size : GigE packet size in bytes; None negotiates the largest the path allows.
+    packet_resend : GigE packet resend requests (off to see raw loss).
+    packet_delay_ns : GigE inter-packet delay (GevSCPD), None keeps the device's.
+    socket_buffer_bytes : GigE receive socket buffer (default 8 MiB, capped by the kernel's
+        net.core.rmem_max): packets wait here while the host is busy instead of being lost;
+        None lets Aravis size it to one frame.
+    max_queue_mb : how far the writer may fall behind before frames are dropped (and reported).
+    frame_retention_ms : GigE: how long an incomplete frame waits for missing packets (Aravis
+        default 100 ms); None keeps Aravis' default.
+    fill_dropped : store dropped frames as black placeholders with status ``missing``.
+    """
+
+    width_px: int | None = None
+    height_px: int | None = None
+    offset_x_px: int = 0
+    offset_y_px: int = 0
+    pixel_format: str = "Mono8"
+    exposure_us: float | None = None
+    gain_db: float | None = None
+    frame_rate_hz: float | None = None
+    trigger: str = "free"
+    trigger_source: str = "Line0"
+    trigger_activation: str = "RisingEdge"
+    n_buffers: int = 64
+    packet_size: int | None = None
+    packet_resend: bool = True
+    packet_delay_ns: int | None = None
+    socket_buffer_bytes: int | None = 8 << 20
+    max_queue_mb: float = 1024.0
+    frame_retention_ms: float | None = None
+    fill_dropped: bool = True
+
+
+@dataclass(frozen=True)
+class CameraInfo:
+    """A discovered camera."""
+
+    device_id: str
+    vendor: str
+    model: str
+    serial: str
+    address: str
+    protocol: str
+
+
+@dataclass(frozen=True)
+class CameraSummary:
+    """What one camera delivered.
+
+    frames_received : buffers popped from the stream (complete or not).
+    frames_stored : real frames written (complete + incomplete); ``n_placeholders`` more black
+        frames stand in for dropped ones when ``fill_dropped``.
+    dropped_frame_ids : unwrapped ids missing from the sequence (never delivered, dropped by a
+        queue overrun, or delivered too late to be put in order).
+    incomplete_frame_ids : ids stored with a non-ok status (partial data).
+    stream_stats : Aravis stream counters (n_completed_buffers, n_underruns, n_missing_packets...).
+    settings : the settings read back from the device.
+    """
+
+    camera: str
+    device_id: str
+    frames_received: int
+    frames_stored: int
+    n_placeholders: int
+    dropped_frame_ids: tuple
+    incomplete_frame_ids: tuple
+    late_frame_ids: tuple
+    n_queue_overruns: int
+    first_frame_id: int | None
+    last_frame_id: int | None
+    stream_stats: dict
+    settings: dict
+
+    @property
+    def n_underruns(self) -> int:
+        return int(self.stream_stats.get("n_underruns", 0))
+
+
+@dataclass(frozen=True)
+class AcquisitionSummary:
+    """The outcome of :func:`acquire`.
+
+    stopped_by : ``n_frames``, ``seconds``, ``stop_event``, ``interrupt`` (Ctrl-C) or ``error``.
+    mb_per_s : image bytes received per second of acquisition, all cameras.
+    """
+
+    frames_path: str
+    cameras: dict
+    duration_s: float
+    n_bytes: int
+    mb_per_s: float
+    stopped_by: str
+    error: str = ""
+
+    @property
+    def frames_received(self) -> int:
+        return sum(c.frames_received for c in self.cameras.values())
+
+    @property
+    def frames_stored(self) -> int:
+        return sum(c.frames_stored for c in self.cameras.values())
+
+    @property
+    def n_dropped(self) -> int:
+        return sum(len(c.dropped_frame_ids) for c in self.cameras.values())
+
+    @property
+    def n_incomplete(self) -> int:
+        return sum(len(c.incomplete_frame_ids) for c in self.cameras.values())
+
+    @property
+    def n_underruns(self) -> int:
+        return sum(c.n_underruns for c in self.cameras.values())
+
+    @property
+    def ok(self) -> bool:
+        """No dropped, incomplete or overrun frame and no buffer underrun."""
+        return not (self.n_dropped or self.n_incomplete or self.n_underruns
+                    or any(c.n_queue_overruns for c in self.cameras.values()))
+
+    def report(self) -> str:
+        lines = [f"{self.frames_received} frames in {self.duration_s:.2f} s "
+                 f"({self.mb_per_s:.1f} MB/s), stopped by {self.stopped_by}"]
+        for c in self.cameras.values():
+            lines.append(
+                f"  {c.camera} ({c.device_id}): {c.frames_received} received, {c.frames_stored} stored"
+                f", {len(c.dropped_frame_ids)} dropped, {len(c.incomplete_frame_ids)} incomplete"
+                f", {c.n_underruns} underruns, {c.n_queue_overruns} queue overruns")
+        return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# Discovery and configuration
+
+
+def list_cameras(fake: bool = False) -> list[CameraInfo]:
+    """Discover cameras on all Aravis interfaces (GigE Vision, USB3 Vision; ``fake`` adds Fake_1).
+
+    Examples
+    --------
+    >>> [c.device_id for c in list_cameras(fake=True)]     # doctest: +SKIP
+    ['Fake_1']
+    """
+    Aravis = _aravis()
+    if fake:
+        Aravis.enable_interface("Fake")
+    Aravis.update_device_list()
+    out = []
+    for i in range(Aravis.get_n_devices()):
+        out.append(CameraInfo(Aravis.get_device_id(i) or "", Aravis.get_device_vendor(i) or "",
+                              Aravis.get_device_model(i) or "", Aravis.get_device_serial_nbr(i) or "",
+                              Aravis.get_device_address(i) or "", Aravis.get_device_protocol(i) or ""))
+    return out
+
+
+def open_camera(device_id: str, config: CameraConfig = CameraConfig()):
+    """Open a camera and apply ``config``; returns (Aravis.Camera, settings read back).
+
+    Raises
+    ------
+    DicvdError naming the camera and setting: unknown device (listing the discovered ones), pixel
+    format or trigger source the device lacks, region or exposure out of bounds.
+    """
+    Aravis = _aravis()
+    from gi.repository import GLib
+
+    if device_id.startswith("Fake_"):
+        Aravis.enable_interface("Fake")
+    try:
+        cam = Aravis.Camera.new(device_id)
+    except GLib.Error as e:
+        ids = [c.device_id for c in list_cameras()]
+        raise DicvdError(f"camera {device_id!r}: cannot open it ({e.message}); cameras found: {ids}"
+                         " (check the id, the cable/network, or that no other program holds it)") from None
+    what = f"camera {device_id!r}"
+    try:
+        _configure(Aravis, cam, config, what)
+    except GLib.Error as e:
+        raise DicvdError(f"{what}: the device refused a setting ({e.message})") from None
+    return cam, _readback(cam)
+
+
+def _configure(Aravis, cam, cfg: CameraConfig, what):
+    if cfg.pixel_format not in PIXEL_FORMATS:
+        raise DicvdError(f"{what}: pixel_format {cfg.pixel_format!r}; dicvd stores {sorted(PIXEL_FORMATS)}")
+    if cfg.trigger not in TRIGGER_MODES:
+        raise DicvdError(f"{what}: trigger {cfg.trigger!r}; use one of {TRIGGER_MODES}")
+    formats = cam.dup_available_pixel_formats_as_strings() or []
+    if cfg.pixel_format not in formats:
+        raise DicvdError(f"{what}: pixel format {cfg.pixel_format!r} not offered; the device has {formats}")
+    try:
+        cam.set_acquisition_mode(Aravis.AcquisitionMode.CONTINUOUS)
+    except Exception:  # some devices have no AcquisitionMode: continuous is their only mode
+        pass
+    cam.set_pixel_format_from_string(cfg.pixel_format)
+    if cfg.width_px or cfg.height_px:
+        x0, y0, w0, h0 = cam.get_region()
+        w, h = cfg.width_px or w0, cfg.height_px or h0
+        for name, v, bounds, inc in (("width_px", w, cam.get_width_bounds(), cam.get_width_increment()),
+                                     ("height_px", h, cam.get_height_bounds(), cam.get_height_increment())):
+            lo, hi = bounds
+            if not lo <= v <= hi or (inc > 1 and v % inc):
+                raise DicvdError(f"{what}: {name}={v} not possible; the device allows {lo}..{hi} "
+                                 f"in steps of {inc}")
+        sw, sh = cam.get_sensor_size()
+        if cfg.offset_x_px + w > sw or cfg.offset_y_px + h > sh:
+            raise DicvdError(f"{what}: region {w}x{h}+{cfg.offset_x_px}+{cfg.offset_y_px} outside the "
+                             f"{sw}x{sh} sensor")
+        cam.set_region(cfg.offset_x_px, cfg.offset_y_px, w, h)
+    if cfg.exposure_us is not None:
+        if not cam.is_exposure_time_available():
+            raise DicvdError(f"{what}: exposure cannot be set on this device; leave exposure_us unset")
+        lo, hi = cam.get_exposure_time_bounds()
+        if not lo <= cfg.exposure_us <= hi:
+            raise DicvdError(f"{what}: exposure_us={cfg.exposure_us} outside {lo}..{hi} us")
+        cam.set_exposure_time(float(cfg.exposure_us))
+    if cfg.gain_db is not None:
+        if not cam.is_gain_available():
+            raise DicvdError(f"{what}: gain cannot be set on this device; leave gain_db unset")
+        lo, hi = cam.get_gain_bounds()
+        if not lo <= cfg.gain_db <= hi:
+            raise DicvdError(f"{what}: gain_db={cfg.gain_db} outside {lo}..{hi}")
+        cam.set_gain(float(cfg.gain_db))
+    _set_trigger(cam, cfg, what)
+    if cfg.trigger == "free" and cfg.frame_rate_hz and cam.is_frame_rate_available():
+        lo, hi = cam.get_frame_rate_bounds()
+        if not lo <= cfg.frame_rate_hz <= hi:
+            raise DicvdError(f"{what}: frame_rate_hz={cfg.frame_rate_hz} outside {lo}..{hi}")
+        cam.set_frame_rate(float(cfg.frame_rate_hz))
+    if cam.is_gv_device():
+        if cfg.packet_size:
+            cam.gv_set_packet_size(int(cfg.packet_size))
+        else:
+            try:  # the largest packet the network path allows: fewer packets, less CPU
+                cam.gv_auto_packet_size()
+            except Exception:
+                pass
+        if cfg.packet_delay_ns is not None:
+            cam.gv_set_packet_delay(int(cfg.packet_delay_ns))
+
+
+def _set_trigger(cam, cfg: CameraConfig, what):
+    """Set the GenICam trigger features the device has (FrameStart selector)."""
+    dev = cam.get_device()
+
+    def has(f):
+        return dev.is_feature_available(f)
+
+    def set_enum(f, value):
+        options = cam.dup_available_enumerations_as_strings(f) or []
+        if value not in options:
+            raise DicvdError(f"{what}: {f}={value!r} not offered; the device has {options}")
+        dev.set_string_feature_value(f, value)
+
+    if not has("TriggerMode"):
+        if cfg.trigger != "free":
+            raise DicvdError(f"{what}: the device has no TriggerMode; use trigger='free'")
+        return
+    if has("TriggerSelector") and "FrameStart" in (cam.dup_available_enumerations_as_strings("TriggerSelector") or []):
+        dev.set_string_feature_value("TriggerSelector", "FrameStart")
+    if cfg.trigger == "free":
+        dev.set_string_feature_value("TriggerMode", "Off")
+        return
+    source = "Software" if cfg.trigger == "software" else cfg.trigger_source
+    set_enum("TriggerSource", source)
+    if has("TriggerActivation"):
+        set_enum("TriggerActivation", cfg.trigger_activation)
+    dev.set_string_feature_value("TriggerMode", "On")
+
+
+def _readback(cam) -> dict:
+    dev = cam.get_device()
+    x, y, w, h = cam.get_region()
+    s = {"region": [int(x), int(y), int(w), int(h)], "pixel_format": cam.get_pixel_format_as_string(),
+         "model": cam.get_model_name() or "", "vendor": cam.get_vendor_name() or "",
+         "serial": cam.get_device_serial_number() or "", "payload_bytes": int(cam.get_payload())}
+    for key, fn in (("frame_rate_hz", cam.get_frame_rate), ("exposure_us", cam.get_exposure_time),
+                    ("gain_db", cam.get_gain)):
+        try:
+            s[key] = float(fn())
+        except Exception:
+            pass
+    for f in ("TriggerMode", "TriggerSource", "TriggerActivation"):
+        if dev.is_feature_available(f):
+            s[f] = dev.get_string_feature_value(f)
+    if cam.is_gv_device():
+        s["packet_size"] = int(cam.gv_get_packet_size())
+        s["packet_delay_ns"] = int(cam.gv_get_packet_delay())
+    return s
+
+
+def _stream(Aravis, cam, cfg: CameraConfig, what):
+    from gi.repository import GLib
+    try:
+        stream = cam.create_stream(None, None)
+    except GLib.Error as e:
+        hint = ("; another program (or a previous run, until its heartbeat times out after a few "
+                "seconds) controls the camera" if "privilege" in (e.message or "").lower() else "")
+        raise DicvdError(f"{what}: cannot open a stream ({e.message}){hint}") from None
+    if stream is None:
+        raise DicvdError(f"{what}: cannot open a stream")
+    if isinstance(stream, Aravis.GvStream):
+        stream.set_property("packet-resend", Aravis.GvStreamPacketResend.ALWAYS if cfg.packet_resend
+                            else Aravis.GvStreamPacketResend.NEVER)
+        if cfg.socket_buffer_bytes:
+            stream.set_property("socket-buffer", Aravis.GvStreamSocketBuffer.FIXED)
+            stream.set_property("socket-buffer-size", int(cfg.socket_buffer_bytes))
+        if cfg.frame_retention_ms is not None:
+            # how long an incomplete frame is held for missing packets before it is delivered
+            stream.set_property("frame-retention", int(cfg.frame_retention_ms * 1e3))
+    payload = cam.get_payload()
+    for _ in range(cfg.n_buffers):
+        stream.push_buffer(Aravis.Buffer.new_allocate(payload))
+    return stream
+
+
+def stream_statistics(stream) -> dict:
+    """All of a stream's counters (``get_n_infos``/``get_info_*``), else ``get_statistics()``."""
+    out = {}
+    try:
+        for i in range(stream.get_n_infos()):
+            name = stream.get_info_name(i)
+            tname = stream.get_info_type(i).name
+            out[name] = (int(stream.get_info_uint64(i)) if tname in ("guint64", "gint64", "guint")
+                         else float(stream.get_info_double(i)))
+    except AttributeError:
+        n_completed, n_failures, n_underruns = stream.get_statistics()
+        out = {"n_completed_buffers": int(n_completed), "n_failures": int(n_failures),
+               "n_underruns": int(n_underruns)}
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Acquisition
+
+
+class _Camera:
+    """One camera's stream, grabber thread, queue and writer thread."""
+
+    def __init__(self, Aravis, name, device_id, cfg, frames_path, store_config, n_frames):
+        self.Aravis, self.name, self.device_id, self.cfg = Aravis, name, device_id, cfg
+        self.cam, self.settings = open_camera(device_id, cfg)
+        x, y, w, h = self.settings["region"]
+        self.shape_hw = (h, w)
+        self.dtype = np.dtype(PIXEL_FORMATS[cfg.pixel_format])
+        self.frame_bytes = w * h * self.dtype.itemsize
+        self.stream = _stream(Aravis, self.cam, cfg, f"camera {device_id!r}")
+        self.frames_path, self.store_config = frames_path, store_config
+        self.n_target = n_frames
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.queued_bytes = 0
+        self.lock = threading.Lock()
+        self.received = 0
+        self.n_bytes = 0
+        self.overruns = 0
+        self.done = threading.Event()
+        self.error: BaseException | None = None
+        ok = Aravis.BufferStatus
+        self.status_code = {ok.SUCCESS: STATUS_CODE["ok"], ok.MISSING_PACKETS: STATUS_CODE["incomplete"],
+                            ok.WRONG_PACKET_ID: STATUS_CODE["incomplete"],
+                            ok.ABORTED: STATUS_CODE["incomplete"], ok.TIMEOUT: STATUS_CODE["timeout"],
+                            ok.SIZE_MISMATCH: STATUS_CODE["size-mismatch"]}
+        # writer-side results
+        self.stored = 0
+        self.placeholders = 0
+        self.dropped: list[int] = []
+        self.incomplete: list[int] = []
+        self.late: list[int] = []
+        self.first_id = self.last_id = None
+
+    # -- grabber side (never touches the disk) --
+    def handle(self, buf) -> None:
+        status = buf.get_status()
+        code = self.status_code.get(status)
+        if code is None:  # cleared / filling / unknown: a buffer that never held a frame
+            self.stream.push_buffer(buf)
+            return
+        fid, t_dev, t_sys = buf.get_frame_id(), buf.get_timestamp(), buf.get_system_timestamp()
+        data = None
+        with self.lock:
+            room = self.queued_bytes + self.frame_bytes <= self.cfg.max_queue_mb * 1e6
+            if room:
+                self.queued_bytes += self.frame_bytes
+        if room:
+            try:
+                data = buf.get_image_data()  # a copy: the buffer goes straight back to the pool
+            except Exception:
+                data = b""
+        self.stream.push_buffer(buf)
+        if data is None:
+            self.overruns += 1
+        self.received += 1
+        self.n_bytes += self.frame_bytes
+        self.queue.put((fid, t_dev, t_sys, code, data))
+        if self.n_target is not None and self.received >= self.n_target:
+            self.done.set()
+
+    def grab(self, stop: threading.Event) -> None:
+        self.stats_start = stream_statistics(self.stream)
+        try:
+            while not stop.is_set() and not self.done.is_set():
+                buf = self.stream.timeout_pop_buffer(100_000)  # 0.1 s, to notice stop quickly
+                # once holding the GIL, take every buffer already waiting: under contention a
+                # thread may wait a switch interval for the GIL, so one buffer per wake-up would
+                # cap the rate at ~1/switch-interval
+                while buf is not None:
+                    self.handle(buf)
+                    if self.done.is_set():
+                        break
+                    buf = self.stream.try_pop_buffer()
+        except BaseException as e:  # reported by the main thread
+            self.error = e
+            self.done.set()
+        # counters over the acquisition window only: Aravis' fake stream generates frames (and
+        # counts underruns) from stream creation until it is destroyed, not just while we grab
+        end = stream_statistics(self.stream)
+        self.stats_window = {k: v - self.stats_start.get(k, 0) for k, v in end.items()}
+
+    def drain(self) -> None:
+        """Frames Aravis completed before acquisition stopped."""
+        while self.n_target is None or self.received < self.n_target:
+            buf = self.stream.try_pop_buffer()
+            if buf is None:
+                break
+            self.handle(buf)
+
+    # -- writer side --
+    def write(self) -> None:
+        try:
+            self._write()
+        except BaseException as e:
+            self.error = e
+
+    def _write(self) -> None:
+        writer = self.writer
+        heap: list = []
+        seq = 0
+        prev_raw = prev_uid = None
+        next_uid = None
+        blank = np.zeros(self.shape_hw, self.dtype)
+        window = max(2, self.cfg.n_buffers)
+
+        def emit(uid, t_dev, t_sys, code, data):
+            nonlocal next_uid
+            if next_uid is not None and uid < next_uid:
+                # arrived after later frames were written: its slot is a placeholder already
+                self.late.append(uid)
+                return
+            if next_uid is not None and uid > next_uid:
+                gap = range(next_uid, uid)
+                self.dropped.extend(gap)
+                if self.cfg.fill_dropped and len(gap) <= MAX_FILL_GAP:
+                    for g in gap:
+                        writer.append(blank, frame_id=[g], t_device_ns=[0], t_system_ns=[0],
+                                      status=[STATUS_CODE["missing"]])
+                        self.placeholders += 1
+            if data is None:  # dropped by a queue overrun
+                self.dropped.append(uid)
+                if self.cfg.fill_dropped:
+                    writer.append(blank, frame_id=[uid], t_device_ns=[t_dev], t_system_ns=[t_sys],
+                                  status=[STATUS_CODE["missing"]])
+                    self.placeholders += 1
+            else:
+                img = np.frombuffer(data, self.dtype)
+                if img.size != blank.size:  # short or long payload: keep what fits, flag it
+                    full = np.zeros(blank.size, self.dtype)
+                    full[:min(img.size, blank.size)] = img[:blank.size]
+                    img, code = full, code or STATUS_CODE["size-mismatch"]
+                writer.append(img.reshape(self.shape_hw), frame_id=[uid], t_device_ns=[t_dev],
+                              t_system_ns=[t_sys], status=[code])
+                self.stored += 1
+                if code:
+                    self.incomplete.append(uid)
+            if self.first_id is None:
+                self.first_id = uid
+            self.last_id = uid
+            next_uid = uid + 1
+
+        while True:
+            item = self.queue.get()
+            if item is None:
+                break
+            fid, t_dev, t_sys, code, data = item
+            if data is not None:
+                with self.lock:
+                    self.queued_bytes -= self.frame_bytes
+            uid = _unwrap_step(prev_raw, prev_uid, fid)
+            prev_raw, prev_uid = fid, uid
+            heapq.heappush(heap, (uid, seq, t_dev, t_sys, code, data))
+            seq += 1
+            # buffers with missing packets can complete after later frames: hold a window of
+            # frames and write the lowest id, so the store is in frame order
+            while len(heap) > window:
+                uid_, _, *rest = heapq.heappop(heap)
+                emit(uid_, *rest)
+        while heap:
+            uid_, _, *rest = heapq.heappop(heap)
+            emit(uid_, *rest)
+
+    def summary(self) -> CameraSummary:
+        return CameraSummary(
+            camera=self.name, device_id=self.device_id, frames_received=self.received,
+            frames_stored=self.stored, n_placeholders=self.placeholders,
+            dropped_frame_ids=tuple(int(i) for i in self.dropped),
+            incomplete_frame_ids=tuple(int(i) for i in self.incomplete),
+            late_frame_ids=tuple(int(i) for i in self.late), n_queue_overruns=self.overruns,
+            first_frame_id=self.first_id, last_frame_id=self.last_id,
+            stream_stats=getattr(self, "stats_window", {}), settings=self.settings)
+
+
+def _unwrap_step(prev_raw, prev_uid, raw) -> int:
+    """Unwrapped id of ``raw`` given the previous raw id and its unwrapped value.
+
+    16-bit GigE Vision block ids run 1..65535 and wrap to 1 (0 is never used); larger ids
+    (GigE Vision 2 extended ids, USB3) do not wrap.
+    """
+    raw = int(raw)
+    if prev_raw is None:
+        return raw
+    if raw > 65535 or prev_raw > 65535:
+        return prev_uid + (raw - prev_raw)
+    step = (raw - prev_raw) % 65535
+    if step > 65535 // 2:
+        step -= 65535
+    return prev_uid + step
+
+
+def _camera_names(camera_ids) -> dict[str, str]:
+    if isinstance(camera_ids, str):
+        camera_ids = [camera_ids]
+    if isinstance(camera_ids, Mapping):
+        return {str(k): str(v) for k, v in camera_ids.items()}
+    ids = list(camera_ids)
+    if not ids:
+        raise DicvdError("acquire: give at least one camera id")
+    names = ["left", "right"] if len(ids) == 2 else (["left"] if len(ids) == 1 else
+                                                    [f"cam{i}" for i in range(len(ids))])
+    return dict(zip(names, ids))
+
+
+def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float | None = None,
+            config: CameraConfig = CameraConfig(), stop_event: threading.Event | None = None,
+            progress: Callable[[str, int, int | None], None] | None = None,
+            store_config: FrameStoreConfig = FrameStoreConfig()) -> AcquisitionSummary:
+    """Acquire frames from one camera or a stereo pair into ``frames_path``.
+
+    Parameters
+    ----------
+    camera_ids : an Aravis device id, a list of them (two: ``left``, ``right``), or a mapping
+        ``{camera_name: device_id}`` (the spec's ``frames: {left: {camera: ID}}``).
+    frames_path : the ``frames.zarr`` to write (created if missing; cameras must be new in it).
+    n_frames : stop when every camera has delivered this many frames.
+    seconds : stop after this long. With neither, run until ``stop_event`` or Ctrl-C.
+    config : camera and stream settings (:class:`CameraConfig`).
+    stop_event : set it (from any thread) to stop; everything received is kept.
+    progress : ``progress(camera, frames_received, n_frames)``, about 5 times a second.
+    store_config : zarr chunking / compression.
+
+    Returns
+    -------
+    AcquisitionSummary; Ctrl-C returns one too (``stopped_by='interrupt'``) after a clean stop.
+
+    Raises
+    ------
+    DicvdError before writing anything for an unknown camera or an impossible setting; after a
+    clean stop (frames kept) if a grabber or writer thread failed.
+
+    Examples
+    --------
+    >>> s = acquire({"left": "Fake_1"}, "frames.zarr", seconds=2.0,
+    ...             config=CameraConfig(width_px=640, height_px=480, frame_rate_hz=300))  # doctest: +SKIP
+    >>> print(s.report())                                                               # doctest: +SKIP
+    """
+    Aravis = _aravis()
+    names = _camera_names(camera_ids)
+    if n_frames is not None and n_frames <= 0:
+        raise DicvdError(f"acquire: n_frames={n_frames}; give a positive number")
+    frames_path = Path(frames_path)
+    if frames_path.exists():
+        import zarr
+        clash = sorted(set(names) & set(zarr.open_group(str(frames_path), mode="r").array_keys()))
+        if clash:
+            raise DicvdError(f"{frames_path}: cameras {clash} already have frames; write a new store")
+    cams = [_Camera(Aravis, name, dev, config, frames_path, store_config, n_frames)
+            for name, dev in names.items()]  # opens and configures all before writing anything
+    for c in cams:
+        c.writer = FrameWriter(frames_path, c.name, c.shape_hw, c.dtype, store_config,
+                               attrs={"device_id": c.device_id, "settings": c.settings,
+                                      "trigger": config.trigger})
+    stop = threading.Event()
+    threads = []
+    for c in cams:
+        threads.append(threading.Thread(target=c.write, name=f"dicvd-write-{c.name}", daemon=True))
+        threads.append(threading.Thread(target=c.grab, args=(stop,), name=f"dicvd-grab-{c.name}",
+                                        daemon=True))
+    stopped_by = "stop_event"
+    t0 = time.perf_counter()
+    for th in threads:
+        th.start()
+    # arm every camera before the first trigger, so a stereo pair sees the same pulses
+    for c in cams:
+        c.cam.start_acquisition()
+    trigger_thread = None
+    if config.trigger == "software":
+        trigger_thread = threading.Thread(target=_software_trigger,
+                                          args=(cams, config.frame_rate_hz or 100.0, stop),
+                                          name="dicvd-soft-trigger", daemon=True)
+        trigger_thread.start()
+    t_start = time.perf_counter()
+    last_progress = 0.0
+    try:
+        while True:
+            if all(c.done.is_set() for c in cams):
+                stopped_by = "error" if any(c.error for c in cams) else "n_frames"
+                break
+            if stop_event is not None and stop_event.is_set():
+                stopped_by = "stop_event"
+                break
+            if seconds is not None and time.perf_counter() - t_start >= seconds:
+                stopped_by = "seconds"
+                break
+            if any(c.error for c in cams):
+                stopped_by = "error"
+                break
+            now = time.perf_counter()
+            if progress and now - last_progress > 0.2:
+                for c in cams:
+                    progress(c.name, c.received, n_frames)
+                last_progress = now
+            time.sleep(0.01)
+    except KeyboardInterrupt:
+        stopped_by = "interrupt"
+    finally:
+        stop.set()
+        _shutdown(cams, threads, trigger_thread)
+    duration = time.perf_counter() - t_start
+    if progress:
+        for c in cams:
+            progress(c.name, c.received, n_frames)
+    errors = [f"{c.name}: {type(c.error).__name__}: {c.error}" for c in cams if c.error]
+    n_bytes = sum(c.n_bytes for c in cams)
+    summary = AcquisitionSummary(str(frames_path), {c.name: c.summary() for c in cams}, duration,
+                                 n_bytes, n_bytes / 1e6 / duration if duration > 0 else 0.0,
+                                 stopped_by, "; ".join(errors))
+    if errors:
+        raise DicvdError(f"acquire: stopped on an error ({summary.error}); "
+                         f"{summary.frames_stored} frames kept in {frames_path}")
+    return summary
+
+
+def _software_trigger(cams, rate_hz, stop):
+    """Fire TriggerSoftware on every camera at ``rate_hz``: one shared trigger for the rig."""
+    period = 1.0 / rate_hz
+    t_next = time.perf_counter()
+    while not stop.is_set() and not all(c.done.is_set() for c in cams):
+        for c in cams:
+            c.cam.software_trigger()
+        t_next += period
+        delay = t_next - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        else:  # fell behind (a busy machine): do not burst to catch up
+            t_next = time.perf_counter()
+
+
+def _shutdown(cams, threads, trigger_thread):
+    """Stop grabbers, stop acquisition, drain what Aravis holds, flush and close the writers."""
+    interrupted = None
+    for attempt in range(3):  # a second Ctrl-C during shutdown must not lose the frames
+        try:
+            if trigger_thread is not None:
+                trigger_thread.join()
+            for th in threads:
+                if th.name.startswith("dicvd-grab"):
+                    th.join()
+            for c in cams:
+                try:
+                    c.cam.stop_acquisition()
+                except Exception:
+                    pass
+                c.drain()
+                c.queue.put(None)
+            for th in threads:
+                th.join()
+            for c in cams:
+                c.writer.close()
+            break
+        except KeyboardInterrupt as e:
+            interrupted = e
+    if interrupted is not None and attempt == 2:
+        raise interrupted

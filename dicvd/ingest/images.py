@@ -1,0 +1,524 @@
+"""Recorded runs: image folders (PNG, TIFF, BMP; 8/16 bit) and videos into ``frames.zarr``.
+
+Everything is validated before the first frame is written:
+
+* image folders: the files are sorted naturally (``img2`` before ``img10``) and the *header* of
+  every file is read with a few bytes of struct parsing (PNG IHDR, BMP info header, the first TIFF
+  IFD): size, bit depth, channels, and a truncation check (PNG must end with its IEND chunk; BMP
+  and TIFF pixel data must fit in the file). Decoding every image twice (once to validate, once to
+  store) would halve the ingest rate, and a header pass over 10 000 files takes well under a
+  second. The first image is also fully decoded so OpenCV's view of it (shape, dtype) is known.
+* videos: opened with ``cv2.VideoCapture``; the first frame is decoded; the frame count and size
+  come from the container.
+
+A file that passes the header check but fails to decode while writing (corrupted compressed
+data) raises :class:`DicvdError` and removes what this call wrote: the whole ``frames.zarr`` if
+this call created it, else only the cameras it added. (The ingest stage also writes into a
+temporary directory that is discarded on error, so raising would be enough there; the cleanup
+makes the library safe on its own.)
+
+Colour images and videos are converted to grey (``cv2.cvtColor``; exact for grey content stored
+as BGR, as lossless video codecs do). Videos are 8-bit. Frame ids come from file / frame order.
+
+Examples
+--------
+>>> info = probe_source({"images": "run01/cam0"})                       # doctest: +SKIP
+>>> info.n_frames, info.shape_hw, info.dtype                            # doctest: +SKIP
+(400, (480, 640), dtype('uint8'))
+>>> ingest_frames({"left": {"images": "run01/cam0"}}, "frames.zarr")    # doctest: +SKIP
+{'left': IngestSummary(camera='left', n_frames=400, ...)}
+"""
+from __future__ import annotations
+
+import re
+import shutil
+import struct
+import time
+from collections import deque
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Mapping
+
+import cv2
+import numpy as np
+import zarr
+
+from dicvd.errors import DicvdError
+from storage.frames import FrameStoreConfig, FrameWriter
+
+IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp")
+VIDEO_SUFFIXES = (".avi", ".mkv", ".mp4", ".mov", ".mj2")
+Progress = Callable[[str, int, "int | None"], None]
+
+
+# ---------------------------------------------------------------------------------------------
+# Listing and headers
+
+
+def natural_key(name: str):
+    """Sort key that orders embedded numbers by value: ``img2`` < ``img10``.
+
+    Examples
+    --------
+    >>> sorted(["f10.png", "f9.png", "f100.png"], key=natural_key)
+    ['f9.png', 'f10.png', 'f100.png']
+    """
+    return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
+
+
+def list_images(folder) -> list[Path]:
+    """Image files (PNG, TIFF, BMP) of a folder, sorted naturally; hidden files are skipped.
+
+    Raises
+    ------
+    DicvdError : folder missing, or no image file in it.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise DicvdError(f"{folder}: image folder not found")
+    files = [p for p in folder.iterdir()
+             if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES]
+    if not files:
+        others = sorted(p.name for p in folder.iterdir())[:5]
+        raise DicvdError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder"
+                         + (f"; it holds {others}" if others else " (it is empty)")
+                         + "; point frames.images at the folder with the frames")
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+@dataclass(frozen=True)
+class ImageHeader:
+    """What a file's header says: size, bits per sample and channels."""
+
+    height_px: int
+    width_px: int
+    bits: int
+    channels: int
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype(np.uint16 if self.bits > 8 else np.uint8)
+
+
+def read_header(path) -> ImageHeader:
+    """Parse a PNG / BMP / TIFF header (no decoding) and check the file is not truncated.
+
+    Raises
+    ------
+    DicvdError naming the file when the header is unreadable or the file is truncated.
+
+    Examples
+    --------
+    >>> read_header("frame_0001.png")     # doctest: +SKIP
+    ImageHeader(height_px=480, width_px=640, bits=8, channels=1)
+    """
+    path = Path(path)
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as f:
+            head = f.read(64)
+            if head[:8] == b"\x89PNG\r\n\x1a\n":
+                return _png(path, f, head, size)
+            if head[:2] == b"BM":
+                return _bmp(path, head, size)
+            if head[:4] in (b"II*\x00", b"MM\x00*"):
+                return _tiff(path, f, head, size)
+            if head[:4] in (b"II+\x00", b"MM\x00+"):  # BigTIFF: let OpenCV decide
+                return _decoded_header(path)
+    except DicvdError:
+        raise
+    except (OSError, struct.error, ValueError, IndexError) as e:
+        raise DicvdError(f"{path}: unreadable image header ({e}); replace or remove the file") from None
+    raise DicvdError(f"{path}: not a PNG, TIFF or BMP file (bad signature); replace or remove it")
+
+
+def _png(path, f, head, size):
+    if head[12:16] != b"IHDR":
+        raise DicvdError(f"{path}: corrupted PNG (no IHDR chunk); replace or remove the file")
+    w, h, bits, ctype = struct.unpack(">IIBB", head[16:26])
+    f.seek(max(size - 12, 0))
+    if f.read(12)[4:8] != b"IEND":
+        raise DicvdError(f"{path}: truncated PNG (no IEND chunk at the end); replace or remove the file")
+    channels = {0: 1, 2: 3, 3: 3, 4: 2, 6: 4}.get(ctype)
+    if channels is None:
+        raise DicvdError(f"{path}: corrupted PNG (colour type {ctype}); replace or remove the file")
+    return ImageHeader(h, w, 16 if bits == 16 else 8, channels)
+
+
+def _bmp(path, head, size):
+    off, hsize, w, h, _planes, bpp, comp = struct.unpack("<I I i i H H I", head[10:34])
+    h = abs(h)  # negative height = top-down rows
+    if w <= 0 or h == 0:
+        raise DicvdError(f"{path}: corrupted BMP header (size {w}x{h}); replace or remove the file")
+    if comp == 0:  # uncompressed: rows padded to 4 bytes must fit in the file
+        need = off + ((w * bpp + 31) // 32) * 4 * h
+        if size < need:
+            raise DicvdError(f"{path}: truncated BMP ({size} bytes, needs {need}); replace or remove it")
+    return ImageHeader(h, w, 8, 1 if bpp <= 8 else bpp // 8)
+
+
+def _tiff(path, f, head, size):
+    e = "<" if head[:2] == b"II" else ">"
+    (ifd,) = struct.unpack(e + "I", head[4:8])
+    f.seek(ifd)
+    (n,) = struct.unpack(e + "H", f.read(2))
+    entries = f.read(12 * n)
+    tags = {}
+    type_fmt = {1: "B", 3: "H", 4: "I", 16: "Q"}
+    type_size = {1: 1, 3: 2, 4: 4, 16: 8}
+    for k in range(n):
+        tag, typ, count = struct.unpack(e + "HHI", entries[12 * k:12 * k + 8])
+        raw = entries[12 * k + 8:12 * k + 12]
+        if typ not in type_fmt:
+            continue
+        nbytes = type_size[typ] * count
+        if nbytes <= 4:
+            data = raw[:nbytes]
+        else:  # values stored elsewhere in the file
+            (ptr,) = struct.unpack(e + "I", raw)
+            if ptr + nbytes > size:
+                raise DicvdError(f"{path}: truncated TIFF (tag {tag} beyond the end); replace or remove it")
+            here = f.tell()
+            f.seek(ptr)
+            data = f.read(nbytes)
+            f.seek(here)
+        tags[tag] = struct.unpack(e + type_fmt[typ] * count, data)
+    if 256 not in tags or 257 not in tags:
+        raise DicvdError(f"{path}: corrupted TIFF (no image size); replace or remove the file")
+    for offs, counts in ((273, 279), (324, 325)):  # strips or tiles must fit in the file
+        if offs in tags and counts in tags:
+            end = max(o + c for o, c in zip(tags[offs], tags[counts]))
+            if end > size:
+                raise DicvdError(f"{path}: truncated TIFF ({size} bytes, data up to {end}); "
+                                 "replace or remove the file")
+    bits = tags.get(258, (1,))[0]
+    return ImageHeader(tags[257][0], tags[256][0], 16 if bits > 8 else 8, tags.get(277, (1,))[0])
+
+
+def _decoded_header(path):
+    img = _imread(path)
+    return ImageHeader(img.shape[0], img.shape[1], 16 if img.dtype == np.uint16 else 8, 1)
+
+
+def _imread(path) -> np.ndarray:
+    """Decode one image to a 2-D uint8/uint16 array (colour -> grey)."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if img is None:
+        raise DicvdError(f"{path}: OpenCV cannot decode this image (corrupted?); replace or remove it")
+    if img.ndim == 3:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2GRAY if img.shape[2] == 4 else cv2.COLOR_BGR2GRAY)
+    if img.dtype not in (np.uint8, np.uint16):
+        raise DicvdError(f"{path}: pixel type {img.dtype} not supported; store 8 or 16-bit grey images")
+    return img
+
+
+# ---------------------------------------------------------------------------------------------
+# Sources
+
+
+@dataclass(frozen=True)
+class SourceInfo:
+    """A validated frame source.
+
+    kind : ``images`` or ``video``; path : folder or video file; files : the images in order.
+    fps : from the video container, None for image folders.
+    """
+
+    kind: str
+    path: Path
+    n_frames: int
+    shape_hw: tuple
+    dtype: np.dtype
+    files: tuple = ()
+    fps: float | None = None
+
+    @property
+    def nbytes(self) -> int:
+        return self.n_frames * self.shape_hw[0] * self.shape_hw[1] * np.dtype(self.dtype).itemsize
+
+
+def probe_images(folder) -> SourceInfo:
+    """Validate an image folder (all headers, first image decoded) without writing anything.
+
+    Raises
+    ------
+    DicvdError naming the file: empty folder, unreadable/truncated file, mixed sizes or bit depths.
+
+    Examples
+    --------
+    >>> probe_images("run01/cam0").n_frames      # doctest: +SKIP
+    400
+    """
+    files = list_images(folder)
+    first = _imread(files[0])
+    h0 = read_header(files[0])
+    ref = (h0.height_px, h0.width_px, h0.dtype)
+    if first.shape != ref[:2] or first.dtype != ref[2]:
+        raise DicvdError(f"{files[0]}: header says {ref[1]}x{ref[0]} {ref[2]} but decodes to "
+                         f"{first.shape[1]}x{first.shape[0]} {first.dtype}; re-save the image")
+    for p in files[1:]:
+        h = read_header(p)
+        if (h.height_px, h.width_px) != ref[:2]:
+            raise DicvdError(f"{p}: image is {h.width_px}x{h.height_px} but {files[0].name} is "
+                             f"{ref[1]}x{ref[0]}; all frames of a camera must have one size "
+                             "(remove or re-save the odd file)")
+        if h.dtype != ref[2]:
+            raise DicvdError(f"{p}: image is {h.bits}-bit but {files[0].name} is "
+                             f"{8 * ref[2].itemsize}-bit; all frames of a camera must have one bit depth")
+    return SourceInfo("images", Path(folder), len(files), ref[:2], ref[2], tuple(files))
+
+
+def probe_video(path) -> SourceInfo:
+    """Validate a video file (opens, first frame decodes, frame count known).
+
+    Raises
+    ------
+    DicvdError naming the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DicvdError(f"{path}: video file not found")
+    cap = cv2.VideoCapture(str(path))
+    try:
+        if not cap.isOpened():
+            raise DicvdError(f"{path}: OpenCV cannot open this video (unknown codec or corrupted); "
+                             "convert it, e.g. to FFV1 in .mkv")
+        n = int(round(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        ok, frame = cap.read()
+        if not ok or frame is None:
+            raise DicvdError(f"{path}: video has no decodable frame (empty or corrupted)")
+        if frame.ndim == 3:
+            frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+        if n <= 0:
+            raise DicvdError(f"{path}: the container does not say how many frames it has; "
+                             "re-mux it (e.g. ffmpeg -i in -c copy out.mkv)")
+        fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+    finally:
+        cap.release()
+    return SourceInfo("video", path, n, frame.shape[:2], frame.dtype, (), fps)
+
+
+def probe_source(source: Mapping, base_dir=None, what: str = "frames") -> SourceInfo:
+    """Validate one camera's source: ``{images: FOLDER}`` or ``{video: FILE}``."""
+    if not isinstance(source, Mapping) or len(source) != 1:
+        raise DicvdError(f"{what}: give exactly one of images: FOLDER or video: FILE, got {source!r}")
+    kind, value = next(iter(source.items()))
+    p = Path(value)
+    if base_dir is not None and not p.is_absolute():
+        p = Path(base_dir) / p
+    if kind == "images":
+        return probe_images(p)
+    if kind == "video":
+        return probe_video(p)
+    if kind == "camera":
+        raise DicvdError(f"{what}: camera {value!r} is a live source; acquire it with "
+                         "dicvd.ingest.aravis.acquire (dicvd acquire), not from a recording")
+    raise DicvdError(f"{what}: unknown source {kind!r}; use images: FOLDER or video: FILE")
+
+
+def timestamps_from_names(files, pattern: str, unit: str = "ns") -> np.ndarray:
+    """Timestamps (ns) parsed from file names with a regex whose first group is the number.
+
+    Examples
+    --------
+    >>> timestamps_from_names([Path("f_000001_t1500.png")], r"_t(\\d+)", "us")
+    array([1500000])
+    """
+    scale = {"s": 10 ** 9, "ms": 10 ** 6, "us": 10 ** 3, "ns": 1}[unit]
+    rx = re.compile(pattern)
+    out = np.zeros(len(files), np.int64)
+    for k, f in enumerate(files):
+        m = rx.search(Path(f).name)
+        if not m:
+            raise DicvdError(f"{f}: file name does not match the timestamp pattern {pattern!r}")
+        out[k] = int(round(float(m.group(1)) * scale))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing
+
+
+@dataclass(frozen=True)
+class IngestSummary:
+    """What one camera's ingest wrote."""
+
+    camera: str
+    kind: str
+    source: str
+    n_frames: int
+    shape_hw: tuple
+    dtype: str
+    seconds: float
+    mb_per_s: float
+
+
+def _iter_images(files, workers: int):
+    """Decode images in order with a small thread pool (cv2 releases the GIL while decoding)."""
+    if workers <= 1:
+        for p in files:
+            yield _imread(p)
+        return
+    window = 4 * workers
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        pending = deque()
+        it = iter(files)
+        for p in it:
+            pending.append(pool.submit(_imread, p))
+            if len(pending) >= window:
+                break
+        while pending:
+            img = pending.popleft().result()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append(pool.submit(_imread, nxt))
+            yield img
+
+
+def _iter_video(info: SourceInfo):
+    cap = cv2.VideoCapture(str(info.path))
+    try:
+        k = 0
+        while True:
+            ok, frame = cap.read()
+            if not ok:
+                break
+            if frame.ndim == 3:
+                frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
+            yield frame
+            k += 1
+        if k < info.n_frames:
+            raise DicvdError(f"{info.path}: the video declares {info.n_frames} frames but only {k} "
+                             "decode (truncated or corrupted); re-encode or trim the declared length")
+    finally:
+        cap.release()
+
+
+def ingest_frames(frames: Mapping[str, Mapping], frames_path, base_dir=None,
+                  config: FrameStoreConfig = FrameStoreConfig(), progress: Progress | None = None,
+                  t_daq_s: Mapping[str, np.ndarray] | None = None,
+                  timestamp_pattern: str | None = None, timestamp_unit: str = "ns",
+                  workers: int = 2) -> dict[str, IngestSummary]:
+    """Ingest one camera or a stereo pair of recordings into ``frames_path``.
+
+    Parameters
+    ----------
+    frames : the spec's ``frames`` mapping, ``{camera: {images: FOLDER} | {video: FILE}}``.
+    frames_path : the ``frames.zarr`` to write (created if missing).
+    base_dir : folder relative paths are resolved against.
+    config : zarr chunking / compression.
+    progress : ``progress(camera, frames_done, frames_total)``, called once per chunk.
+    t_daq_s : optional DAQ time per frame per camera (from :func:`dicvd.ingest.daq.sync_frames`).
+    timestamp_pattern, timestamp_unit : optional regex for host timestamps in image file names,
+        stored as ``t_system_ns``.
+    workers : decoding threads for image folders.
+
+    Returns
+    -------
+    {camera: IngestSummary}
+
+    Raises
+    ------
+    DicvdError before writing anything for bad sources (see :func:`probe_images`), when a stereo
+    pair has different frame counts, or when ``t_daq_s`` has the wrong length; during writing for
+    a file that fails to decode, after removing what this call wrote.
+
+    Examples
+    --------
+    >>> ingest_frames({"left": {"images": "cam0"}, "right": {"video": "cam1.mkv"}},
+    ...               "frames.zarr")                                         # doctest: +SKIP
+    """
+    if not isinstance(frames, Mapping) or not frames:
+        raise DicvdError("frames: give {camera: {images: FOLDER} | {video: FILE}}")
+    infos = {cam: probe_source(src, base_dir, f"frames.{cam}") for cam, src in frames.items()}
+    counts = {cam: i.n_frames for cam, i in infos.items()}
+    if len(set(counts.values())) > 1:
+        raise DicvdError(f"frames: the cameras have different frame counts {counts}; a stereo pair "
+                         "needs one frame per trigger in each camera (remove the extra frames)")
+    system_ns = {}
+    for cam, info in infos.items():
+        if t_daq_s is not None and cam in t_daq_s and len(t_daq_s[cam]) != info.n_frames:
+            raise DicvdError(f"frames.{cam}: {len(t_daq_s[cam])} DAQ times for {info.n_frames} frames")
+        if timestamp_pattern and info.kind == "images":
+            system_ns[cam] = timestamps_from_names(info.files, timestamp_pattern, timestamp_unit)
+    frames_path = Path(frames_path)
+    existing = set()
+    if frames_path.exists():
+        g = zarr.open_group(str(frames_path), mode="r")
+        existing = set(g.array_keys())
+        clash = sorted(set(infos) & existing)
+        if clash:
+            raise DicvdError(f"{frames_path}: cameras {clash} already have frames; write a new store")
+    created = not frames_path.exists()
+    written: list[str] = []
+    out = {}
+    try:
+        for cam, info in infos.items():
+            written.append(cam)
+            out[cam] = _write(cam, info, frames_path, config, progress,
+                              None if t_daq_s is None else t_daq_s.get(cam), system_ns.get(cam), workers)
+    except BaseException:
+        _remove(frames_path, written, created)
+        raise
+    return out
+
+
+def ingest_images(folder, frames_path, camera: str = "left", **kw) -> IngestSummary:
+    """Ingest one image folder as ``camera``; see :func:`ingest_frames`."""
+    return ingest_frames({camera: {"images": str(folder)}}, frames_path, **kw)[camera]
+
+
+def ingest_video(path, frames_path, camera: str = "left", **kw) -> IngestSummary:
+    """Ingest one video file as ``camera``; see :func:`ingest_frames`."""
+    return ingest_frames({camera: {"video": str(path)}}, frames_path, **kw)[camera]
+
+
+def _write(cam, info, frames_path, config, progress, t_daq, t_sys, workers) -> IngestSummary:
+    t0 = time.perf_counter()
+    attrs = {"source": str(info.path), "source_kind": info.kind}
+    if info.fps:
+        attrs["fps"] = info.fps
+    writer = FrameWriter(frames_path, cam, info.shape_hw, info.dtype, config, attrs)
+    it = _iter_images(info.files, workers) if info.kind == "images" else _iter_video(info)
+    n = info.n_frames
+    chunk = config.chunk_frames
+    k = 0
+    for k, img in enumerate(it):
+        if k >= n:  # a video with more frames than declared: keep the declared count
+            break
+        if img.shape != info.shape_hw or img.dtype != info.dtype:
+            name = info.files[k] if info.kind == "images" else f"{info.path} frame {k}"
+            raise DicvdError(f"{name}: decodes to {img.shape[1]}x{img.shape[0]} {img.dtype}, the "
+                             f"camera's frames are {info.shape_hw[1]}x{info.shape_hw[0]} {info.dtype}")
+        meta = {"frame_id": np.array([k])}
+        if t_daq is not None:
+            meta["t_daq_s"] = np.asarray(t_daq[k:k + 1], np.float64)
+        if t_sys is not None:
+            meta["t_system_ns"] = t_sys[k:k + 1]
+        writer.append(img, **meta)
+        if progress and (k + 1) % chunk == 0:
+            progress(cam, k + 1, n)
+    stored = writer.close()
+    if progress:
+        progress(cam, stored, n)
+    if stored != n:
+        raise DicvdError(f"{info.path}: {stored} frames decoded of {n} expected; the source is truncated")
+    dt = time.perf_counter() - t0
+    return IngestSummary(cam, info.kind, str(info.path), stored, tuple(info.shape_hw), str(info.dtype),
+                         dt, info.nbytes / 1e6 / dt if dt > 0 else float("inf"))
+
+
+def _remove(frames_path: Path, cameras, created: bool) -> None:
+    """Undo a failed ingest: the store if this call created it, else only its cameras."""
+    if created:
+        shutil.rmtree(frames_path, ignore_errors=True)
+        return
+    try:
+        g = zarr.open_group(str(frames_path), mode="a")
+        for cam in cameras:
+            for key in (cam, f"{cam}_meta"):
+                if key in g:
+                    del g[key]
+    except Exception:  # never mask the original error
+        pass

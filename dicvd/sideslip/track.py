@@ -141,7 +141,10 @@ class SamplingParams:
     predict : bool
         Predict the motion from the previous sample: initial LK flow and frame skipping.
     skip_margin : float
-        Frames predicted to move less than ``skip_margin * min_motion_px`` are not tracked.
+        Frames predicted to move less than ``skip_margin * min_motion_px`` are not tracked ...
+    max_skip_s : float
+        ... unless ``max_skip_s`` passed since the key frame (the vehicle may have started
+        moving after a stop: the prediction is then checked on every frame).
     min_contrast_dn : float
         Frames with a smaller intensity standard deviation are textureless (flagged).
     max_anisotropy : float
@@ -153,6 +156,7 @@ class SamplingParams:
     max_hold_s: float = 0.5
     predict: bool = True
     skip_margin: float = 0.9
+    max_skip_s: float = 0.05
     min_contrast_dn: float = 4.0
     max_anisotropy: float = 0.85
 
@@ -526,7 +530,7 @@ class KeyFrameOdometry:
         shift = None
         if s.predict and self.v_px_s is not None:
             shift = self.v_px_s * dt
-            if np.hypot(*shift) < s.skip_margin * s.min_motion_px and dt < s.max_hold_s:
+            if np.hypot(*shift) < s.skip_margin * s.min_motion_px and dt < min(s.max_skip_s, s.max_hold_s):
                 return None  # cannot have moved far enough yet: not even tracked
         reason = self._frame_reason(image)
         if reason:

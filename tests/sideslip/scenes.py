@@ -118,3 +118,16 @@ def interval_truth(c: Clip, t0_s, t1_s, n: int = 9) -> dict:
 def angle_error_deg(measured_deg, truth_deg) -> np.ndarray:
     d = np.asarray(measured_deg, dtype=float) - np.asarray(truth_deg, dtype=float)
     return (d + 180.0) % 360.0 - 180.0
+
+
+def errors(c: Clip, df) -> dict:
+    """Errors of a method's good samples against the interval-averaged truth."""
+    g = df[df["quality_ok"]]
+    tru = interval_truth(c, g["t0_s"].to_numpy(), g["t1_s"].to_numpy())
+    e = angle_error_deg(g["slip_angle_deg"].to_numpy(), tru["slip_angle_deg"])
+    out = {"n": int(len(g)), "slip_rms_deg": float(np.sqrt(np.mean(e ** 2))), "slip_bias_deg": float(np.mean(e)),
+           "speed_err_pct": float(100 * np.mean(g["speed_m_s"].to_numpy() / tru["speed_m_s"] - 1))}
+    for k in ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"):
+        d = g[k].to_numpy() - tru[k]
+        out[k] = float(np.sqrt(np.nanmean(d ** 2))) if np.isfinite(d).any() else float("nan")
+    return out

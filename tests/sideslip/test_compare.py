@@ -1,0 +1,114 @@
+"""Comparison with the simulated Correvit and INS (dicvd.sim.sensors), table 5.1, lag, PSD, plots."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from dicvd.errors import DicvdError
+from dicvd.sideslip import plots
+from dicvd.sideslip.compare import (CompareParams, compare, correvit_frame, estimate_lag, ins_frame,
+                                    segments_from_setpoints, slip_vz_psd, table_5_1)
+from dicvd.sim import sensors
+from dicvd.sim.motion import Constant, Sine, Sum, setpoints, straight_run
+
+LEVELS = [0.0, 2.0, 5.0, 10.0]
+HOLD, TRANS = 1.5, 0.3
+
+
+@pytest.fixture(scope="module")
+def run():
+    # 12-22 km/h with a speed oscillation (something to correlate), slip set points as the gimbal test
+    speed = Sum((Constant(17.0 / 3.6), Sine(5.0 / 3.6, 0.4)))
+    motion = straight_run(speed, setpoints(LEVELS, HOLD, TRANS))
+    t_end = len(LEVELS) * (HOLD + TRANS)
+    rng = np.random.default_rng(5)
+
+    def camera_method(rate_hz, slip_noise_deg, speed_noise):
+        t = np.arange(0.0, t_end, 1.0 / rate_hz)
+        tr = motion.sample(t)
+        n = len(t)
+        return pd.DataFrame({"t_s": t, "speed_m_s": tr.speed_m_s * (1 + speed_noise * rng.standard_normal(n)),
+                             "slip_angle_deg": tr.slip_angle_deg + slip_noise_deg * rng.standard_normal(n),
+                             "vz_m_s": tr.vz_m_s, "roll_rate_deg_s": tr.roll_rate_deg_s + 0.1 * rng.standard_normal(n),
+                             "pitch_rate_deg_s": tr.pitch_rate_deg_s, "yaw_rate_deg_s": tr.yaw_rate_deg_s,
+                             "quality_ok": True})
+
+    methods = {"planar": camera_method(300.0, 0.05, 0.002), "stereo": camera_method(120.0, 0.03, 0.001)}
+    lag = 0.020
+    rec = sensors.correvit(motion, 0.0, t_end, sensors.CorrevitParams(lag_s=lag), seed=3)
+    ins = sensors.ins(motion, 0.0, t_end, sensors.InsParams(n_random_jumps=0), seed=3)
+    return motion, methods, correvit_frame(rec.data, rec.clock_offset_s), ins_frame(ins.data, ins.clock_offset_s), lag
+
+
+def test_lag_found_within_one_sample(run):
+    _, methods, cv, _, lag = run
+    for df in methods.values():
+        est = estimate_lag(df["t_s"], df["speed_m_s"], cv["t_s"], cv["speed_m_s"])
+        assert abs(est - lag) <= 1.0 / 250.0, est
+
+
+def test_table_5_1_structure(run):
+    _, methods, cv, ins, lag = run
+    segs = segments_from_setpoints(LEVELS, HOLD, TRANS, margin_s=0.05)
+    res = compare(methods, cv, ins, segs)
+    t = res.table
+    assert set(t["source"]) == {"planar", "stereo", "correvit"}
+    assert len(t) == len(LEVELS) * 3
+    wide = table_5_1(t)
+    assert list(wide.index) == LEVELS
+    assert [c[0] for c in wide.columns[::3]] == ["correvit", "planar", "stereo"]
+    assert [c[1] for c in wide.columns[:3]] == ["RMS", "Mean", "STD"]
+    cam = t[t["source"] != "correvit"]
+    assert (cam["slip_mean_error_deg"].abs() < 0.02).all()
+    assert (cam["slip_std_deg"] < 0.1).all()
+    assert (cam["speed_error_pct"].abs() < 0.3).all()
+    corr = t[t["source"] == "correvit"]
+    # the reference is noisier than the cameras (table 5.1)
+    assert (corr["slip_std_deg"].to_numpy() > cam.groupby("setpoint_deg")["slip_std_deg"].max().to_numpy()).all()
+    lags = res.lags[res.lags["reference"] == "correvit"]["lag_s"]
+    assert np.all(np.abs(lags - lag) <= 1.0 / 250.0)
+    assert {"ref_speed_m_s", "ref_slip_angle_deg", "ins_roll_rate_deg_s"} <= set(res.aligned["planar"].columns)
+    rr = res.ins_errors[(res.ins_errors["source"] == "planar") & (res.ins_errors["quantity"] == "roll_rate_deg_s")]
+    assert float(rr["rms_error"].iloc[0]) < 0.2  # 0.1 method noise + 0.05 INS noise + bias
+
+
+def test_fixed_lag_and_errors(run):
+    _, methods, cv, _, _ = run
+    res = compare({"planar": methods["planar"]}, cv, params=CompareParams(estimate_lag=False, correvit_lag_s=0.02))
+    assert res.lags["lag_s"].tolist() == [0.02]
+    with pytest.raises(DicvdError, match="t_s"):
+        compare({"x": pd.DataFrame({"t": [0.0, 1.0]})})
+    with pytest.raises(DicvdError, match="constant"):
+        t = np.arange(0, 2, 0.01)
+        estimate_lag(t, np.ones_like(t), t, np.ones_like(t))
+
+
+def test_psd_of_slip_and_vz():
+    # slip oscillation driven by the vertical velocity (fig. 5.14): same spectrum, high coherence
+    fs, f0 = 200.0, 1.5
+    t = np.arange(0, 20, 1 / fs)
+    rng = np.random.default_rng(0)
+    vz = 0.02 * np.sin(2 * np.pi * f0 * t) + 0.002 * rng.standard_normal(len(t))
+    slip = 5.0 + 10.0 * vz + 0.01 * rng.standard_normal(len(t))
+    psd = slip_vz_psd(pd.DataFrame({"t_s": t, "slip_angle_deg": slip, "vz_m_s": vz, "quality_ok": True}))
+    k_s = psd["f_hz"].iloc[int(np.argmax(psd["slip_psd_deg2_hz"]))]
+    k_v = psd["f_hz"].iloc[int(np.argmax(psd["vz_psd_m2_s2_hz"]))]
+    assert abs(k_s - f0) < 1.0 and k_s == k_v
+    assert psd.loc[(psd["f_hz"] - f0).abs().idxmin(), "coherence"] > 0.9
+    with pytest.raises(DicvdError, match="vz"):
+        slip_vz_psd(pd.DataFrame({"t_s": t[:5], "slip_angle_deg": slip[:5], "vz_m_s": np.nan}))
+
+
+def test_plots(run, tmp_path):
+    _, methods, cv, ins, _ = run
+    res = compare(methods, cv, ins, segments_from_setpoints(LEVELS, HOLD, TRANS, margin_s=0.05))
+    t = np.arange(0, 10, 0.005)
+    psd = slip_vz_psd(pd.DataFrame({"t_s": t, "slip_angle_deg": np.sin(3 * t), "vz_m_s": np.cos(3 * t)}))
+    figs = {"slip_speed": plots.plot_slip_speed(methods, cv), "rates": plots.plot_rates(methods, ins),
+            "comparison": plots.plot_comparison(res.table), "psd": plots.plot_psd(psd)}
+    for name, fig in figs.items():
+        p = tmp_path / f"{name}.png"
+        fig.savefig(p, dpi=50)
+        assert p.stat().st_size > 1000

@@ -6,7 +6,7 @@ Each figure is printed beside a baseline measured in the same run on the same di
   * zarr frame writes/reads (640x480 uint8, lz4 and uncompressed) vs raw numpy tofile/fromfile;
   * Parquet write/read vs np.save/np.load of the same columns;
   * Prefect overhead per stage: a flow of trivial cached-mechanism stages vs calling them plainly;
-  * the wall time of a fully cached rerun of a flow once Prefect is warm.
+  * the wall time of a fully cached rerun once Prefect is warm (a stage chain and a real campaign).
 Targets (issue 2): >= 300 MB/s sustained frame writes; fully cached rerun <= 3 s once warm.
 """
 from __future__ import annotations
@@ -158,6 +158,31 @@ def bench_prefect(work: Path, n_stages=10, repeats=3):
           f" -> {'met' if k <= 3 else 'NOT met'}")
 
 
+def bench_campaign(work: Path):
+    """A real (small) simulated campaign through every stage that exists, then fully cached."""
+    from dicvd.sim.scenarios import write_scenario
+    from dicvd.spec import load_spec
+    from flows.campaign import campaign_flow
+    from storage.store import Store
+    spec = load_spec(write_scenario("calibration", work / "sim", seed=1, overrides={"n_frames": 60}))
+    store = Store(work / "campaign-store")
+    store.save_spec(spec)
+    t = time.perf_counter()
+    campaign_flow(str(store.root), spec)
+    computed = time.perf_counter() - t
+    times = []
+    for _ in range(3):
+        t = time.perf_counter()
+        states = campaign_flow(str(store.root), spec)
+        times.append(time.perf_counter() - t)
+    flat = [s for run in states.values() for s in run.values()]
+    assert set(flat) == {"Cached"}, states
+    k = min(times)
+    print(f"campaign: simulated calibration rig + 60-frame run, {len(flat)} stages")
+    print(f"  computed {computed:.2f} s; fully cached rerun {k:.2f} s ({k / computed:.2f}x computed); "
+          f"target <= 3 s once warm -> {'met' if k <= 3 else 'NOT met'}")
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=512)
@@ -168,6 +193,7 @@ def main():
         bench_frames(ground_like_frames(args.frames), work)
         bench_parquet(work)
         bench_prefect(work)
+        bench_campaign(work)
     finally:
         shutil.rmtree(work, ignore_errors=True)
 

@@ -148,3 +148,31 @@ def test_bad_recorded_data_refused_and_store_unchanged(prefect, tiny, store_root
     assert store.manifest("tiny", "run01", "ingest", missing_ok=True) is None
     versions = store.run_dir("tiny", "run01") / "stages" / ".versions"
     assert not versions.exists() or not any(versions.iterdir())
+
+
+def test_rig_command_prints_the_thesis_example(tmp_path):
+    rig = tmp_path / "rig.yaml"
+    # thesis section 5.6: 4.8 mm sensor over 640 px, 4 mm lens, 300 mm up, 500 fps, 0.006 ms, 50 % overlap
+    rig.write_text("cameras:\n  left: {width_px: 640, height_px: 480, pixel_size_um: 7.5, fps: 500,\n"
+                   "         exposure_ms: 0.006, focal_length_mm: 4.0, f_number: 2.8}\n"
+                   "mount: {height_mm: 300.0, rpy_deg: [180, 0, 0]}\ndesign: {overlap: 0.5, blur_px: 1.0}\n")
+    r = run_cli("rig", rig)
+    assert r.exit_code == 0, r.output
+    assert "max speed (overlap, eq 5.27)       90 m/s" in r.output
+    assert "max speed (blur, eq 5.29)          93.75 m/s" in r.output
+    rig.write_text("cameras: {left: {width_px: 640}}\n")
+    r = run_cli("rig", rig)
+    assert r.exit_code == 2 and "cameras.left: missing key 'height_px'" in r.output
+
+
+def test_sim_command_writes_a_run_with_its_spec(tmp_path):
+    r = run_cli("sim", "sideslip_flat", "--out", tmp_path / "s", "--seed", "2",
+                "--set", "n_frames=4", "--set", "width_px=160", "--set", "height_px=120")
+    assert r.exit_code == 0, r.output
+    assert len(list((tmp_path / "s" / "run01" / "cam0").glob("*.png"))) == 4
+    from dicvd.spec import load_spec
+    assert load_spec(tmp_path / "s" / "campaign.yaml")["runs"][0]["fps"] == 200.0
+    r = run_cli("sim", "sideslip_flat", "--out", tmp_path / "t", "--set", "n_frame=4")
+    assert r.exit_code == 2 and "n_frame" in r.output
+    r = run_cli("sim", "nope", "--out", tmp_path / "u")
+    assert r.exit_code == 2 and "no scenario 'nope'" in r.output

@@ -142,6 +142,10 @@ class CameraSummary:
     dropped_frame_ids : unwrapped ids missing from the sequence (never delivered, dropped by a
         queue overrun, or delivered too late to be put in order).
     incomplete_frame_ids : ids stored with a non-ok status (partial data).
+    late_frame_ids : ids that arrived after later frames had been written (counted as dropped).
+    duplicate_frame_ids : ids delivered again after the first copy (not stored twice).
+    n_unidentified : buffers without frame id or timestamp (lossy GigE: leader lost); their
+        frames are among the dropped ids. Not counted in ``frames_received``.
     stream_stats : Aravis stream counters (n_completed_buffers, n_underruns, n_missing_packets...).
     settings : the settings read back from the device.
     """
@@ -154,6 +158,8 @@ class CameraSummary:
     dropped_frame_ids: tuple
     incomplete_frame_ids: tuple
     late_frame_ids: tuple
+    duplicate_frame_ids: tuple
+    n_unidentified: int
     n_queue_overruns: int
     first_frame_id: int | None
     last_frame_id: int | None
@@ -442,9 +448,11 @@ class _Camera:
         self.received = 0
         self.n_bytes = 0
         self.overruns = 0
+        self.unidentified = 0
         self.done = threading.Event()
         self.error: BaseException | None = None
         ok = Aravis.BufferStatus
+        self.ok_status = ok.SUCCESS
         self.status_code = {ok.SUCCESS: STATUS_CODE["ok"], ok.MISSING_PACKETS: STATUS_CODE["incomplete"],
                             ok.WRONG_PACKET_ID: STATUS_CODE["incomplete"],
                             ok.ABORTED: STATUS_CODE["incomplete"], ok.TIMEOUT: STATUS_CODE["timeout"],
@@ -455,6 +463,7 @@ class _Camera:
         self.dropped: list[int] = []
         self.incomplete: list[int] = []
         self.late: list[int] = []
+        self.duplicates: list[int] = []
         self.first_id = self.last_id = None
 
     # -- grabber side (never touches the disk) --
@@ -465,14 +474,25 @@ class _Camera:
             self.stream.push_buffer(buf)
             return
         fid, t_dev, t_sys = buf.get_frame_id(), buf.get_timestamp(), buf.get_system_timestamp()
+        if fid == 0 and t_dev == 0 and status != self.ok_status:
+            # a lossy GigE stream can close a buffer that never got a leader: no frame id, no
+            # timestamp, so no place in the sequence. Count it; its frame shows as a gap.
+            self.unidentified += 1
+            self.stream.push_buffer(buf)
+            return
         data = None
         with self.lock:
             room = self.queued_bytes + self.frame_bytes <= self.cfg.max_queue_mb * 1e6
             if room:
                 self.queued_bytes += self.frame_bytes
         if room:
+            # a copy either way: the buffer goes straight back to the pool. Incomplete buffers
+            # have no image part (Aravis only describes complete ones), so take the raw payload:
+            # what arrived, with the previous content of the buffer where packets are missing
             try:
-                data = buf.get_image_data()  # a copy: the buffer goes straight back to the pool
+                data = buf.get_image_data() if status == self.ok_status else None
+                if not data:
+                    data = buf.get_data() or b""
             except Exception:
                 data = b""
         self.stream.push_buffer(buf)
@@ -527,7 +547,10 @@ class _Camera:
         prev_raw = prev_uid = None
         next_uid = None
         blank = np.zeros(self.shape_hw, self.dtype)
-        window = max(2, self.cfg.n_buffers)
+        # a buffer can be held by Aravis while every other buffer of the pool cycles, so a frame
+        # can arrive up to n_buffers frames late: hold one more than that before writing
+        window = self.cfg.n_buffers + 2
+        seen: set[int] = set()
 
         def emit(uid, t_dev, t_sys, code, data):
             nonlocal next_uid
@@ -575,6 +598,10 @@ class _Camera:
                     self.queued_bytes -= self.frame_bytes
             uid = _unwrap_step(prev_raw, prev_uid, fid)
             prev_raw, prev_uid = fid, uid
+            if uid in seen:  # the same frame delivered twice (seen with lossy GigE): keep one
+                self.duplicates.append(uid)
+                continue
+            seen.add(uid)
             heapq.heappush(heap, (uid, seq, t_dev, t_sys, code, data))
             seq += 1
             # buffers with missing packets can complete after later frames: hold a window of
@@ -592,7 +619,9 @@ class _Camera:
             frames_stored=self.stored, n_placeholders=self.placeholders,
             dropped_frame_ids=tuple(int(i) for i in self.dropped),
             incomplete_frame_ids=tuple(int(i) for i in self.incomplete),
-            late_frame_ids=tuple(int(i) for i in self.late), n_queue_overruns=self.overruns,
+            late_frame_ids=tuple(int(i) for i in self.late),
+            duplicate_frame_ids=tuple(int(i) for i in self.duplicates),
+            n_unidentified=self.unidentified, n_queue_overruns=self.overruns,
             first_frame_id=self.first_id, last_frame_id=self.last_id,
             stream_stats=getattr(self, "stats_window", {}), settings=self.settings)
 

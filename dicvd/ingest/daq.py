@@ -20,7 +20,8 @@ File formats, and how ``time.channel`` is found:
 * ``.mf4`` / ``.mdf`` (asammdf): channel names; ``time.channel`` may name a data channel or a master
   channel (e.g. ``time``, present once per data group) - then the time base is the master of the
   trigger's data group (or of the first mapped channel without a trigger). Channels of other data
-  groups (other rasters) are interpolated onto that base with asammdf's ``Signal.interp``.
+  groups (other rasters) are interpolated onto that base with asammdf's ``Signal.interp``
+  (NaN outside their own time span).
 * ``.tdms`` (npTDMS): ``channel`` or ``group/channel``; ``time.channel`` may be a data channel or
   ``@waveform`` for the waveform time track (``wf_start_offset``/``wf_increment``) of the trigger.
 
@@ -220,8 +221,11 @@ def _read_mdf(path, time_channel, channels, base_channel, what):
             ref = t if is_master else ts_base
             if len(ts) == len(ref) and np.array_equal(ts, ref):
                 data[name] = _numeric(path, what, name, sig.samples)
-            else:  # another raster: resample onto the time base
-                data[name] = _numeric(path, what, name, sig.interp(ref).samples)
+            else:  # another raster: resample onto the time base, NaN outside its own span
+                v = _numeric(path, what, name, sig.interp(ref).samples)
+                if len(ts):
+                    v[(ref < ts[0]) | (ref > ts[-1])] = np.nan
+                data[name] = v
     return t, data, units
 
 

@@ -8,8 +8,9 @@ Everything is validated before the first frame is written:
   and TIFF pixel data must fit in the file). Decoding every image twice (once to validate, once to
   store) would halve the ingest rate, and a header pass over 10 000 files takes well under a
   second. The first image is also fully decoded so OpenCV's view of it (shape, dtype) is known.
-* videos: opened with ``cv2.VideoCapture``; the first frame is decoded; the frame count and size
-  come from the container.
+* videos: opened with ``cv2.VideoCapture``; the first frame is decoded; frames are counted
+  from the AVI index, or by a decode pass for containers whose count is only an estimate
+  (:func:`probe_video`).
 
 A file that passes the header check but fails to decode while writing (corrupted compressed
 data) raises :class:`DicvdError` and removes what this call wrote: the whole ``frames.zarr`` if
@@ -161,9 +162,13 @@ def _bmp(path, head, size):
 def _tiff(path, f, head, size):
     e = "<" if head[:2] == b"II" else ">"
     (ifd,) = struct.unpack(e + "I", head[4:8])
+    if ifd + 2 > size:  # writers often put the directory at the end: a cut file loses it
+        raise DicvdError(f"{path}: truncated TIFF (image directory beyond the end); replace or remove it")
     f.seek(ifd)
     (n,) = struct.unpack(e + "H", f.read(2))
     entries = f.read(12 * n)
+    if len(entries) < 12 * n:
+        raise DicvdError(f"{path}: truncated TIFF (image directory cut short); replace or remove it")
     tags = {}
     type_fmt = {1: "B", 3: "H", 4: "I", 16: "Q"}
     type_size = {1: 1, 3: 2, 4: 4, 16: 8}
@@ -269,8 +274,15 @@ def probe_images(folder) -> SourceInfo:
     return SourceInfo("images", Path(folder), len(files), ref[:2], ref[2], tuple(files))
 
 
-def probe_video(path) -> SourceInfo:
-    """Validate a video file (opens, first frame decodes, frame count known).
+def probe_video(path, count: str = "auto") -> SourceInfo:
+    """Validate a video file (opens, first frame decodes) and count its frames.
+
+    Parameters
+    ----------
+    count : ``auto``: AVI files are counted from their index (exact), other containers
+        (mkv, mp4, ...) by demuxing and decoding every frame with ``grab()``, because their frame
+        count is an estimate from the duration (a 120-frame FFV1 .mkv reports 122); ``container``
+        trusts the container's count. Either way the count is checked again while writing.
 
     Raises
     ------
@@ -285,15 +297,16 @@ def probe_video(path) -> SourceInfo:
             raise DicvdError(f"{path}: OpenCV cannot open this video (unknown codec or corrupted); "
                              "convert it, e.g. to FFV1 in .mkv")
         n = int(round(cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
         ok, frame = cap.read()
         if not ok or frame is None:
             raise DicvdError(f"{path}: video has no decodable frame (empty or corrupted)")
         if frame.ndim == 3:
             frame = cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY)
-        if n <= 0:
-            raise DicvdError(f"{path}: the container does not say how many frames it has; "
-                             "re-mux it (e.g. ffmpeg -i in -c copy out.mkv)")
-        fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+        if count == "auto" and path.suffix.lower() != ".avi" or n <= 0:
+            n = 1
+            while cap.grab():
+                n += 1
     finally:
         cap.release()
     return SourceInfo("video", path, n, frame.shape[:2], frame.dtype, (), fps)
@@ -389,8 +402,8 @@ def _iter_video(info: SourceInfo):
             yield frame
             k += 1
         if k < info.n_frames:
-            raise DicvdError(f"{info.path}: the video declares {info.n_frames} frames but only {k} "
-                             "decode (truncated or corrupted); re-encode or trim the declared length")
+            raise DicvdError(f"{info.path}: {info.n_frames} frames counted but only {k} decode "
+                             "(truncated or corrupted); re-encode it")
     finally:
         cap.release()
 
@@ -485,8 +498,9 @@ def _write(cam, info, frames_path, config, progress, t_daq, t_sys, workers) -> I
     chunk = config.chunk_frames
     k = 0
     for k, img in enumerate(it):
-        if k >= n:  # a video with more frames than declared: keep the declared count
-            break
+        if k >= n:
+            raise DicvdError(f"{info.path}: more than the {n} frames counted before writing; "
+                             "the file changed during the ingest?")
         if img.shape != info.shape_hw or img.dtype != info.dtype:
             name = info.files[k] if info.kind == "images" else f"{info.path} frame {k}"
             raise DicvdError(f"{name}: decodes to {img.shape[1]}x{img.shape[0]} {img.dtype}, the "

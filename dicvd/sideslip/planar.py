@@ -89,14 +89,15 @@ def direction_ransac(flow_px: np.ndarray, angle_tol_deg: float = 2.0, magnitude_
     if n == 0:
         return np.full(2, np.nan), np.zeros(0, bool)
     rng = np.random.default_rng(0) if rng is None else rng
-    ang = np.arctan2(f[:, 1], f[:, 0])
     mag = np.hypot(f[:, 0], f[:, 1])
     tol = np.radians(angle_tol_deg)
 
     def agree(h):
         # h: (H, 2) hypothesis flows -> (H, N) agreement
         hm = np.hypot(h[:, 0], h[:, 1])[:, None]
-        dang = np.angle(np.exp(1j * (ang[None, :] - np.arctan2(h[:, 1], h[:, 0])[:, None])))  # full circle
+        # angle between each flow and each hypothesis over the full circle, from cross and dot
+        dang = np.arctan2(h[:, 0, None] * f[None, :, 1] - h[:, 1, None] * f[None, :, 0],
+                          h[:, 0, None] * f[None, :, 0] + h[:, 1, None] * f[None, :, 1])
         dmag = np.abs(mag[None, :] - hm)
         near = np.hypot(f[None, :, 0] - h[:, 0, None], f[None, :, 1] - h[:, 1, None]) <= min_px_tol
         # direction + length test; a tiny flow has no reliable direction, so a vector distance too

@@ -69,7 +69,9 @@ class TrackParams:
     detector : {"fast", "gftt"}
         FAST corners bucketed on a grid (fast) or Shi-Tomasi ``goodFeaturesToTrack``.
     fast_threshold : int
-        FAST intensity threshold (DN).
+        FAST intensity threshold (DN); halved once when it finds too few corners (low-contrast
+        road). High enough to keep the candidate list short: converting 10 000 keypoints to
+        arrays costs more than detecting them.
     gftt_quality, min_distance_px : float
         Shi-Tomasi quality level and minimum distance.
     border_px : int
@@ -99,7 +101,7 @@ class TrackParams:
     max_features: int = 120
     min_features: int = 70
     detector: str = "fast"
-    fast_threshold: int = 12
+    fast_threshold: int = 20
     gftt_quality: float = 0.01
     min_distance_px: float = 12.0
     border_px: int = 12
@@ -271,10 +273,12 @@ def detect_corners(image: np.ndarray, params: TrackParams = TrackParams(), exist
         c = cv2.goodFeaturesToTrack(image, n_want, params.gftt_quality, params.min_distance_px, mask=mask)
         return np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2).astype(np.float32)
     kps = cv2.FastFeatureDetector_create(params.fast_threshold, True).detect(image)
+    if len(kps) < 2 * n_want:
+        kps = cv2.FastFeatureDetector_create(max(1, params.fast_threshold // 2), True).detect(image)
     if not kps:
         return np.zeros((0, 2), np.float32)
-    pts = np.array([k.pt for k in kps], np.float32)
-    resp = np.array([k.response for k in kps], np.float32)
+    pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32)
+    resp = np.fromiter((k.response for k in kps), np.float32, len(kps))
     inside = (pts[:, 0] >= b) & (pts[:, 0] < w - b) & (pts[:, 1] >= b) & (pts[:, 1] < h - b)
     pts, resp = pts[inside], resp[inside]
     gh, gw = _grid_shape((h, w), n_max)
@@ -368,7 +372,7 @@ def sift_match(img0: np.ndarray, img1: np.ndarray, params: TrackParams = TrackPa
 
 
 def image_quality(image: np.ndarray) -> tuple[float, float]:
-    """``(contrast_dn, anisotropy)`` of a frame, on a 4x reduced copy (~0.1 ms).
+    """``(contrast_dn, anisotropy)`` of a frame, on every 4th pixel (~0.05 ms).
 
     ``contrast_dn`` is the intensity standard deviation (textureless below a few DN);
     ``anisotropy = 1 - lambda_min / lambda_max`` of the mean structure tensor: ~0-0.3 for
@@ -384,7 +388,8 @@ def image_quality(image: np.ndarray) -> tuple[float, float]:
     True
     """
     h, w = image.shape[:2]
-    small = cv2.resize(image, (max(8, w // 4), max(8, h // 4)), interpolation=cv2.INTER_AREA).astype(np.float32)
+    # every 4th pixel: ~20x cheaper than an area resize, and blur/texture survive decimation
+    small = np.ascontiguousarray(image[::4, ::4], dtype=np.float32)
     contrast = float(small.std())
     gx = cv2.Sobel(small, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(small, cv2.CV_32F, 0, 1, ksize=3)

@@ -286,12 +286,13 @@ def _sync_xcorr(t_sensor, v_sensor, t_daq, v_daq, params, offset0, what) -> Sync
         both = np.isfinite(shifted) & np.isfinite(vd_grid)
         return float(np.corrcoef(shifted[both], vd_grid[both])[0, 1]) if both.sum() > 2 else 0.0
 
-    # sub-sample lag: vertex of the parabola through r at the peak lag and one sample each side
-    lag_s = lags[k] * dt
-    r0, r1, r2 = corr(lag_s - dt), corr(lag_s), corr(lag_s + dt)
-    den = r0 - 2 * r1 + r2
-    frac = float(np.clip(0.5 * (r0 - r2) / den, -0.5, 0.5)) if den < 0 else 0.0
-    lag_s += frac * dt
+    # the grid peak is within a sample or two of the best lag (the overlap normalisation is only
+    # approximate): refine by maximising the true correlation coefficient within +-2 samples
+    from scipy.optimize import minimize_scalar
+    lag0 = lags[k] * dt
+    opt = minimize_scalar(lambda x: -corr(x), bounds=(lag0 - 2 * dt, lag0 + 2 * dt), method="bounded",
+                          options={"xatol": dt * 1e-3})
+    lag_s = float(opt.x) if -opt.fun >= corr(lag0) else lag0
     r = corr(lag_s)
     if not np.isfinite(peak) or r < params.min_correlation:
         raise DicvdError(f"{what}: no clear cross-correlation (r={r:.2f} < {params.min_correlation}) "

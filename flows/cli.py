@@ -160,7 +160,7 @@ def ls_cmd(obj, campaign, run):
             click.echo(f"{c:<24} {len(store.runs(c))} runs")
         return
     runs = [run] if run else store.runs(campaign)
-    click.echo(f"{'run':<14} {'stage':<11} {'status':<9} {'cache':<7} {'time_s':>8} {'size':>9}  finished")
+    click.echo(f"{'run':<14} {'stage':<11} {'status':<9} {'cache':<8} {'time_s':>8} {'size':>9}  finished")
     spec = None
     try:
         spec = store.load_spec(campaign)
@@ -170,7 +170,7 @@ def ls_cmd(obj, campaign, run):
         for s in store.stages(campaign, r):
             cache = _cache_state(store, spec, campaign, r, s)
             t = f"{s.duration_s:.2f}" if s.duration_s is not None else "-"
-            click.echo(f"{r:<14} {s.stage:<11} {s.status:<9} {cache:<7} {t:>8} "
+            click.echo(f"{r:<14} {s.stage:<11} {s.status:<9} {cache:<8} {t:>8} "
                        f"{_fmt_bytes(s.bytes):>9}  {s.finished or '-'}")
 
 
@@ -184,6 +184,8 @@ def _cache_state(store, spec, campaign, run, info) -> str:
     from tasks.stage import REGISTRY, StageRunner, merged_params
     if info.stage not in REGISTRY:
         return "?"
+    if REGISTRY[info.stage].external:
+        return "recorded"
     run_spec = spec["rig"] if run == RIG_RUN else next((x for x in spec["runs"] if x["name"] == run), None)
     if run_spec is None:
         return "?"
@@ -191,11 +193,11 @@ def _cache_state(store, spec, campaign, run, info) -> str:
         ov = merged_params(spec, run_spec if run != RIG_RUN else None, None)
         runner = StageRunner(store, campaign, run, run_spec, ov)
         inputs = {}
-        for up in REGISTRY[info.stage].upstream:
+        for up in info.manifest["inputs"]:   # the inputs it was computed from, optional ones included
             up_run = RIG_RUN if REGISTRY[up].campaign_level else run
             inputs[up] = {"stage": up, "fingerprint": store.manifest(campaign, up_run, up)["fingerprint"]}
         fp, _, _ = runner.fingerprint(info.stage, inputs)
-    except (DicvdError, OSError):
+    except (DicvdError, OSError, KeyError):
         return "?"
     return "fresh" if fp == info.fingerprint else "stale"
 
@@ -269,6 +271,82 @@ def sim_cmd(scenario, out_dir, seed, sets):
         overrides[k] = yaml.safe_load(v)
     spec = write_scenario(scenario, Path(out_dir), seed=seed, overrides=overrides)
     click.echo(f"wrote {scenario} to {out_dir}; process it with: dicvd campaign run {spec}")
+
+
+@main.command("acquire")
+@click.argument("campaign")
+@click.argument("run")
+@click.option("--camera", "cameras", multiple=True, metavar="ID",
+              help="GenICam device id (twice for a stereo pair: left, then right); default: the spec's.")
+@click.option("--frames", "n_frames", type=int, default=None, help="Stop after this many frames per camera.")
+@click.option("--seconds", type=float, default=None, help="Stop after this long (else: Ctrl-C).")
+@click.option("--width", type=int, default=None, help="Region of interest width (px).")
+@click.option("--height", type=int, default=None, help="Region of interest height (px).")
+@click.option("--pixel-format", default="Mono8", show_default=True, type=click.Choice(["Mono8", "Mono16"]))
+@click.option("--exposure-us", type=float, default=None)
+@click.option("--gain-db", type=float, default=None)
+@click.option("--fps", type=float, default=None, help="Frame rate (free run) or software-trigger rate.")
+@click.option("--trigger", default="free", show_default=True, type=click.Choice(["free", "software", "hardware"]))
+@click.option("--trigger-source", default="Line0", show_default=True, help="Hardware trigger line.")
+@click.option("--compressor", default="none", show_default=True, type=click.Choice(["none", "lz4", "zstd"]))
+@click.option("--list", "list_only", is_flag=True, help="List the cameras Aravis finds and exit.")
+@click.pass_obj
+def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, pixel_format, exposure_us,
+                gain_db, fps, trigger, trigger_source, compressor, list_only):
+    """Record RUN of CAMPAIGN from live cameras into the store (Ctrl-C stops and keeps the frames).
+
+    The run then processes like a recorded one: `dicvd run CAMPAIGN RUN`.
+    """
+    from dicvd.ingest.aravis import CameraConfig, list_cameras
+    from storage.store import check_name
+    if list_only:
+        for c in list_cameras(fake=True):
+            click.echo(f"{c.device_id:<32} {c.vendor} {c.model} serial {c.serial} {c.address} ({c.protocol})")
+        return
+    check_name("campaign", campaign)
+    check_name("run", run)
+    if n_frames is None and seconds is None and not sys.stdin.isatty():
+        raise DicvdError("acquire: give --frames N or --seconds S (Ctrl-C needs a terminal)")
+    store = _store(obj)
+    from tasks import register_all
+    register_all()
+    from tasks.acquire import AcquireParams, record
+    spec = _live_spec(store, campaign, run, cameras, fps)
+    ids = {cam: src["camera"] for cam, src in next(r for r in spec["runs"] if r["name"] == run)["frames"].items()}
+    config = CameraConfig(width_px=width, height_px=height, pixel_format=pixel_format, exposure_us=exposure_us,
+                          gain_db=gain_db, frame_rate_hz=fps, trigger=trigger, trigger_source=trigger_source)
+    click.echo(f"acquiring {ids} into {store.run_dir(campaign, run)} ...")
+    summary = record(store, campaign, run, ids, config, n_frames=n_frames, seconds=seconds,
+                     params=AcquireParams(compressor=compressor))
+    store.save_spec(spec)
+    click.echo(summary.report())
+    if not summary.ok:
+        click.echo("WARNING: frames were lost or incomplete; they are listed in the acquire stage's "
+                   f"acquisition.json (dicvd show {campaign} {run} acquire)")
+    click.echo(f"next: dicvd run {campaign} {run}")
+
+
+def _live_spec(store, campaign, run, cameras, fps) -> dict:
+    """The campaign's stored spec with RUN as a live run (created if new): what `dicvd run` reads."""
+    try:
+        spec = store.load_spec(campaign)
+    except DicvdError:
+        spec = {"campaign": campaign, "description": "live acquisitions", "base": str(Path.cwd()),
+                "store": None, "rig": {}, "defaults": {}, "runs": []}
+    entry = next((r for r in spec["runs"] if r["name"] == run), None)
+    if entry is not None and not cameras:
+        if not all("camera" in src for src in entry["frames"].values()):
+            raise DicvdError(f"run {run!r} of campaign {campaign!r} is a recorded run; give --camera ID")
+        return spec
+    if not cameras:
+        raise DicvdError(f"run {run!r} is not in campaign {campaign!r}'s spec; give --camera ID (dicvd acquire --list)")
+    if len(cameras) > 2:
+        raise DicvdError("acquire: at most two --camera (left, right)")
+    frames = {name: {"camera": cid} for name, cid in zip(("left", "right"), cameras)}
+    new = {"name": run, "frames": frames, "fps": fps, "notes": "live acquisition", "reference": {},
+           "measurements": {}, "params": {}}
+    spec["runs"] = [r for r in spec["runs"] if r["name"] != run] + [new]
+    return spec
 
 
 @main.command("rig")

@@ -2,6 +2,8 @@
 
     calibrate (campaign rig, shared by every run)
         │
+    [acquire] ── live runs only: frames recorded from GenICam cameras by `dicvd acquire`
+        │
     ingest ── frames.zarr, daq.parquet, reference/*.parquet
         │
     report ── report.html per run
@@ -46,7 +48,9 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
     runner = StageRunner(store, spec["campaign"], run, run_spec, merged_params(spec, run_spec, sets),
                          force, start_at, done)
 
-    ingest = runner("ingest")
+    live = any("camera" in src for src in run_spec["frames"].values())
+    frames = [runner("acquire")] if live else []   # live runs: recorded by `dicvd acquire`
+    ingest = runner("ingest", *frames)
     runner("report", ingest, calibration)
 
     return {**states, **runner.states}

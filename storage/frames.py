@@ -214,3 +214,45 @@ class FrameStore:
             j = min((i // step + 1) * step, stop)
             yield i, arr[i:j]
             i = j
+
+
+def link_frames(src, dst) -> int:
+    """Make ``dst`` a frame store with the frames of ``src`` without copying them.
+
+    Image chunks are hard-linked (a stage may publish the frames of an earlier stage at no cost;
+    chunks are never rewritten in place, so sharing them is safe); everything else -- metadata
+    arrays, which a later stage may update -- is copied. Falls back to copying across devices.
+    Returns the number of bytes linked.
+    """
+    import os
+    import shutil
+    src, dst = Path(src), Path(dst)
+    images = set(zarr.open_group(str(src), mode="r").array_keys())
+    linked = 0
+    for dirpath, _, files in os.walk(src):
+        rel = Path(dirpath).relative_to(src)
+        (dst / rel).mkdir(parents=True, exist_ok=True)
+        chunk_dir = len(rel.parts) >= 2 and rel.parts[0] in images and rel.parts[1] == "c"
+        for f in files:
+            s, d = Path(dirpath, f), dst / rel / f
+            if chunk_dir:
+                try:
+                    os.link(s, d)
+                    linked += s.stat().st_size
+                    continue
+                except OSError:
+                    pass
+            shutil.copy2(s, d)
+    return linked
+
+
+def set_frame_meta(path, camera: str, key: str, values) -> None:
+    """Replace one per-frame metadata array (e.g. ``t_daq_s`` after trigger sync)."""
+    if key not in META_FIELDS:
+        raise ValueError(f"unknown frame metadata {key!r}")
+    g = zarr.open_group(str(path), mode="a")
+    meta = g[f"{camera}_meta"]
+    values = np.asarray(values, META_FIELDS[key])
+    if len(values) != g[camera].shape[0]:
+        raise DicvdError(f"{path}: {len(values)} values of {key} for {g[camera].shape[0]} frames of {camera!r}")
+    meta.create_array(key, data=values, chunks=(max(1, min(len(values), 65536)),), overwrite=True)

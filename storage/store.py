@@ -272,7 +272,7 @@ class Store:
 
 
 # The design card's stage order: used for listing and for --stage validation.
-STAGE_ORDER = ("calibrate", "ingest", "track", "estimate", "register", "subsample", "detrend",
+STAGE_ORDER = ("calibrate", "acquire", "ingest", "track", "estimate", "register", "subsample", "detrend",
                "compare", "report")
 
 

@@ -12,7 +12,6 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from dicvd.errors import DicvdError
 from tasks.stage import stage
 
 
@@ -31,31 +30,56 @@ def _sources(run: dict) -> list[Path]:
     return out
 
 
+@dataclass(frozen=True)
+class _Linked:
+    """Summary of frames taken over from the acquire stage (same fields as IngestSummary)."""
+
+    camera: str
+    kind: str
+    source: str
+    n_frames: int
+    shape_hw: tuple
+    dtype: str
+    mb_per_s: float = float("nan")
+
+
 @stage("ingest", version="1", params=IngestParams, sources=_sources)
 def ingest(ctx) -> dict:
     from dicvd.ingest.daq import read_daq, sync_frames
     from dicvd.ingest.images import ingest_frames, probe_source
     from dicvd.ingest.reference import read_references
-    from storage.frames import FrameStoreConfig
+    from storage.frames import FrameStore, FrameStoreConfig, link_frames, set_frame_meta
     from storage.tables import write_table
 
     run, p = ctx.spec, ctx.params
-    if any("camera" in src for src in run["frames"].values()):
-        raise DicvdError(f"run {run['name']!r}: frames come from a live camera; record them with "
-                         f"`dicvd acquire {ctx.campaign} {run['name']} ...` instead of ingest")
+    live = "acquire" in ctx.inputs
     # 1. read and validate every input before writing anything
-    infos = {cam: probe_source(src, what=f"frames.{cam}") for cam, src in run["frames"].items()}
     daq = read_daq(run["daq"], what="daq") if "daq" in run else None
     refs = read_references(run.get("reference", {}), daq)
+    if live:   # frames recorded by `dicvd acquire`: sync on their frame ids and camera clock
+        acquired = FrameStore(ctx.input_dir("acquire") / "frames.zarr")
+        metas = {cam: acquired.meta(cam) for cam in acquired.cameras}
+        n_by_cam = {cam: acquired.n_frames(cam) for cam in acquired.cameras}
+    else:
+        infos = {cam: probe_source(src, what=f"frames.{cam}") for cam, src in run["frames"].items()}
+        metas, n_by_cam = {}, {cam: i.n_frames for cam, i in infos.items()}
     sync, t_daq = None, None
     if daq is not None and daq.trigger is not None:
-        n = next(iter(infos.values())).n_frames
-        sync = sync_frames(daq, n_frames=n, fps=run.get("fps"))
-        t_daq = {cam: sync.t_daq_s for cam in infos}
+        cam0 = next(iter(n_by_cam))
+        sync = sync_frames(daq, meta=metas.get(cam0), n_frames=None if live else n_by_cam[cam0],
+                           fps=run.get("fps"))
+        t_daq = {cam: sync.t_daq_s for cam in n_by_cam}
     # 2. write
-    summaries = ingest_frames(run["frames"], ctx.out / "frames.zarr",
-                              config=FrameStoreConfig(p.chunk_frames, p.compressor),
-                              progress=ctx.progress, t_daq_s=t_daq, workers=p.workers)
+    if live:
+        link_frames(ctx.input_dir("acquire") / "frames.zarr", ctx.out / "frames.zarr")
+        for cam, t in (t_daq or {}).items():
+            set_frame_meta(ctx.out / "frames.zarr", cam, "t_daq_s", t)
+        summaries = {cam: _Linked(cam, "camera", run["frames"][cam]["camera"], n, acquired.array(cam).shape[1:],
+                                  str(acquired.array(cam).dtype)) for cam, n in n_by_cam.items()}
+    else:
+        summaries = ingest_frames(run["frames"], ctx.out / "frames.zarr",
+                                  config=FrameStoreConfig(p.chunk_frames, p.compressor),
+                                  progress=ctx.progress, t_daq_s=t_daq, workers=p.workers)
     if daq is not None:
         write_table(daq.table, ctx.out / "daq.parquet", daq.units, meta={"file": str(daq.file)})
     for sensor, ref in refs.items():

@@ -65,19 +65,21 @@ class StageDef:
     upstream: tuple[str, ...] = ()
     sources: Callable[[dict], list[Path]] | None = None   # spec -> source files to fingerprint
     campaign_level: bool = False
+    external: bool = False          # produced outside flows (live acquisition): read, never run
     task: Any = field(default=None, compare=False)
 
 
 REGISTRY: dict[str, StageDef] = {}
 
 
-def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False):
+def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False,
+          external=False):
     """Register a stage function (decorator)."""
     def register(fn):
         t = task(name=name, cache_key_fn=_cache_key, persist_result=True, result_serializer="json",
                  task_run_name=f"{name}-{{run}}", retries=0)(_execute)
         REGISTRY[name] = StageDef(name, str(version), fn, params, tuple(upstream), sources,
-                                  campaign_level, t)
+                                  campaign_level, external, t)
         return fn
     return register
 
@@ -232,7 +234,10 @@ class StageRunner:
 
     def stored_ref(self, name: str) -> dict:
         """Reference to the stage's published artifact, for stages upstream of ``start_at``."""
-        m = self.store.manifest(self.campaign, self.run, name)
+        m = self.store.manifest(self.campaign, self.run, name, missing_ok=REGISTRY[name].external)
+        if m is None:
+            raise DicvdError(f"{self.campaign}/{self.run}: no {name} in the store; record the run first: "
+                             f"dicvd acquire {self.campaign} {self.run} --camera ID --frames N")
         if m["status"] != "complete":
             raise DicvdError(f"{self.campaign}/{self.run}: stage {name!r} did not complete; "
                              f"rerun it (dicvd run {self.campaign} {self.run} --stage {name})")
@@ -247,7 +252,7 @@ class StageRunner:
         missing = set(sdef.upstream) - set(inputs)
         if missing:
             raise RuntimeError(f"flow wiring: stage {name!r} needs {sorted(missing)}")
-        if self.active is not None and name not in self.active:
+        if sdef.external or (self.active is not None and name not in self.active):
             return self.stored_ref(name)
         fp, source_fp, params = self.fingerprint(name, inputs)
         forced = name in self.force or any(r["stage"] in self.rerun for r in upstream_refs)

@@ -1,0 +1,66 @@
+"""acquire: frames from live GenICam cameras (Aravis) into the store, as the run's first stage.
+
+A live acquisition is not a computation that can be cached or repeated, and it must start the
+moment the engineer asks, so it runs in the ``dicvd acquire`` process itself rather than as a
+Prefect task (which would first wait for Prefect's local server). It publishes the ``acquire``
+stage through the same atomic stage write; in flows the stage is *external*: it is read from the
+store, never recomputed, and its fingerprint (unique per acquisition) feeds ingest's, so a new
+acquisition reruns everything downstream.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+import uuid
+from dataclasses import dataclass
+
+from storage.store import Store
+from tasks.stage import ProgressBars, library_versions, stage
+
+
+@dataclass(frozen=True)
+class AcquireParams:
+    """Recorded in the manifest; set on the `dicvd acquire` command line."""
+
+    chunk_frames: int = 16
+    compressor: str = "none"   # ≥300 MB/s sustained needs no compression on these machines
+
+
+@stage("acquire", version="1", params=AcquireParams, external=True)
+def acquire_stage(ctx):  # pragma: no cover -- external stages are never run by a flow
+    raise RuntimeError("the acquire stage is recorded by `dicvd acquire`, not computed")
+
+
+def record(store: Store, campaign: str, run: str, cameras: dict[str, str], config, n_frames=None,
+           seconds=None, params: AcquireParams = AcquireParams(), progress: bool = True):
+    """Acquire from ``cameras`` ({name: device id}) into the run's ``acquire`` stage.
+
+    Returns the AcquisitionSummary. Ctrl-C stops cleanly and keeps (publishes) what was acquired.
+    """
+    from dicvd.ingest.aravis import acquire
+    from storage.fingerprint import hash_json
+    from storage.frames import FrameStoreConfig
+
+    settings = {"cameras": cameras, "config": dataclasses.asdict(config), "n_frames": n_frames,
+                "seconds": seconds}
+    fingerprint = hash_json({"acquisition": uuid.uuid4().hex, "started": time.time(), **settings})
+    manifest = {"stage": "acquire", "version": "1", "fingerprint": fingerprint,
+                "params": dataclasses.asdict(params), "inputs": {}, "settings": settings,
+                "libraries": library_versions()}
+    bars = ProgressBars(f"{run}/acquire") if progress else None
+    with store.write_stage(campaign, run, "acquire", manifest) as out:
+        summary = acquire(cameras, out / "frames.zarr", n_frames=n_frames, seconds=seconds, config=config,
+                          progress=bars, store_config=FrameStoreConfig(params.chunk_frames, params.compressor))
+        doc = {"report": summary.report(), "ok": summary.ok, "stopped_by": summary.stopped_by,
+               "duration_s": summary.duration_s, "mb_per_s": summary.mb_per_s,
+               "cameras": {name: dataclasses.asdict(c) for name, c in summary.cameras.items()}}
+        (out / "acquisition.json").write_text(json.dumps(doc, indent=1, default=str))
+        (out / "summary.json").write_text(json.dumps(
+            {"frames": {n: c.frames_stored for n, c in summary.cameras.items()},
+             "dropped": {n: len(c.dropped_frame_ids) for n, c in summary.cameras.items()},
+             "incomplete": {n: len(c.incomplete_frame_ids) for n, c in summary.cameras.items()},
+             "stopped_by": summary.stopped_by, "ok": summary.ok}, indent=1))
+    if bars:
+        bars.close()
+    return summary

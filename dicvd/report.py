@@ -81,6 +81,7 @@ def frame_timing_figure(t_s_by_camera: dict, title: str = "frame intervals"):
             ax.plot(np.arange(1, len(t)), np.diff(t) * 1e3, ".", ms=2, label=cam)
     ax.set_xlabel("frame")
     ax.set_ylabel("interval (ms)")
+    ax.ticklabel_format(axis="y", useOffset=False)
     ax.set_title(title)
     ax.legend(loc="upper right")
     return fig

@@ -6,10 +6,11 @@
         │
     ingest ── frames.zarr, daq.parquet, reference/*.parquet
         │
+        ├── side-slip (measurements.sideslip):  track ── estimate ── compare (Correvit, INS, truth)
+        │
     report ── report.html per run
 
-Measurement stages (side-slip, slip ratio, terrain) go between ingest and report as they land;
-this file stays the readable DAG.
+Slip-ratio and terrain measurements join as further branches; this file stays the readable DAG.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from prefect import flow
 
 from tasks import register_all
 from storage.store import RIG_RUN, Store
-from tasks.stage import StageRunner, merged_params
+from tasks.stage import REGISTRY, StageRunner, merged_params
 
 register_all()
 
@@ -51,7 +52,12 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
     live = any("camera" in src for src in run_spec["frames"].values())
     frames = [runner("acquire")] if live else []   # live runs: recorded by `dicvd acquire`
     ingest = runner("ingest", *frames)
-    runner("report", ingest, calibration)
+    measured = []
+    if "sideslip" in run_spec.get("measurements", {}) and "track" in REGISTRY:
+        tracks = runner("track", ingest, calibration)
+        samples = runner("estimate", tracks, calibration)
+        measured.append(runner("compare", samples, ingest))
+    runner("report", ingest, calibration, *measured)
 
     return {**states, **runner.states}
 

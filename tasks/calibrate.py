@@ -24,6 +24,21 @@ class CalibrateParams:
     alpha: float = 0.0
 
 
+def _write_mount(ctx) -> dict:
+    """rig.json: the camera-to-vehicle mount every measurement uses (spec's rig.mount over the rig file's)."""
+    rig = ctx.spec
+    mount = {}
+    if "file" in rig:
+        from dicvd.rig import load_rig
+        m = load_rig(rig["file"]).mount
+        if m is not None:
+            mount = {"height_mm": float(m.height_mm), "rpy_deg": [float(a) for a in m.rpy_deg]}
+    mount.update(rig.get("mount", {}))
+    doc = {"mount": mount or None, "stereo_baseline_mm": rig.get("stereo_baseline_mm")}
+    (ctx.out / "rig.json").write_text(json.dumps(doc, indent=1))
+    return doc
+
+
 def _images(folder: str) -> list[Path]:
     files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXT)
     if not files:
@@ -41,13 +56,15 @@ def _sources(rig: dict) -> list[Path]:
     return out
 
 
-@stage("calibrate", version="2", params=CalibrateParams, sources=_sources, campaign_level=True)
+@stage("calibrate", version="3", params=CalibrateParams, sources=_sources, campaign_level=True,
+       spec_keys=("file", "calibration", "mount", "stereo_baseline_mm"))
 def calibrate(ctx) -> dict:
     """Calibration from target images, a calibration file, or the rig file's nominal K (in that order)."""
     from dicvd.calib import io as calib_io
     from dicvd.calib import report as calib_report
 
     rig, p = ctx.spec, ctx.params
+    _write_mount(ctx)
     cal = rig.get("calibration")
     if cal and "images" in cal:
         from dicvd.calib.mono import MonoParams, calibrate_mono_images

@@ -43,7 +43,8 @@ class _Linked:
     mb_per_s: float = float("nan")
 
 
-@stage("ingest", version="1", params=IngestParams, sources=_sources)
+@stage("ingest", version="1", params=IngestParams, sources=_sources,
+       spec_keys=("frames", "fps", "daq", "reference"))
 def ingest(ctx) -> dict:
     from dicvd.ingest.daq import read_daq, sync_frames
     from dicvd.ingest.images import ingest_frames, probe_source

@@ -27,7 +27,7 @@ def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
     return Section(f"Stage {name}", items=items)
 
 
-@stage("report", version="2", params=ReportParams, upstream=("ingest", "calibrate"))
+@stage("report", version="3", params=ReportParams, upstream=("ingest", "calibrate"))
 def report(ctx) -> dict:
     sections = []
     ingest_dir = ctx.input_dir("ingest")
@@ -58,7 +58,9 @@ def report(ctx) -> dict:
         sync = json.loads(sync_path.read_text())
         sections.append(Section("Trigger sync", text=sync["report"],
                                 items={k: v for k, v in sync.items() if k != "report"}))
-    for name in ("calibrate", "ingest"):
+    if "compare" in ctx.inputs:
+        sections += _sideslip_sections(ctx)
+    for name in [n for n in ("calibrate", "ingest", "track", "estimate", "compare") if n in ctx.inputs]:
         ref = ctx.inputs[name]
         manifest = ctx.store.manifest(ref["campaign"], ref["run"], name)
         sections.append(_stage_section(name, ref, manifest))
@@ -67,6 +69,23 @@ def report(ctx) -> dict:
     (ctx.out / "report.html").write_text(html)
     _prefect_artifact(ctx, sections)
     return {"report": "report.html", "sections": [s.heading for s in sections]}
+
+
+def _sideslip_sections(ctx) -> list[Section]:
+    d = ctx.input_dir("compare")
+    out = []
+    truth = d / "truth_errors.parquet"
+    if truth.exists():
+        out.append(Section("Side-slip: error against ground truth", tables=[read_table(truth)],
+                           text="simulated run: errors of each method against the exact motion"))
+    table = read_table(d / "table_5_1.parquet")
+    lags = read_table(d / "lags.parquet")
+    figs = [(d / f"{n}.png").read_bytes() for n in ("slip_speed", "comparison", "rates") if (d / f"{n}.png").exists()]
+    out.append(Section("Side-slip: comparison per set point (thesis table 5.1)", tables=[table, lags], figures=figs))
+    psd = [f.read_bytes() for f in sorted(d.glob("psd_*.png"))]
+    if psd:
+        out.append(Section("Side-slip: slip angle and vertical velocity PSD (thesis fig 5.14)", figures=psd))
+    return out
 
 
 def _prefect_artifact(ctx, sections) -> None:

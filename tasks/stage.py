@@ -29,7 +29,7 @@ from prefect import task
 from prefect.context import TaskRunContext
 
 from dicvd.errors import DicvdError
-from storage.fingerprint import canonical, stage_fingerprint, stat_fingerprint
+from storage.fingerprint import canonical, hash_json, stage_fingerprint, stat_fingerprint
 from storage.store import Store
 
 LIBRARIES = ("dicvd", "numpy", "opencv-python-headless", "open3d", "zarr", "pyarrow", "pandas",
@@ -66,6 +66,7 @@ class StageDef:
     sources: Callable[[dict], list[Path]] | None = None   # spec -> source files to fingerprint
     campaign_level: bool = False
     external: bool = False          # produced outside flows (live acquisition): read, never run
+    spec_keys: tuple[str, ...] = ()  # parts of the run's (or rig's) spec that shape the output
     task: Any = field(default=None, compare=False)
 
 
@@ -73,13 +74,13 @@ REGISTRY: dict[str, StageDef] = {}
 
 
 def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False,
-          external=False):
+          external=False, spec_keys=()):
     """Register a stage function (decorator)."""
     def register(fn):
         t = task(name=name, cache_key_fn=_cache_key, persist_result=True, result_serializer="json",
                  task_run_name=f"{name}-{{run}}", retries=0)(_execute)
         REGISTRY[name] = StageDef(name, str(version), fn, params, tuple(upstream), sources,
-                                  campaign_level, external, t)
+                                  campaign_level, external, tuple(spec_keys), t)
         return fn
     return register
 
@@ -227,9 +228,12 @@ class StageRunner:
         sdef = REGISTRY[name]
         params = parse_params(sdef, self.overrides.get(name, {}))
         source_fp = stat_fingerprint(sdef.sources(self.spec)) if sdef.sources else None
+        # the spec's say (channel maps, mount, methods...) counts like a parameter
+        spec_fp = hash_json({k: self.spec.get(k) for k in sdef.spec_keys}) if sdef.spec_keys else None
         fp = stage_fingerprint(name, sdef.version, params,
                                {**{k: v["fingerprint"] for k, v in inputs.items()},
-                                **({"source": source_fp} if source_fp else {})})
+                                **({"source": source_fp} if source_fp else {}),
+                                **({"spec": spec_fp} if spec_fp else {})})
         return fp, source_fp, params
 
     def stored_ref(self, name: str) -> dict:

@@ -27,6 +27,9 @@ import os
 from pathlib import Path
 
 from dicvd.errors import DicvdError
+# aravis imports PyGObject only when a camera is used, so importing it here costs nothing
+from dicvd.ingest.aravis import (AcquisitionSummary, CameraConfig, CameraInfo, CameraSummary, acquire,
+                                 list_cameras)
 from dicvd.ingest.daq import (DaqLog, FrameSync, MatchParams, TriggerParams, available_channels,
                               find_edges, match_frames, read_channels, read_daq, sync_frames,
                               unwrap_frame_ids)
@@ -87,6 +90,7 @@ def source_fingerprint(paths) -> str:
 
 
 __all__ = [
+    "AcquisitionSummary", "CameraConfig", "CameraInfo", "CameraSummary", "acquire", "list_cameras",
     "DaqLog", "FrameSync", "IngestSummary", "MatchParams", "ReferenceLog", "SourceInfo",
     "SyncParams", "SyncResult", "TriggerParams", "available_channels", "canonical_name", "convert",
     "find_edges", "ingest_frames", "ingest_images", "ingest_video", "list_images", "match_frames",

@@ -37,7 +37,7 @@ import struct
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -355,7 +355,11 @@ def timestamps_from_names(files, pattern: str, unit: str = "ns") -> np.ndarray:
 
 @dataclass(frozen=True)
 class IngestSummary:
-    """What one camera's ingest wrote."""
+    """What one camera's ingest wrote.
+
+    seconds, mb_per_s : decoding and writing (the sustained rate); probe_s : the validation pass
+    before it (headers; for non-AVI videos a decode pass to count frames).
+    """
 
     camera: str
     kind: str
@@ -365,6 +369,7 @@ class IngestSummary:
     dtype: str
     seconds: float
     mb_per_s: float
+    probe_s: float = 0.0
 
 
 def _iter_images(files, workers: int):
@@ -444,7 +449,9 @@ def ingest_frames(frames: Mapping[str, Mapping], frames_path, base_dir=None,
     """
     if not isinstance(frames, Mapping) or not frames:
         raise DicvdError("frames: give {camera: {images: FOLDER} | {video: FILE}}")
+    t_probe = time.perf_counter()
     infos = {cam: probe_source(src, base_dir, f"frames.{cam}") for cam, src in frames.items()}
+    probe_s = (time.perf_counter() - t_probe) / len(infos)
     counts = {cam: i.n_frames for cam, i in infos.items()}
     if len(set(counts.values())) > 1:
         raise DicvdError(f"frames: the cameras have different frame counts {counts}; a stereo pair "
@@ -469,8 +476,9 @@ def ingest_frames(frames: Mapping[str, Mapping], frames_path, base_dir=None,
     try:
         for cam, info in infos.items():
             written.append(cam)
-            out[cam] = _write(cam, info, frames_path, config, progress,
-                              None if t_daq_s is None else t_daq_s.get(cam), system_ns.get(cam), workers)
+            out[cam] = replace(_write(cam, info, frames_path, config, progress,
+                                      None if t_daq_s is None else t_daq_s.get(cam), system_ns.get(cam),
+                                      workers), probe_s=probe_s)
     except BaseException:
         _remove(frames_path, written, created)
         raise

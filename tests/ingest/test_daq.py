@@ -118,6 +118,26 @@ def test_time_units_and_mdf_channels_on_other_rasters(tmp_path):
     assert np.allclose(log.table.t_s, t) and len(log.edges_s) == 50
 
 
+def test_tdms_waveform_time_and_group_names(tmp_path):
+    from nptdms import ChannelObject, TdmsWriter
+    rate = 20_000.0
+    t = np.arange(4000) / rate
+    edges = synth.edge_times(20, hz=500.0)
+    props = {"wf_increment": 1 / rate, "wf_start_offset": 0.0, "unit_string": "V"}
+    with TdmsWriter(str(tmp_path / "wf.tdms")) as w:
+        w.write_segment([ChannelObject("fast", "trig", synth.ttl(t, edges, rise_s=2 / rate), properties=props),
+                         ChannelObject("fast", "v", np.full_like(t, 3.6), properties=props),
+                         ChannelObject("other", "v", np.zeros(10))])
+    log = read_daq({"file": str(tmp_path / "wf.tdms"), "time": {"channel": "@waveform", "unit": "s"},
+                    "trigger": {"channel": "fast/trig"},
+                    "channels": {"speed": {"channel": "fast/v", "unit": "km/h"}}})
+    assert np.allclose(log.table.t_s, t) and np.allclose(log.table.speed_m_s, 1.0)
+    assert np.max(np.abs(log.edges_s - edges)) < 0.2 / rate
+    with pytest.raises(DicvdError, match=r"'v' is in several groups; write it as group/channel"):
+        read_daq({"file": str(tmp_path / "wf.tdms"), "time": {"channel": "@waveform", "unit": "s"},
+                  "channels": {"speed": {"channel": "v", "unit": "km/h"}}})
+
+
 # -- frames <-> edges ---------------------------------------------------------------------
 
 def test_edges_map_to_frames_exactly(run):

@@ -176,3 +176,14 @@ def test_sim_command_writes_a_run_with_its_spec(tmp_path):
     assert r.exit_code == 2 and "n_frame" in r.output
     r = run_cli("sim", "nope", "--out", tmp_path / "u")
     assert r.exit_code == 2 and "no scenario 'nope'" in r.output
+
+
+def test_changed_channel_map_in_the_spec_reruns_ingest(prefect, tiny, store_root):
+    folder, _ = tiny
+    spec = spec_dict(folder)
+    assert run_cli("campaign", "run", write_spec(folder, spec), store=store_root).exit_code == 0
+    spec["runs"][0]["daq"]["channels"]["wheel_speed"]["unit"] = "rad/s"   # the logger's real unit
+    r = run_cli("campaign", "run", write_spec(folder, spec), store=store_root)
+    assert r.exit_code == 0 and "ingest       Completed" in r.output, r.output
+    daq = read_table(Store(store_root).run_dir("tiny", "run01") / "daq.parquet")
+    np.testing.assert_allclose(daq["wheel_speed_deg_s"], 300 * 180 / np.pi)

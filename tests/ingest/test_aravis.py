@@ -156,3 +156,27 @@ def test_bad_camera_and_settings_write_nothing(tmp_path, aravis):
     with pytest.raises(DicvdError, match=r"exposure_us=1.0 outside"):
         acquire("Fake_1", out, n_frames=5, config=CameraConfig(exposure_us=1.0))
     assert not out.exists()
+
+
+def test_writer_overrun_is_reported_not_silent(tmp_path, aravis, monkeypatch):
+    """A disk slower than the camera: frames beyond max_queue_mb are dropped *and reported*,
+    with placeholders in the store; the grabber never waits on the writer."""
+    import time as _time
+
+    import dicvd.ingest.aravis as arv
+    from storage.frames import FrameWriter
+
+    class SlowDisk(FrameWriter):
+        def append(self, frames, **meta):
+            _time.sleep(0.02)  # 50 frames/s at most
+            super().append(frames, **meta)
+
+    monkeypatch.setattr(arv, "FrameWriter", SlowDisk)
+    s = arv.acquire("Fake_1", tmp_path / "slow.zarr", n_frames=120,
+                    config=arv.CameraConfig(width_px=320, height_px=240, frame_rate_hz=400.0,
+                                            max_queue_mb=1.0))
+    c = s.cameras["left"]
+    assert c.frames_received == 120 and c.n_queue_overruns > 0 and not s.ok
+    assert len(c.dropped_frame_ids) == c.n_queue_overruns and c.n_underruns == 0
+    ids, status, _ = _check_accounting(s, tmp_path / "slow.zarr")
+    assert np.count_nonzero(status == 4) == c.n_queue_overruns and len(ids) == 120

@@ -274,8 +274,8 @@ def sim_cmd(scenario, out_dir, seed, sets):
 
 
 @main.command("acquire")
-@click.argument("campaign")
-@click.argument("run")
+@click.argument("campaign", required=False)
+@click.argument("run", required=False)
 @click.option("--camera", "cameras", multiple=True, metavar="ID",
               help="GenICam device id (twice for a stereo pair: left, then right); default: the spec's.")
 @click.option("--frames", "n_frames", type=int, default=None, help="Stop after this many frames per camera.")
@@ -303,6 +303,8 @@ def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, p
         for c in list_cameras(fake=True):
             click.echo(f"{c.device_id:<32} {c.vendor} {c.model} serial {c.serial} {c.address} ({c.protocol})")
         return
+    if not campaign or not run:
+        raise DicvdError("acquire: give CAMPAIGN and RUN (or --list to see the cameras)")
     check_name("campaign", campaign)
     check_name("run", run)
     if n_frames is None and seconds is None and not sys.stdin.isatty():

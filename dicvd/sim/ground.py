@@ -203,6 +203,14 @@ class _Lookup:
         self.ov = np.float32((cy - gy0) / step)
         self.inv = np.float32(1.0 / step)
 
+    def at(self, t, dxs, dys):
+        """h at the ray points t * d, with ``dxs, dys = d_x / step, d_y / step`` (2-D float32)."""
+        mu = t * dxs
+        mu += self.ou
+        mv = t * dys
+        mv += self.ov
+        return cv2.remap(self.grid, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
     def __call__(self, xl, yl):
         mu = xl * self.inv + self.ou
         mv = yl * self.inv + self.ov
@@ -265,14 +273,332 @@ def _check_pose(pose: Pose, surface: HeightField, dz: np.ndarray) -> None:
                          "tilt the camera towards the ground or narrow the field of view")
 
 
+#: intersection methods of :func:`intersect_surface`
+METHODS = ("fixed_point", "march")
+#: depth residual (mm) under which a fixed-point solution counts as converged
+_FP_TOL_MM = 1e-3
+#: most fixed-point (secant) iterations before the rays left over go to the march
+_FP_MAX_ITER = 12
+#: raster cells per side of a block of the slope-bound raster
+_SLOPE_BLOCK = 4
+#: image sub-samples per side (times the supersampling) of a cell of the first-hit certificate
+_CERT_CELL = 2
+#: the certificate asks the steepest possible downhill slope along a ray to stay under this
+#: share of the ray's own descent (margin for the 1/32-cell quantisation of cv2.remap)
+_CERT_MARGIN = 0.9
+
+
+class _Region:
+    """An assembled height raster under a footprint, with its range and (lazily) slope bounds."""
+
+    def __init__(self, grid: np.ndarray, gx0: float, gy0: float, step: float):
+        self.grid, self.gx0, self.gy0, self.step = grid, gx0, gy0, step
+        self.lo, self.hi = float(grid.min()), float(grid.max())
+        self.mean = float(grid.mean())
+        self._blocks: dict = {}
+
+    def slope_blocks(self, dilate: int) -> np.ndarray:
+        """(nby, nbx, 4) float32 bounds per block of ``_SLOPE_BLOCK`` cells, grown by ``dilate`` blocks.
+
+        Channels: the steepest fall of the bilinear surface towards +x, -x, +y, -y (max of
+        -dh/dx, dh/dx, -dh/dy, dh/dy over the block's cells). Within a raster cell the gradient of
+        the bilinear interpolant lies between the differences along the cell's edges, so these
+        bound it everywhere in the block; growing by one block also covers the cells at the block
+        seams.
+        """
+        out = self._blocks.get(dilate)
+        if out is not None:
+            return out
+        g = self.grid
+        B = _SLOPE_BLOCK
+        ny, nx = g.shape
+        nby, nbx = ny // B, nx // B
+        ex = np.zeros_like(g)
+        np.subtract(g[:, 1:], g[:, :-1], out=ex[:, :-1])
+        ey = np.zeros_like(g)
+        np.subtract(g[1:], g[:-1], out=ey[:-1])
+        kb = np.ones((B, B), np.uint8)
+        st = np.empty((nby, nbx, 4), np.float32)
+        st[..., 0] = cv2.erode(ex, kb, anchor=(0, 0))[:nby * B:B, :nbx * B:B]
+        st[..., 1] = cv2.dilate(ex, kb, anchor=(0, 0))[:nby * B:B, :nbx * B:B]
+        st[..., 2] = cv2.erode(ey, kb, anchor=(0, 0))[:nby * B:B, :nbx * B:B]
+        st[..., 3] = cv2.dilate(ey, kb, anchor=(0, 0))[:nby * B:B, :nbx * B:B]
+        st[..., 0] *= -1
+        st[..., 2] *= -1
+        st *= np.float32(1.0 / self.step)
+        k = 2 * int(dilate) + 1
+        out = cv2.dilate(st, np.ones((k, k), np.uint8), borderType=cv2.BORDER_REPLICATE)
+        self._blocks[dilate] = out
+        return out
+
+
+_regions: "OrderedDict[tuple, _Region]" = OrderedDict()
+_REGIONS_KEPT = 4  # a stereo pair's two footprints and their sub-poses, frame after frame
+
+
+def _region(surface: HeightField, step_mm: float, x0: float, y0: float, x1: float, y1: float) -> _Region:
+    """:func:`_raster_region`, remembering the last few assembled regions (sub-poses and stereo
+    partners of one frame, and frames that moved less than a tile, share one)."""
+    ext = _TILE * step_mm
+    key = (id(surface), step_mm, int(np.floor(x0 / ext)), int(np.floor(x1 / ext)), int(np.floor(y0 / ext)),
+           int(np.floor(y1 / ext)))
+    reg = _regions.get(key)
+    if reg is not None and _keepalive.get(id(surface)) is surface:
+        _regions.move_to_end(key)
+        return reg
+    grid, gx0, gy0 = _raster_region(surface, step_mm, x0, y0, x1, y1)
+    reg = _Region(grid, gx0, gy0, step_mm)
+    _regions[key] = reg
+    if len(_regions) > _REGIONS_KEPT:
+        _regions.popitem(last=False)
+    return reg
+
+
+@functools.lru_cache(maxsize=16)
+def _ray_spacing(camera: Camera, supersample: int) -> float:
+    """Largest change of a (z = 1) pixel ray between neighbouring samples of the ray grid."""
+    r = camera.ray_grid(supersample)
+    du = np.linalg.norm(np.diff(r, axis=1), axis=-1).max()
+    dv = np.linalg.norm(np.diff(r, axis=0), axis=-1).max()
+    return float(max(du, dv))
+
+
+class _Setup:
+    """Per-pose constants of a height-field intersection: rays, bracket, raster lookup."""
+
+    def __init__(self, camera: Camera, pose: Pose, surface: HeightField, supersample: int, d: np.ndarray):
+        self.d = d
+        dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
+        self.dx, self.dy, self.dz = dx, dy, dz
+        cx, cy, cz = (float(v) for v in pose.t_world_mm)
+        self.cz = np.float32(cz)
+        self.inv = (np.float32(-1.0) / dz).astype(np.float32)  # depth per mm of descent
+        lo, hi = surface.bounds_mm
+        hi = min(hi, cz - 1e-3)
+        # horizontal travel per mm of descent; every hit lies between the near and far planes
+        sx = dx * self.inv
+        sy = dy * self.inv
+        sx0, sx1, sy0, sy1 = float(sx.min()), float(sx.max()), float(sy.min()), float(sy.max())
+        fx0, fx1 = min((cz - lo) * sx0, (cz - hi) * sx0), max((cz - lo) * sx1, (cz - hi) * sx1)
+        fy0, fy1 = min((cz - lo) * sy0, (cz - hi) * sy0), max((cz - lo) * sy1, (cz - hi) * sy1)
+        gsd = (cz - hi) * float(np.median(self.inv[::4, ::4])) / camera.fx_px / supersample
+        step = float(2.0 ** np.round(np.log2(max(gsd, surface.raster_mm, 0.25))))
+        self.region = _region(surface, step, cx + fx0 - 2 * step, cy + fy0 - 2 * step,
+                              cx + fx1 + 2 * step, cy + fy1 + 2 * step)
+        self.cx, self.cy = cx, cy
+        self.lookup = _Lookup(self.region.grid, self.region.gx0, self.region.gy0, step, cx, cy)
+        self.dxs = dx * np.float32(1.0 / step)
+        self.dys = dy * np.float32(1.0 / step)
+        # the bracket from the heights actually present under the footprint
+        self.lo_l, self.hi_l = self.region.lo - 0.5, min(self.region.hi + 0.5, cz - 1e-3)
+        self.t_a = np.float32(cz - self.hi_l) * self.inv
+        self.t_b = np.float32(cz - self.lo_l) * self.inv
+        s_max = max(abs(sx0), abs(sx1)) + max(abs(sy0), abs(sy1))
+        travel = (self.hi_l - self.lo_l) * s_max
+        self.n_full = int(np.clip(np.ceil(travel / max(surface.feature_mm, step)), 1, 32))
+
+
+def _minmax2(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:
+    return float(min(a.min(), b.min())), float(max(a.max(), b.max()))
+
+
+def _fold(n: int, width: int = 1024) -> np.ndarray:
+    """Indices 0..n-1 padded (repeating the last) to a (rows, width) block: cv2.remap wants 2-D maps."""
+    rows = max(1, -(-n // width))
+    idx = np.empty(rows * width, np.intp)
+    idx[:n] = np.arange(n)
+    idx[n:] = max(n - 1, 0)
+    return idx.reshape(rows, width)
+
+
+def _fixed_point(s: _Setup, t: np.ndarray, tol: float = _FP_TOL_MM, max_iter: int = _FP_MAX_ITER):
+    """Solve t = (c_z - h(c + t d)) / (-d_z) per ray from the start ``t`` (secant-accelerated).
+
+    The plain iteration t <- T(t) converges where |grad h . d_xy / d_z| < 1; secant steps on
+    g(t) = T(t) - t converge faster, and also on steeper slopes. Full-frame steps until at most
+    an eighth of the rays are left (at most ``max_iter - 3``), then those rays are gathered and iterated alone with a safeguarded secant (the
+    sign-change bracket, starting from [t_a, t_b], is kept and bisected when a secant step
+    leaves it), which also settles the rays whose residual stalls on the 1/32-cell steps of
+    cv2.remap's interpolation. Returns (t, converged): |T(t) - t| <= tol or a sign change
+    within tol of t where converged.
+    """
+    lookup, cz = s.lookup, s.cz
+    dxs, dys, inv = s.dxs, s.dys, s.inv
+    t = np.array(t, dtype=np.float32)
+    np.fmax(t, s.t_a, out=t)
+    np.fmin(t, s.t_b, out=t)
+    tol32 = np.float32(tol)
+    # full frame: a fixed-point step, then secant steps until few rays are left
+    t_prev = g_prev = None
+    for k in range(max_iter):
+        g = lookup.at(t, dxs, dys)
+        np.subtract(cz, g, out=g)
+        g *= inv
+        g -= t
+        if k >= 1:
+            bad = np.flatnonzero(np.abs(g) > tol32)
+            if bad.size <= t.size // 8 or k >= max_iter - 3:
+                break
+        if g_prev is None:
+            t_new = t + g
+        else:
+            dg = g - g_prev
+            np.copyto(dg, np.float32(1e-30), where=dg == 0)
+            with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+                t_new = t - (t - t_prev) * g / dg
+        np.fmax(t_new, s.t_a, out=t_new)
+        np.fmin(t_new, s.t_b, out=t_new)
+        t_prev, g_prev, t = t, g, t_new
+    conv = np.ones(t.shape, bool)
+    if bad.size == 0:
+        return t, conv
+    t0, g0, t1, g1 = t_prev, g_prev, t, g
+    iters = max_iter - k
+    # the rest, gathered
+    n = bad.size
+    sel = bad[_fold(n)]
+    ga = [a.reshape(-1)[sel] for a in (dxs, dys, inv, s.t_a, s.t_b, t0, g0, t1, g1)]
+    cdxs, cdys, cinv, lo, hi, tp, gp, tc, gc = ga
+    # bracket: f(t_a) > 0 > f(t_b); tighten with the two iterates
+    for tt, gg in ((tp, gp), (tc, gc)):
+        np.copyto(lo, tt, where=(gg > 0) & (tt > lo))
+        np.copyto(hi, tt, where=(gg < 0) & (tt < hi))
+    done = np.abs(gc) <= tol32
+    for _ in range(iters):
+        dg = gc - gp
+        np.copyto(dg, np.float32(1e-30), where=dg == 0)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            tn = tc - (tc - tp) * gc / dg
+        # outside the bracket (or not finite): bisect
+        out = ~((tn > lo) & (tn < hi))
+        np.copyto(tn, np.float32(0.5) * (lo + hi), where=out)
+        np.copyto(tn, tc, where=done)
+        gn = lookup.at(tn, cdxs, cdys)
+        np.subtract(cz, gn, out=gn)
+        gn *= cinv
+        gn -= tn
+        np.copyto(lo, tn, where=gn > 0)
+        np.copyto(hi, tn, where=gn < 0)
+        tp, gp, tc, gc = tc, gc, tn, gn
+        done = (np.abs(gc) <= tol32) | (hi - lo <= tol32)
+        if done.all():
+            break
+    out = t1.reshape(-1)
+    out[bad] = tc.reshape(-1)[:n]
+    conv.reshape(-1)[bad] = done.reshape(-1)[:n]
+    return t1, conv
+
+
+def _pool_max(a: np.ndarray, c: int) -> np.ndarray:
+    """Max over c x c cells of a 2-D float32 array (edge cells partial)."""
+    return cv2.dilate(a, np.ones((c, c), np.uint8), anchor=(0, 0))[::c, ::c]
+
+
+def _first_hit_certified(s: _Setup, camera: Camera, supersample: int, t: np.ndarray) -> np.ndarray:
+    """Rays whose root ``t`` is surely their first crossing of the surface (bool, like t).
+
+    f(t') = c_z + t' d_z - h(c + t' d) falls strictly on [t_a, t] -- so the ray is above the
+    surface before t and t is its first hit -- if the steepest fall of the surface along the
+    ray's horizontal direction stays below the ray's own descent. The bound is taken from the
+    block slope raster along the path of each cell of the image (centre ray, samples a block
+    apart; the blocks are grown to cover the other rays of the cell and the gaps between
+    samples). Rays where this fails (near paving joint walls seen obliquely, occlusions) are not
+    certified and go to the march.
+    """
+    reg = s.region
+    c = _CERT_CELL * int(supersample)
+    H, W = t.shape
+    # centre ray of each cell; the other rays of the cell differ by at most c * spacing per component
+    iy = np.minimum(np.arange(0, H, c) + c // 2, H - 1)
+    ix = np.minimum(np.arange(0, W, c) + c // 2, W - 1)
+    margin = np.float32(c * _ray_spacing(camera, supersample))
+    dcx = np.ascontiguousarray(s.dx[iy][:, ix])
+    dcy = np.ascontiguousarray(s.dy[iy][:, ix])
+    ax_p = np.maximum(dcx, 0) + margin
+    ax_n = np.maximum(-dcx, 0) + margin
+    ay_p = np.maximum(dcy, 0) + margin
+    ay_n = np.maximum(-dcy, 0) + margin
+    descent = -s.dz[iy][:, ix] - margin       # least steep descent of the cell's rays (per unit t)
+    t_end = _pool_max(t, c)
+    t_start = (s.cz - np.float32(s.hi_l)) / (descent + 2 * margin)
+    block_mm = _SLOPE_BLOCK * reg.step
+    path = (t_end - t_start) * np.hypot(dcx, dcy)
+    n_samp = int(np.clip(np.ceil(float(path.max()) / block_mm), 0, 256)) + 1
+    # distance from a cell ray's path to the nearest centre-ray sample
+    r_mm = float(t_end.max()) * float(margin) * 2 + 0.5 * block_mm
+    blocks = reg.slope_blocks(int(np.ceil(r_mm / block_mm)))
+    nby, nbx = blocks.shape[:2]
+    ox, oy = (s.cx - reg.gx0) / block_mm, (s.cy - reg.gy0) / block_mm
+    bound = np.zeros(ax_p.shape + (4,), np.float32)
+    for k in range(n_samp):
+        tk = t_start + (t_end - t_start) * np.float32(k / max(n_samp - 1, 1))
+        bi = np.clip(np.floor(tk * dcx / block_mm + ox), 0, nbx - 1).astype(np.intp)
+        bj = np.clip(np.floor(tk * dcy / block_mm + oy), 0, nby - 1).astype(np.intp)
+        np.maximum(bound, blocks[bj, bi], out=bound)
+    fall = bound[..., 0] * ax_p + bound[..., 1] * ax_n + bound[..., 2] * ay_p + bound[..., 3] * ay_n
+    ok = fall < np.float32(_CERT_MARGIN) * descent
+    return np.repeat(np.repeat(ok, c, axis=0), c, axis=1)[:H, :W]
+
+
+def _march_rays(s: _Setup, t: np.ndarray, flat_idx: np.ndarray) -> None:
+    """Redo the rays ``flat_idx`` (into t, in place) with the full-bracket march."""
+    n = flat_idx.size
+    width = 1024
+    rows = -(-n // width)
+    idx = np.empty(rows * width, np.intp)
+    idx[:n] = flat_idx
+    idx[n:] = flat_idx[-1]
+    sub = [np.ascontiguousarray(a.reshape(-1)[idx].reshape(rows, width)) for a in (s.dx, s.dy, s.dz, s.t_a, s.t_b)]
+    tm, _ = _march(s.lookup, s.cz, *sub, s.n_full, 5)
+    t.reshape(-1)[flat_idx] = tm.reshape(-1)[:n]
+
+
 def intersect_surface(camera: Camera, pose: Pose, surface: HeightField, supersample: int = 1,
-                      seed_depth_mm: np.ndarray | None = None):
+                      seed_depth_mm: np.ndarray | None = None, *, method: str = "fixed_point",
+                      stats: dict | None = None):
     """Depth Z (mm, camera frame) where each sub-pixel ray first meets the surface.
 
     Returns ``(depth (H*s, W*s) float32, world_rays (H*s, W*s, 3) float32, lookup)``; a hit
     point is ``pose.t_world_mm + depth * world_ray``. ``seed_depth_mm`` (a coarser solution,
-    e.g. at s = 1) narrows the search.
+    e.g. at s = 1) is a starting point (``"fixed_point"``) or narrows the search (``"march"``).
+
+    ``method="fixed_point"`` (default) starts from the seed or the plane at the raster's mean
+    height and iterates t <- (c_z - h(c + t d)) / (-d_z) with secant steps, h read from the
+    height raster by ``cv2.remap``; rays that do not converge to 1e-3 mm, and rays for which a
+    slope bound along the ray cannot prove the root is the *first* crossing (oblique views of
+    steep paving joint walls, occlusions), are redone by the march. ``method="march"`` marches
+    every ray (the original, slower path). ``stats``, if given, receives the share of marched
+    rays and the iteration count.
     """
+    if method not in METHODS:
+        raise DicvdError(f"intersect_surface: method must be one of {METHODS}, got {method!r}")
+    if method == "march":
+        return _intersect_march(camera, pose, surface, supersample, seed_depth_mm)
+    d = _world_rays(camera, pose, supersample)
+    dz = d[..., 2]
+    _check_pose(pose, surface, dz)
+    if isinstance(surface, Flat):
+        t = (np.float32(surface.z_mm - float(pose.t_world_mm[2])) / dz).astype(np.float32)
+        return t, d, None
+    s = _Setup(camera, pose, surface, supersample, d)
+    if seed_depth_mm is not None:
+        t0 = cv2.resize(seed_depth_mm.astype(np.float32), (dz.shape[1], dz.shape[0]), interpolation=cv2.INTER_LINEAR)
+    else:
+        t0 = np.float32(float(s.cz) - s.region.mean) * s.inv
+    t, conv = _fixed_point(s, t0)
+    good = conv & _first_hit_certified(s, camera, supersample, t)
+    bad = np.flatnonzero(~good)
+    if bad.size:
+        _march_rays(s, t, bad)
+    if stats is not None:
+        stats["marched"] = bad.size / t.size
+    return t, d, s.lookup
+
+
+def _intersect_march(camera: Camera, pose: Pose, surface: HeightField, supersample: int = 1,
+                     seed_depth_mm: np.ndarray | None = None):
+    """The original intersection (``method="march"``): a fixed-step march over the whole bracket
+    for every ray, then Illinois regula falsi; kept as the reference and the benchmark baseline."""
     d = _world_rays(camera, pose, supersample)
     dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
     _check_pose(pose, surface, dz)
@@ -362,10 +688,11 @@ def _finish(radiance: np.ndarray, imaging: Imaging, gain: float, rng: np.random.
     return out.astype(np.uint8 if imaging.bit_depth == 8 else np.uint16)
 
 
-def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None):
-    """Radiance at the supersampled grid (float32) and the depth there."""
+def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None, method="fixed_point", hit=None):
+    """Radiance at the supersampled grid (float32); ``hit`` reuses an intersection already made."""
     ss = imaging.supersample
-    t, d, lookup = intersect_surface(camera, pose, surface, ss, seed_depth_mm=seed_depth)
+    t, d, lookup = hit if hit is not None else intersect_surface(camera, pose, surface, ss, seed_depth_mm=seed_depth,
+                                                                 method=method)
     xl = t * d[..., 0]
     yl = t * d[..., 1]
     gsd = float(np.median(t)) / camera.fx_px / ss
@@ -378,7 +705,8 @@ def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None):
 
 
 def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
-                  imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0) -> GroundFrame:
+                  imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0,
+                  method: str = "fixed_point") -> GroundFrame:
     """Render one ground-camera frame.
 
     Parameters
@@ -397,11 +725,16 @@ def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightFi
         Frame gain (illumination drift: pass :func:`drift_gain` of the frame time).
     seed : int
         Seed of the noise; the same inputs and seed give the same image bit for bit.
+    method : str
+        Ray-surface intersection of height fields (see :func:`intersect_surface`):
+        ``"fixed_point"`` (default) or ``"march"`` (the original, slower reference).
 
     Returns
     -------
     GroundFrame
     """
+    if method not in METHODS:
+        raise DicvdError(f"render_ground: method must be one of {METHODS}, got {method!r}")
     poses = [pose] if isinstance(pose, Pose) else list(pose)
     if not poses:
         raise DicvdError("render_ground: pose sequence is empty")
@@ -410,11 +743,14 @@ def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightFi
     ss = imaging.supersample
     mid = poses[len(poses) // 2]
     # truth at pixel centres for the mid-exposure pose (also seeds the supersampled search)
-    depth_mid, d_mid, _ = intersect_surface(camera, mid, surface, 1)
+    hit_mid = intersect_surface(camera, mid, surface, 1, method=method)
+    depth_mid, d_mid, _ = hit_mid
     acc = None
     for p in poses:
         seed_depth = depth_mid if p is mid else None
-        rad = _sample_pose(camera, p, surface, texture, imaging, seed_depth)
+        # at s = 1 the mid pose's samples are the truth rays themselves (the march redoes them)
+        hit = hit_mid if (p is mid and ss == 1 and method != "march") else None
+        rad = _sample_pose(camera, p, surface, texture, imaging, seed_depth, method, hit)
         acc = rad if acc is None else acc + rad
     acc /= np.float32(len(poses))
     vig = _vignette(camera, ss, imaging.vignetting)
@@ -430,13 +766,16 @@ def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightFi
 
 
 def render_stereo(rig: StereoRig, left_pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
-                  imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0) -> tuple[GroundFrame, GroundFrame]:
+                  imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0,
+                  method: str = "fixed_point") -> tuple[GroundFrame, GroundFrame]:
     """Render a synchronised stereo pair (left pose given; right pose from the rig).
 
     The two sensors get independent noise (seeds derived from ``seed``).
     """
     lp = [left_pose] if isinstance(left_pose, Pose) else list(left_pose)
     rp = [rig.right_pose(p) for p in lp]
-    left = render_ground(rig.left, lp, surface, texture, imaging=imaging, gain=gain, seed=int(seed) * 2 + 0)
-    right = render_ground(rig.right, rp, surface, texture, imaging=imaging, gain=gain, seed=int(seed) * 2 + 1)
+    left = render_ground(rig.left, lp, surface, texture, imaging=imaging, gain=gain, seed=int(seed) * 2 + 0,
+                        method=method)
+    right = render_ground(rig.right, rp, surface, texture, imaging=imaging, gain=gain, seed=int(seed) * 2 + 1,
+                         method=method)
     return left, right

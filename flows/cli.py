@@ -28,6 +28,12 @@ def _store(ctx_obj, spec: dict | None = None):
     return store
 
 
+def _announce_prefect() -> None:
+    if not os.environ.get("PREFECT_API_URL"):
+        click.echo("starting Prefect in local mode (a temporary server: 8-25 s; export PREFECT_API_URL "
+                   "to use a running one)", err=True)
+
+
 def _fmt_bytes(n: int) -> str:
     for unit in ("B", "kB", "MB", "GB", "TB"):
         if n < 1000 or unit == "TB":
@@ -103,6 +109,7 @@ def run_cmd(obj, campaign, run, stage_name, force, sets):
     parsed = _sets(spec, sets)
     force_list = [stage_name] if (force and stage_name) else (sorted(REGISTRY) if force else [])
     from flows.run import run_flow
+    _announce_prefect()
     t0 = time.perf_counter()
     states = run_flow(str(store.root), spec, run, sets=parsed, force=force_list,
                       start_at=stage_name)
@@ -138,6 +145,7 @@ def campaign_run(obj, spec_path, runs, force, sets):
     parsed = _sets(spec, sets)
     store.save_spec(spec)
     from flows.campaign import campaign_flow
+    _announce_prefect()
     t0 = time.perf_counter()
     states = campaign_flow(str(store.root), spec, sets=parsed,
                            force=sorted(REGISTRY) if "all" in force else list(force),

@@ -114,6 +114,11 @@ def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: 
                     duration_s=time.perf_counter() - t0)
 
 
+def progress_enabled() -> bool:
+    env = os.environ.get("DICVD_PROGRESS")
+    return env == "1" or (env is None and sys.stderr.isatty())
+
+
 class ProgressBars:
     """``progress(label, done, total)`` callback for stages: one tqdm bar per label on stderr.
 
@@ -123,8 +128,7 @@ class ProgressBars:
     def __init__(self, prefix: str):
         self.prefix = prefix
         self.bars: dict = {}
-        env = os.environ.get("DICVD_PROGRESS")
-        self.enabled = env == "1" or (env is None and sys.stderr.isatty())
+        self.enabled = progress_enabled()
 
     def __call__(self, label: str, done: int, total: int | None = None) -> None:
         if not self.enabled:
@@ -261,12 +265,16 @@ class StageRunner:
         fp, source_fp, params = self.fingerprint(name, inputs)
         forced = name in self.force or any(r["stage"] in self.rerun for r in upstream_refs)
         refresh = forced or not self.store.is_current(self.campaign, self.run, name, fp)
+        t0 = time.perf_counter()
         t = sdef.task.with_options(refresh_cache=refresh,
                                    result_storage=self.store.prefect_home() / "results")
         state = t(stage_name=name, store_root=str(self.store.root), campaign=self.campaign,
                   run=self.run, params=dataclasses.asdict(params), inputs=inputs, spec=self.spec,
                   fingerprint=fp, source_fp=source_fp, return_state=True)
         self.states[name] = state.name
+        if progress_enabled():
+            took = "" if state.name == "Cached" else f" in {time.perf_counter() - t0:.1f} s"
+            print(f"  {self.run:<14} {name:<11} {state.name}{took}", file=sys.stderr, flush=True)
         ref = state.result()  # re-raises a failed stage's exception (DicvdError with its message)
         if state.name != "Cached":
             self.rerun.add(name)

@@ -60,16 +60,36 @@ def flag_outlier_views(per_view_rms_px, rms_px: float | None = None, *, k_mad: f
     return statistical & (e > med + min_excess_px)
 
 
-def coverage(image_points_px, image_size_px: tuple[int, int], grid: tuple[int, int] = (8, 6)) -> dict:
-    """How much of the image the target points cover.
+CORNER_NAMES = ("top-left", "top-right", "bottom-left", "bottom-right")
 
-    Returns ``hull_fraction`` (convex hull of all points / image area) and ``cells_fraction``
-    (share of ``grid`` = (cols, rows) cells holding a point) plus the occupancy ``cells``.
+
+def coverage(image_points_px, image_size_px: tuple[int, int], grid: tuple[int, int] = (8, 6), *,
+             corner_tol: float = 0.06, centre_px=None) -> dict:
+    """How much of the image the target points cover, and whether they reach the image corners.
+
+    Returns ``hull_fraction`` (convex hull of all points / image area), ``cells_fraction``
+    (share of ``grid`` = (cols, rows) cells holding a point) and the occupancy ``cells``, plus
+    the corner check: ``corner_gaps_px`` (per image corner, the distance to the nearest point),
+    ``corner_radius_px`` (per corner, its distance from ``centre_px``, default the image centre)
+    and ``reached_radius_px`` (per corner, the largest distance from the centre of a point in
+    that corner's quadrant: beyond it the distortion polynomial is extrapolated),
+    ``corners_covered`` (every gap within ``corner_tol`` x the image diagonal, 48 px for
+    640 x 480) and ``message`` (empty when covered, else which corners and what to do).
     """
     pts = np.asarray(image_points_px, np.float32).reshape(-1, 2)
     w, h = image_size_px
+    corners = np.array([[0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0], [w - 1.0, h - 1.0]])
+    c = np.array([(w - 1) / 2.0, (h - 1) / 2.0]) if centre_px is None else np.asarray(centre_px, float).ravel()[:2]
+    tol = float(corner_tol) * float(np.hypot(w, h))
+    corner_r = np.linalg.norm(corners - c, axis=1)
     if len(pts) < 3:
-        return {"hull_fraction": 0.0, "cells_fraction": 0.0, "cells": np.zeros(grid[::-1], int).tolist()}
+        names = ", ".join(CORNER_NAMES)
+        return {"hull_fraction": 0.0, "cells_fraction": 0.0, "cells": np.zeros(grid[::-1], int).tolist(),
+                "corner_gaps_px": {n: float("inf") for n in CORNER_NAMES},
+                "corner_radius_px": {n: float(r) for n, r in zip(CORNER_NAMES, corner_r)},
+                "reached_radius_px": {n: 0.0 for n in CORNER_NAMES}, "corner_tol_px": tol,
+                "corners_covered": False,
+                "message": f"image corners not covered ({names}): too few target points to calibrate"}
     hull = cv2.convexHull(pts)
     hull_frac = float(cv2.contourArea(hull)) / float(w * h)
     gx, gy = grid
@@ -77,7 +97,27 @@ def coverage(image_points_px, image_size_px: tuple[int, int], grid: tuple[int, i
     cy = np.clip((pts[:, 1] / h * gy).astype(int), 0, gy - 1)
     cells = np.zeros((gy, gx), int)
     np.add.at(cells, (cy, cx), 1)
-    return {"hull_fraction": hull_frac, "cells_fraction": float((cells > 0).mean()), "cells": cells.tolist()}
+    p = pts.astype(float)
+    gaps = np.linalg.norm(corners[:, None, :] - p[None, :, :], axis=2).min(axis=1)
+    rad = np.linalg.norm(p - c, axis=1)
+    reached = []
+    for k in range(4):
+        sx, sy = np.sign(corners[k] - c)
+        quad = ((p[:, 0] - c[0]) * sx >= 0) & ((p[:, 1] - c[1]) * sy >= 0)
+        reached.append(float(rad[quad].max()) if quad.any() else 0.0)
+    bad = [k for k in range(4) if gaps[k] > tol]
+    msg = ""
+    if bad:
+        parts = [f"{CORNER_NAMES[k]} (nearest point {gaps[k]:.0f} px away; distortion extrapolated beyond "
+                 f"r = {reached[k]:.0f} px, the corner is at r = {corner_r[k]:.0f} px)" for k in bad]
+        msg = ("image corners not covered: " + "; ".join(parts)
+               + f". Add views with the whole target tilted 30-45 deg and reaching within {tol:.0f} px of "
+               "these corners (a smaller board, or the board further away, fits closer to a corner).")
+    return {"hull_fraction": hull_frac, "cells_fraction": float((cells > 0).mean()), "cells": cells.tolist(),
+            "corner_gaps_px": {n: float(g) for n, g in zip(CORNER_NAMES, gaps)},
+            "corner_radius_px": {n: float(r) for n, r in zip(CORNER_NAMES, corner_r)},
+            "reached_radius_px": {n: r for n, r in zip(CORNER_NAMES, reached)}, "corner_tol_px": tol,
+            "corners_covered": not bad, "message": msg}
 
 
 def epipolar_errors(stereo: "StereoCalibration", left_px=None, right_px=None) -> dict:
@@ -115,8 +155,7 @@ def quality_report(cal: "Calibration") -> dict:
     """
     pve = np.asarray(cal.per_view_rms_px, float)
     bad = flag_outlier_views(pve, cal.rms_px)
-    cov = coverage(cal.image_points_px, cal.image_size_px) if len(cal.image_points_px) else \
-        {"hull_fraction": 0.0, "cells_fraction": 0.0, "cells": []}
+    cov = coverage(cal.image_points_px, cal.image_size_px, centre_px=np.asarray(cal.K)[:2, 2])
     return {
         "n_views": cal.n_views,
         "rms_px": float(cal.rms_px),

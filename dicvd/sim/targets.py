@@ -3,9 +3,9 @@
 Images are rendered by inverse mapping, so lens distortion is exact: every output sub-pixel
 sample is turned into its ray with the camera's distortion model inverted
 (:meth:`dicvd.sim.camera.Camera.ray_grid`, cached per camera), the ray is intersected with
-the target plane, and the target pattern is evaluated at the hit point; ``supersample`` x
-``supersample`` samples per pixel are averaged (box-filter anti-aliasing), then an optional
-Gaussian blur (lens PSF) and Gaussian noise are added. Everything is seeded: the same call
+the target plane, and the target pattern is evaluated at the hit point; an optional
+Gaussian blur (lens PSF) is applied to the sub-samples, ``supersample`` x ``supersample`` of them
+are averaged per pixel (pixel integration), then Gaussian noise is added. Everything is seeded: the same call
 gives the same bytes.
 
 Target frame: the object points of :func:`dicvd.calib.targets.object_points` (Z = 0, mm);
@@ -31,8 +31,11 @@ from dicvd.errors import DicvdError
 from dicvd.sim.camera import Camera, StereoRig
 
 __all__ = ["TargetLook", "TargetViews", "StereoTargetViews", "target_pattern", "target_extent_mm",
-           "render_target", "random_target_poses", "simulate_mono_views", "simulate_stereo_views",
-           "default_target_camera", "default_target_rig", "project_target"]
+           "render_target", "random_target_poses", "coverage_target_poses", "simulate_mono_views",
+           "simulate_stereo_views", "default_target_camera", "default_target_rig", "project_target",
+           "corner_gaps_px", "POSE_PLANS"]
+
+POSE_PLANS = ("random", "coverage")
 
 
 @dataclass(frozen=True)
@@ -162,9 +165,12 @@ def render_target(target: TargetSpec, camera: Camera, rvec, tvec, *, supersample
     grey = np.where(valid, grey, np.float32(look.background))
     h, w = camera.height_px, camera.width_px
     s = int(supersample)
-    img = grey.reshape(h, s, w, s).mean(axis=(1, 3), dtype=np.float64)
     if blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), blur_sigma_px)
+        # The lens PSF acts on the optical image, before the pixels integrate it: blurring the
+        # sub-samples (then box-averaging them) smooths the s x s point-sampled edges, whose
+        # 1/s px steps would otherwise remain as a ~0.06 px "pixel-locking" of chessboard corners.
+        grey = cv2.GaussianBlur(np.ascontiguousarray(grey, np.float32), (0, 0), blur_sigma_px * s)
+    img = grey.reshape(h, s, w, s).mean(axis=(1, 3), dtype=np.float64)
     if noise_sigma > 0:
         if rng is None:
             raise DicvdError("render_target: pass rng=np.random.default_rng(seed) when noise_sigma > 0")
@@ -294,30 +300,250 @@ def _push_to_edge(target, camera, R, t, angle, rig, look, margin_px) -> np.ndarr
     return t + lo * d
 
 
+# -- coverage view plan ----------------------------------------------------------------------------
+
+_CORNERS = ((-1.0, -1.0), (1.0, -1.0), (-1.0, 1.0), (1.0, 1.0))  # (sx, sy): top-left, top-right, ...
+
+
+def _corner_px(camera: Camera, sx: float, sy: float) -> np.ndarray:
+    return np.array([0.0 if sx < 0 else camera.width_px - 1.0, 0.0 if sy < 0 else camera.height_px - 1.0])
+
+
+def corner_gaps_px(points_px, image_size_px: tuple[int, int]) -> np.ndarray:
+    """Distance (px) from each image corner (top-left, top-right, bottom-left, bottom-right) to the nearest point."""
+    pts = np.asarray(points_px, float).reshape(-1, 2)
+    w, h = image_size_px
+    corners = np.array([[0.0, 0.0], [w - 1.0, 0.0], [0.0, h - 1.0], [w - 1.0, h - 1.0]])
+    if len(pts) == 0:
+        return np.full(4, np.inf)
+    return np.linalg.norm(corners[:, None, :] - pts[None, :, :], axis=2).min(axis=1)
+
+
+def _clean_in(target, camera, R, t, look, margin_px) -> bool:
+    """The board is fully in view, or no pattern point is near the image border (no half-cut circle/corner).
+
+    A view planned for one camera of a rig may show the board partly in the other camera; a
+    circle cut by the image border still makes a blob with a biased centre, so a detector that
+    happens to find the grid would feed a wrong point into that camera's calibration.
+    """
+    if _fits(target, camera, R, t, look, margin_px):
+        return True
+    pts = object_points(target).astype(float) @ R.T + t
+    if np.any(pts[:, 2] <= 10.0):
+        return True  # the board reaches behind the camera: it is far from this camera's view
+    xn = pts[:, :2] / pts[:, 2:3]
+    seen = np.hypot(xn[:, 0], xn[:, 1]) <= 1.25 * _corner_radius(camera)
+    if not seen.any():
+        return True
+    uv = camera.project(pts[seen])
+    band = 1.5 * float(target.square_mm) * camera.fx_px / float(np.median(pts[seen, 2]))
+    w, h = camera.width_px - 1, camera.height_px - 1
+    inside_x = (uv[:, 0] > -band) & (uv[:, 0] < w + band)
+    inside_y = (uv[:, 1] > -band) & (uv[:, 1] < h + band)
+    near_x = inside_y & ((np.abs(uv[:, 0]) < band) | (np.abs(uv[:, 0] - w) < band))
+    near_y = inside_x & ((np.abs(uv[:, 1]) < band) | (np.abs(uv[:, 1] - h) < band))
+    return not bool(np.any(near_x | near_y))
+
+
+def _slide(ok, t: np.ndarray, d: np.ndarray, steps: int = 16) -> np.ndarray:
+    """Move ``t`` along unit ``d`` to the last position where ``ok`` holds (``ok(t)`` assumed true)."""
+    lo, hi = 0.0, float(t[2])
+    if ok(t + hi * d):
+        return t + hi * d
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if ok(t + mid * d) else (lo, mid)
+    return t + lo * d
+
+
+def _wedge(ok, t: np.ndarray, sx: float, sy: float, camera: Camera, rounds: int = 3) -> np.ndarray:
+    """Push the board into image corner (sx, sy): along the diagonal, then sideways and up/down, repeated."""
+    diag = np.array([sx * camera.width_px, sy * camera.height_px, 0.0])
+    diag /= np.linalg.norm(diag)
+    for _ in range(rounds):
+        t = _slide(ok, t, diag)
+        t = _slide(ok, t, np.array([sx, 0.0, 0.0]))
+        t = _slide(ok, t, np.array([0.0, sy, 0.0]))
+    return t
+
+
+def _tilted(rng, tilt_deg, max_roll_deg) -> np.ndarray:
+    """Rotation tilted by ``tilt_deg`` (range) about an oblique in-plane axis, rolled up to ``max_roll_deg``.
+
+    The tilt axis is 20-70 deg off the camera x axis in a random quadrant, so every board is tilted
+    about both the x and the y axis (a 45 deg tilt about the diagonal is ~32 deg about each).
+    """
+    theta = np.radians(rng.uniform(*tilt_deg))
+    phi = np.radians(rng.uniform(20.0, 70.0) + 90.0 * rng.integers(4))
+    Rt, _ = cv2.Rodrigues(theta * np.array([np.cos(phi), np.sin(phi), 0.0]))
+    return Rt @ _rot(0.0, 0.0, np.radians(rng.uniform(-max_roll_deg, max_roll_deg)))
+
+
+def coverage_target_poses(target: TargetSpec, camera: Camera, n: int, rng: np.random.Generator, *,
+                          rig: StereoRig | None = None, fill_range: tuple[float, float] = (0.3, 0.6),
+                          tilt_deg: tuple[float, float] = (30.0, 45.0), max_roll_deg: float = 10.0,
+                          corner_share: float = 0.6, candidates: int = 10, margin_px: float = 4.0,
+                          look: TargetLook = TargetLook()) -> tuple[np.ndarray, np.ndarray]:
+    """A test engineer's calibration view plan (rvecs, tvecs, each (n, 3)), the whole board in view.
+
+    Every board is tilted by 30-45 deg (``tilt_deg``) about an oblique axis, i.e. about both the
+    camera x and y axes (tilt makes focal length observable; beyond ~45 deg OpenCV's circle-grid
+    finder starts to fail), and rolled a little in plane (``max_roll_deg``, so the grid numbering
+    stays unambiguous); board sizes in the image (``fill_range``, board width / image width) are
+    spread evenly over the plan, i.e. several distances.
+
+    - ``corner_share`` of the views (a multiple of 4, per camera) are **corner views**: for each
+      image corner in turn the board is wedged into it (slid along the diagonal, then sideways and
+      up/down, until its outline touches the border ``margin_px`` away) and, of ``candidates``
+      random tilts, the one whose nearest target point comes closest to the image corner is kept.
+      The polynomial distortion model is only constrained where there are points, so these views
+      are what makes the distortion field right over the whole image, corners included.
+    - The rest are **edge views** (slid to the middle of each image edge in turn) and a few
+      **centre views** at the near end of ``fill_range``.
+
+    With ``rig`` both cameras get their own corner views (the board fully visible in that camera;
+    in the other camera fully visible too, or clear of the image border so no cut circle can be
+    detected) and the edge and centre views have the board fully visible in both cameras (the
+    pairs the extrinsics come from).
+    """
+    if n < 4:
+        raise DicvdError(f"coverage_target_poses: the coverage plan needs at least 4 views, got {n}")
+    cams = [("left", camera)] if rig is None else [("left", rig.left), ("right", rig.right)]
+    x0, x1, y0, y1 = target_extent_mm(target, look)
+    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
+    width_mm = x1 - x0
+    obj = object_points(target).astype(float)
+
+    def to_left(side, R, t):
+        if side == "left":
+            return R, t
+        return rig.R.T @ R, rig.R.T @ (t - rig.t_mm)
+
+    def ok_factory(side, R, both):
+        cam = dict(cams)[side]
+
+        def ok(t):
+            if not _fits(target, cam, R, t, look, margin_px):
+                return False
+            if rig is None:
+                return True
+            Rl, tl = to_left(side, R, t)
+            Ro, to = (rig.R @ Rl, rig.R @ tl + rig.t_mm) if side == "left" else (Rl, tl)
+            other = rig.right if side == "left" else rig.left
+            if both:
+                return _fits(target, other, Ro, to, look, margin_px)
+            return _clean_in(target, other, Ro, to, look, margin_px)
+        return ok
+
+    per_set = 4 * len(cams)  # one view per image corner of every camera
+    n_corner = min(max(1, int(round(corner_share * n / per_set))), max(1, n // per_set)) * per_set
+    if n_corner > n:
+        raise DicvdError(f"coverage_target_poses: the coverage plan needs at least {per_set} views "
+                         f"(one per image corner of each camera), got {n}")
+    n_rest = n - n_corner
+    n_centre = n_rest // 3
+    n_edge = n_rest - n_centre
+    lo, hi = fill_range
+
+    def fills(k):
+        return [lo + (hi - lo) * (i + 0.5) / k for i in range(k)] if k else []
+
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+
+    def place(side, fill, direction, both, score):
+        """Best of ``candidates`` tilts: (R, t) in the ``side`` camera frame."""
+        cam = dict(cams)[side]
+        best, best_score = None, np.inf
+        for attempt in range(candidates * 20):
+            if best is not None and attempt >= candidates:
+                break
+            z = cam.fx_px * width_mm / (fill * cam.width_px) * (1.0 + 0.02 * (attempt // candidates))
+            R = _tilted(rng, tilt_deg, max_roll_deg)
+            ok = ok_factory(side, R, both)
+            t = np.array([0.0, 0.0, z]) - R @ centre
+            if not ok(t):
+                continue
+            t = direction(ok, t, cam)
+            sc = score(cam, R, t)
+            if sc < best_score:
+                best, best_score = (R, t), sc
+        if best is None:
+            raise DicvdError(f"coverage_target_poses: could not place the {target.describe()} target in view; "
+                             "use a smaller target or a smaller fill_range")
+        return best
+
+    # Corner views: per camera, per corner, at several distances.
+    per_corner = n_corner // (4 * len(cams))
+    for f in fills(per_corner):
+        for side, cam in cams:
+            for sx, sy in _CORNERS:
+                c_px = _corner_px(cam, sx, sy)
+
+                def score(cam, R, t, c_px=c_px):
+                    uv = cam.project(obj @ R.T + t)
+                    return float(np.linalg.norm(uv - c_px, axis=1).min())
+
+                R, t = place(side, f, lambda ok, t, cam, sx=sx, sy=sy: _wedge(ok, t, sx, sy, cam), False, score)
+                out.append(to_left(side, R, t))
+    # Edge views: the middle of each image edge in turn, the board fully visible in every camera.
+    edges = (np.array([-1.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), np.array([0, 1.0, 0]))
+    for k, f in enumerate(fills(n_edge)):
+        d = edges[k % 4]
+        R, t = place("left", f, lambda ok, t, cam, d=d: _slide(ok, t, d), True, lambda *a: 0.0)
+        out.append((R, t))
+    # Centre views: big in the image (near), tilted, the board's centre near the optical axis.
+    for k in range(n_centre):
+        f = 0.5 * (lo + hi) + 0.5 * (hi - lo) * (k + 0.5) / n_centre
+        R, t = place("left", f, lambda ok, t, cam: t, True, lambda *a: 0.0)
+        out.append((R, t))
+    rvecs = np.array([cv2.Rodrigues(R)[0].ravel() for R, _ in out])
+    tvecs = np.array([t for _, t in out])
+    return rvecs, tvecs
+
+
 def _render_views(target, camera, rvecs, tvecs, rng, **kw) -> TargetViews:
     imgs = np.stack([render_target(target, camera, r, t, rng=rng, **kw) for r, t in zip(rvecs, tvecs)])
     pts = np.stack([project_target(target, camera, r, t) for r, t in zip(rvecs, tvecs)])
     return TargetViews(imgs, camera, target, np.asarray(rvecs), np.asarray(tvecs), pts)
 
 
+def _poses(plan, target, camera, n, rng, rig, look, pose_kw):
+    if plan == "random":
+        return random_target_poses(target, camera, n, rng, rig=rig, look=look, **pose_kw)
+    if plan == "coverage":
+        return coverage_target_poses(target, camera, n, rng, rig=rig, look=look, **pose_kw)
+    raise DicvdError(f"unknown view plan {plan!r}; use one of {list(POSE_PLANS)}")
+
+
 def simulate_mono_views(target: TargetSpec, camera: Camera | None = None, n_views: int = 12, seed: int = 0, *,
                         supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
-                        look: TargetLook = TargetLook(), **pose_kw) -> TargetViews:
-    """``n_views`` rendered views of ``target`` at random poses (seeded, reproducible)."""
+                        look: TargetLook = TargetLook(), plan: str = "random", **pose_kw) -> TargetViews:
+    """``n_views`` rendered views of ``target`` (seeded, reproducible).
+
+    ``plan="random"``: :func:`random_target_poses`; ``plan="coverage"``: the view plan of
+    :func:`coverage_target_poses` (boards in every image corner, tilted 30-45 deg, several
+    distances), which is what a whole-image distortion model needs. ``pose_kw`` go to the planner.
+    """
     camera = default_target_camera() if camera is None else camera
     rng = np.random.default_rng(seed)
-    rv, tv = random_target_poses(target, camera, n_views, rng, look=look, **pose_kw)
+    rv, tv = _poses(plan, target, camera, n_views, rng, None, look, pose_kw)
     return _render_views(target, camera, rv, tv, rng, supersample=supersample, noise_sigma=noise_sigma,
                          blur_sigma_px=blur_sigma_px, look=look)
 
 
 def simulate_stereo_views(target: TargetSpec, rig: StereoRig | None = None, n_views: int = 12, seed: int = 0, *,
                           supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
-                          look: TargetLook = TargetLook(), **pose_kw) -> StereoTargetViews:
-    """Simultaneous left/right views of ``target``, fully visible in both cameras."""
+                          look: TargetLook = TargetLook(), plan: str = "random", **pose_kw) -> StereoTargetViews:
+    """Simultaneous left/right views of ``target``.
+
+    ``plan="random"``: the board fully visible in both cameras in every view.
+    ``plan="coverage"``: :func:`coverage_target_poses` with the rig: corner views for each camera
+    (the other camera may miss the board; such pairs only serve that camera's intrinsics, as on a
+    real rig) and edge/centre views seen by both.
+    """
     rig = default_target_rig() if rig is None else rig
     rng = np.random.default_rng(seed)
-    rv, tv = random_target_poses(target, rig.left, n_views, rng, rig=rig, look=look, **pose_kw)
+    rv, tv = _poses(plan, target, rig.left, n_views, rng, rig, look, pose_kw)
     rvr, tvr = [], []
     for r, t in zip(rv, tv):
         Rl, _ = cv2.Rodrigues(r)

@@ -86,7 +86,9 @@ class CameraConfig:
     trigger : ``free`` (free run), ``software`` (dicvd fires TriggerSoftware on all cameras at
         once: a shared trigger for a stereo pair), ``hardware`` (an external line, e.g. the DAQ's
         trigger output, on ``trigger_source`` with ``trigger_activation``).
-    n_buffers : Aravis buffers per stream (also the reorder window for late frames).
+    n_buffers : Aravis buffers per stream (also the reorder window for late frames). None: enough
+        for 0.25 s at ``frame_rate_hz`` (at least 64), at most 256 MB of buffers, so that a host
+        stall of a quarter second (a busy shared machine) costs no frame.
     packet_size : GigE packet size in bytes; None negotiates the largest the path allows.
     packet_resend : GigE packet resend requests (off to see raw loss).
     packet_delay_ns : GigE inter-packet delay (GevSCPD), None keeps the device's.
@@ -110,7 +112,7 @@ class CameraConfig:
     trigger: str = "free"
     trigger_source: str = "Line0"
     trigger_activation: str = "RisingEdge"
-    n_buffers: int = 64
+    n_buffers: int | None = None
     packet_size: int | None = None
     packet_resend: bool = True
     packet_delay_ns: int | None = None
@@ -404,9 +406,25 @@ def _stream(Aravis, cam, cfg: CameraConfig, what):
             # how long an incomplete frame is held for missing packets before it is delivered
             stream.set_property("frame-retention", int(cfg.frame_retention_ms * 1e3))
     payload = cam.get_payload()
-    for _ in range(cfg.n_buffers):
+    for _ in range(n_buffers(cfg, payload)):
         stream.push_buffer(Aravis.Buffer.new_allocate(payload))
     return stream
+
+
+def n_buffers(cfg: CameraConfig, payload_bytes: int) -> int:
+    """Buffers per stream: ``cfg.n_buffers``, or 0.25 s of frames within 64..256 MB.
+
+    Examples
+    --------
+    >>> n_buffers(CameraConfig(frame_rate_hz=1000.0), 640 * 480)
+    250
+    >>> n_buffers(CameraConfig(), 2448 * 2048)   # 5 MP: capped by memory
+    53
+    """
+    if cfg.n_buffers:
+        return int(cfg.n_buffers)
+    want = max(64, int(np.ceil(0.25 * (cfg.frame_rate_hz or 0))))
+    return int(max(8, min(want, (256 << 20) // max(payload_bytes, 1))))
 
 
 def stream_statistics(stream) -> dict:
@@ -549,7 +567,7 @@ class _Camera:
         blank = np.zeros(self.shape_hw, self.dtype)
         # a buffer can be held by Aravis while every other buffer of the pool cycles, so a frame
         # can arrive up to n_buffers frames late: hold one more than that before writing
-        window = self.cfg.n_buffers + 2
+        window = n_buffers(self.cfg, self.frame_bytes) + 2
         seen: set[int] = set()
 
         def emit(uid, t_dev, t_sys, code, data):

@@ -120,10 +120,20 @@ def default_contact_camera(tyre: Tyre, *, distance_mm: float = 450.0, height_mm:
     return cam, Pose.look_at(eye, target, up=(0.0, 0.0, 1.0))
 
 
+# Default textures, each built only when a caller does not pass its own (a tread costs seconds).
 @functools.lru_cache(maxsize=4)
-def _default_textures(seed: int, circumference_mm: float, width_mm: float):
-    return (textures.asphalt(seed), textures.tyre_tread(seed, circumference_mm=circumference_mm, width_mm=width_mm),
-            textures.concrete(seed + 1000))
+def _default_road(seed: int) -> Texture:
+    return textures.asphalt(seed)
+
+
+@functools.lru_cache(maxsize=4)
+def _default_tread(seed: int, circumference_mm: float, width_mm: float) -> Texture:
+    return textures.tyre_tread(seed, circumference_mm=circumference_mm, width_mm=width_mm)
+
+
+@functools.lru_cache(maxsize=4)
+def _default_sidewall(seed: int) -> Texture:
+    return textures.concrete(seed + 1000)
 
 
 def _hits(camera: Camera, pose: Pose, tyre: Tyre, R: float, supersample: int, rays_cam=None):
@@ -161,11 +171,17 @@ def _hits(camera: Camera, pose: Pose, tyre: Tyre, R: float, supersample: int, ra
     return t, label, d
 
 
-def _radiance(camera, pose, state: ContactState, tyre: Tyre, road_tex, tread_tex, side_tex, ss: int):
+def _radiance(camera, pose, state: ContactState, tyre: Tyre, road_tex, tread_tex, side_tex, ss: int, hits=None):
     R = tyre.radius_mm if state.rolling_radius_mm is None else float(state.rolling_radius_mm)
-    t, label, d = _hits(camera, pose, tyre, R, ss)
-    c = pose.t_world_mm
-    P = c + np.where(np.isfinite(t), t, 0.0)[..., None] * d
+    # the geometry depends on the rolling radius only: sub-states of one exposure share it
+    key = (R, ss)
+    if hits is not None and key in hits:
+        t, label, d = hits[key]
+    else:
+        t, label, d = _hits(camera, pose, tyre, R, ss)
+        if hits is not None:
+            hits[key] = (t, label, d)
+    P = _Points(pose.t_world_mm, np.where(np.isfinite(t), t, 0.0), d)
     rad = np.full(t.shape, 0.06, np.float32)  # background: the dark wheel arch
     gsd = float(np.median(t[np.isfinite(t)])) / camera.fx_px / ss
     theta = np.radians(state.wheel_angle_deg)
@@ -174,18 +190,21 @@ def _radiance(camera, pose, state: ContactState, tyre: Tyre, road_tex, tread_tex
         # road texture coordinates: the road has moved back by road_offset under the carrier;
         # footprint grows with range, so take the mip level from the nearer road rays
         fp = float(np.percentile(t[m], 25)) / camera.fx_px / ss
-        rad[m] = road_tex.sample(P[m][:, 0] + state.road_offset_mm, P[m][:, 1], footprint_mm=fp)
+        Pm = P[m]
+        rad[m] = road_tex.sample(Pm[:, 0] + state.road_offset_mm, Pm[:, 1], footprint_mm=fp)
     m = label == TREAD
     if np.any(m):
         # material angle: phi from the contact point, positive ahead; material coordinate
         # sigma = R0 (phi + theta) so a tread element moves as the wheel turns by theta
-        phi = np.arctan2(P[m][:, 0], R - P[m][:, 2])
+        Pm = P[m]
+        phi = np.arctan2(Pm[:, 0], R - Pm[:, 2])
         sigma = tyre.radius_mm * (phi + theta)
-        rad[m] = 0.25 + 0.75 * tread_tex.sample(sigma, P[m][:, 1] + tyre.width_mm / 2, footprint_mm=gsd)
+        rad[m] = 0.25 + 0.75 * tread_tex.sample(sigma, Pm[:, 1] + tyre.width_mm / 2, footprint_mm=gsd)
     m = label == SIDEWALL
     if np.any(m):
         # sidewall: the same rotation applied to (x, z - R); smooth dark rubber
-        xr, zr = P[m][:, 0], P[m][:, 2] - R
+        Pm = P[m]
+        xr, zr = Pm[:, 0], Pm[:, 2] - R
         ct, st = np.cos(theta), np.sin(theta)
         u = ct * xr + st * zr
         v = -st * xr + ct * zr
@@ -193,10 +212,21 @@ def _radiance(camera, pose, state: ContactState, tyre: Tyre, road_tex, tread_tex
     return rad, t, label, d, R
 
 
+class _Points:
+    """Hit points c + t d, built only for the rays a mask selects: ``P[m]`` is (n, 3)."""
+
+    def __init__(self, c, t, d):
+        self.c, self.t, self.d = c, t, d
+
+    def __getitem__(self, m):
+        return self.c + self.t[m][:, None] * self.d[m]
+
+
 def render_contact_patch(camera: Camera, pose: Pose, state: ContactState | Sequence[ContactState],
                          tyre: Tyre = Tyre(), road_texture: Texture | None = None,
                          tread_texture: Texture | None = None, sidewall_texture: Texture | None = None, *,
-                         imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0) -> ContactFrame:
+                         imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0,
+                         texture_seed: int = 0) -> ContactFrame:
     """Render one contact-patch frame.
 
     Parameters
@@ -207,9 +237,13 @@ def render_contact_patch(camera: Camera, pose: Pose, state: ContactState | Seque
         One state, or sub-states across the exposure (motion blur); truth is for the middle one.
     tyre : Tyre
     road_texture, tread_texture, sidewall_texture : Texture, optional
-        Defaults: asphalt, tyre tread fitted to the tyre, dark rubber.
+        Defaults: asphalt, tyre tread fitted to the tyre, dark rubber -- seeded by
+        ``texture_seed`` and built (once, cached) only for the ones not given.
     imaging, gain, seed
-        As for :func:`dicvd.sim.ground.render_ground`.
+        As for :func:`dicvd.sim.ground.render_ground` (``seed`` seeds the sensor noise).
+    texture_seed : int
+        Seed of the default textures (a scenario passes its own seed so that runs with
+        different seeds see different tread and road).
     """
     states = [state] if isinstance(state, ContactState) else list(state)
     if not states:
@@ -227,14 +261,16 @@ def render_contact_patch(camera: Camera, pose: Pose, state: ContactState | Seque
     cx, _, cz = pose.t_world_mm
     if cx * cx + (cz - R_mid) ** 2 <= R_mid ** 2 and abs(pose.t_world_mm[1]) <= tyre.width_mm / 2:
         raise DicvdError("pose: the camera centre is inside the tyre; move it out")
-    d_road, d_tread, d_side = _default_textures(0, 2 * np.pi * tyre.radius_mm, tyre.width_mm)
-    road_tex = road_texture or d_road
-    tread_tex = tread_texture or d_tread
-    side_tex = sidewall_texture or d_side
+    ts = int(texture_seed)
+    road_tex = road_texture if road_texture is not None else _default_road(ts)
+    tread_tex = (tread_texture if tread_texture is not None
+                 else _default_tread(ts, float(2 * np.pi * tyre.radius_mm), float(tyre.width_mm)))
+    side_tex = sidewall_texture if sidewall_texture is not None else _default_sidewall(ts)
     ss = imaging.supersample
     acc = None
+    hits: dict = {}
     for s in states:
-        rad, *_ = _radiance(camera, pose, s, tyre, road_tex, tread_tex, side_tex, ss)
+        rad, *_ = _radiance(camera, pose, s, tyre, road_tex, tread_tex, side_tex, ss, hits)
         acc = rad if acc is None else acc + rad
     acc /= np.float32(len(states))
     vig = _vignette(camera, ss, imaging.vignetting)
@@ -243,7 +279,7 @@ def render_contact_patch(camera: Camera, pose: Pose, state: ContactState | Seque
     if ss > 1:
         acc = cv2.resize(acc, (camera.width_px, camera.height_px), interpolation=cv2.INTER_AREA)
     image = _finish(acc, imaging, gain, np.random.default_rng([int(seed), 8]))
-    t, label, d = _hits(camera, pose, tyre, R_mid, 1)
+    t, label, d = hits[(R_mid, 1)] if (R_mid, 1) in hits else _hits(camera, pose, tyre, R_mid, 1)
     depth = np.where(np.isfinite(t), t, np.nan)
     pts = pose.t_world_mm + np.where(np.isfinite(t), t, np.nan)[..., None] * d
     line = _contact_line(camera, pose, tyre)
@@ -285,13 +321,14 @@ def contact_patch_sequence(camera: Camera, pose: Pose, *, tyre: Tyre = Tyre(), v
                            rolling_radius_mm: float | Callable[[float], float] | None = None,
                            fps: float = 100.0, n_frames: int = 10, exposure_s: float = 0.0, n_sub: int = 3,
                            imaging: Imaging = Imaging(), seed: int = 0, road_texture: Texture | None = None,
-                           tread_texture: Texture | None = None) -> Iterator[tuple[ContactFrame, dict]]:
+                           tread_texture: Texture | None = None,
+                           texture_seed: int | None = None) -> Iterator[tuple[ContactFrame, dict]]:
     """Frames of a tyre rolling at ``v_road_m_s`` with slip ratio ``slip`` (constant or of time).
 
     Yields ``(frame, truth)`` with truth keys ``t_s``, ``v_road_m_s``, ``v_tyre_m_s``,
     ``slip``, ``rolling_radius_mm``, ``omega_rad_s``, ``contact_row_px``. Kinematics are
     integrated on a fine time grid, so a time-varying slip or rolling radius is exact to the
-    integration step (fps x 50).
+    integration step (fps x 50). Default textures are seeded by ``texture_seed`` (default: ``seed``).
     """
     if not (np.isfinite(v_road_m_s) and v_road_m_s >= 0):
         raise DicvdError(f"contact_patch_sequence: v_road_m_s must be >= 0 (negative speed), got {v_road_m_s!r}")
@@ -334,7 +371,8 @@ def contact_patch_sequence(camera: Camera, pose: Pose, *, tyre: Tyre = Tyre(), v
         else:
             states = [state_at(t)]
         fr = render_contact_patch(camera, pose, states, tyre, road_texture, tread_texture, imaging=imaging,
-                                  seed=int(seed) * 100003 + k)
+                                  seed=int(seed) * 100003 + k,
+                                  texture_seed=int(seed) if texture_seed is None else int(texture_seed))
         vt = float(np.interp(t, tg, v_tyre))
         yield fr, {"t_s": t, "v_road_m_s": float(v_road_m_s), "v_tyre_m_s": vt,
                    "slip": slip_ratio(v_road_m_s, vt) if v_road_m_s > 0 else 0.0,

@@ -90,3 +90,29 @@ def test_contact_renders_reproducible_and_validated():
         render_contact_patch(cam, pose, ContactState(rolling_radius_mm=-3.0), tyre)
     with pytest.raises(DicvdError, match="exposure_s"):
         next(contact_patch_sequence(cam, pose, exposure_s=1.0, fps=100.0))
+
+
+def test_default_textures_lazy_and_seeded(monkeypatch):
+    from dicvd.sim import contact_patch as cp
+    from dicvd.sim import textures
+
+    tyre = Tyre(radius_mm=300.0, width_mm=150.0)
+    cam, pose = default_contact_camera(tyre)
+    im = Imaging(supersample=1, read_noise_dn=0.0, full_well_e=0.0)
+    flat = textures.uniform(0.5)
+    # every texture passed: no default is built
+    built = []
+    for name in ("_default_road", "_default_tread", "_default_sidewall"):
+        real = getattr(cp, name)
+        monkeypatch.setattr(cp, name, lambda *a, _n=name, _r=real: built.append(_n) or _r(*a))
+    render_contact_patch(cam, pose, ContactState(), tyre, flat, flat, flat, imaging=im)
+    assert built == []
+    # only the tread defaulted: only the tread is built, and its seed changes the image
+    a = render_contact_patch(cam, pose, ContactState(), tyre, flat, None, flat, imaging=im, texture_seed=1)
+    assert built == ["_default_tread"]
+    b = render_contact_patch(cam, pose, ContactState(), tyre, flat, None, flat, imaging=im, texture_seed=2)
+    c = render_contact_patch(cam, pose, ContactState(), tyre, flat, None, flat, imaging=im, texture_seed=1)
+    tread = a.label == TREAD
+    assert np.array_equal(a.image, c.image)
+    assert not np.array_equal(a.image[tread], b.image[tread])
+    assert np.array_equal(a.image[a.label == ROAD], b.image[a.label == ROAD])

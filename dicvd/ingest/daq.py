@@ -35,7 +35,7 @@ Examples
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -542,7 +542,7 @@ def daq_signal(daq: DaqLog, name: str, what: str = "sync.daq_channel") -> tuple[
     Examples
     --------
     >>> t, v, col = daq_signal(log, "speed")     # doctest: +SKIP
-    >>> col
+    >>> col                                      # doctest: +SKIP
     'speed_m_s'
     """
     cols = [c for c in daq.table.columns if c != "t_s"]

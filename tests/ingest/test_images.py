@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import os
-import time
 
 import cv2
 import numpy as np
@@ -12,7 +11,7 @@ import zarr
 from dicvd.errors import DicvdError
 from dicvd.ingest import source_fingerprint
 from dicvd.ingest.daq import read_daq, sync_frames
-from dicvd.ingest.images import (ingest_frames, ingest_images, ingest_video, list_images,
+from dicvd.ingest.images import (ingest_frames, ingest_images, ingest_video,
                                  probe_images, read_header)
 from storage.frames import FrameStore, FrameStoreConfig
 from tests.ingest import synth

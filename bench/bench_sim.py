@@ -4,14 +4,21 @@ Prints figures only (no assertions on time). Baselines measured in the same run:
 * floor: one plain cv2.remap of a 640x480 frame (the cheapest possible per-pixel lookup);
 * naive: a per-pixel-ray python loop (intersection + texture lookup one ray at a time) on a
   32x24 crop, scaled to the full frame.
-Target: well under 0.1 s per frame on one core.
+* old path: height fields rendered with ``method="march"`` (the original ray march for every
+  ray), timed in the same run, next to the default fixed-point intersection.
+Target: well under 0.1 s per frame on one core. Last, the cost of writing the default demo
+campaign (:func:`dicvd.sim.demo.write_demo_campaign` into a temporary folder; target under a
+minute; ``--no-demo`` skips it).
 
 Run: .venv/bin/python bench/bench_sim.py
 """
 
 from __future__ import annotations
 
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -58,46 +65,78 @@ def main() -> None:
 
     naive_full = _cpu(naive, 2) * (640 * 480) / (32 * 24)
 
+    # (name, new, old or None): the old path is the march for every ray (method="march")
     cases = []
     for ss in (1, 2):
         im = Imaging(supersample=ss)
         cases.append((f"plane, asphalt, ss={ss}",
                       lambda im=im: render_ground(cam, Pose.looking_down(300.0, roll_deg=2.0), heightfield.flat(),
-                                                  asphalt, imaging=im)))
+                                                  asphalt, imaging=im), None))
     blur = exposure_poses(lambda t: Pose.looking_down(300.0, x_mm=10_000.0 * t), 0.0, 0.0005, 3)
     cases.append(("plane, asphalt, ss=2, 3 blur sub-poses",
-                  lambda: render_ground(cam, blur, heightfield.flat(), asphalt)))
+                  lambda: render_ground(cam, blur, heightfield.flat(), asphalt), None))
     roads = [("ISO 8608 C", heightfield.iso8608_road("C", seed=1), asphalt),
              ("sinusoid 60/1800", heightfield.sinusoid(), asphalt),
              ("Belgian paving", heightfield.belgian_paving(0), paving_tex)]
     for name, road, tex in roads:
         for ss in (1, 2):
             im = Imaging(supersample=ss)
-            # a moving camera so the raster cache sees new ground every frame, as in a run
-            state = {"x": 0.0}
 
-            def f(road=road, tex=tex, im=im, state=state):
-                state["x"] += 20.0
-                return render_ground(cam, Pose.looking_down(300.0, x_mm=state["x"]), road, tex, imaging=im)
+            def make(method, road=road, tex=tex, im=im):
+                # a moving camera so the raster cache sees new ground every frame, as in a run
+                state = {"x": 0.0}
 
-            cases.append((f"{name}, ss={ss}", f))
+                def f():
+                    state["x"] += 20.0
+                    return render_ground(cam, Pose.looking_down(300.0, x_mm=state["x"]), road, tex, imaging=im,
+                                         method=method)
+                return f
+
+            cases.append((f"{name}, ss={ss}", make("fixed_point"), make("march")))
     rig = StereoRig.canonical(cam, 120.0)
     cases.append(("stereo pair, plane, ss=2", lambda: render_stereo(rig, Pose.looking_down(300.0), heightfield.flat(),
-                                                                   asphalt)))
+                                                                   asphalt), None))
+    road = heightfield.iso8608_road("C", seed=1)
+
+    def stereo(method, state={"x": 0.0}):
+        state["x"] += 20.0
+        return render_stereo(rig, Pose.looking_down(300.0, x_mm=state["x"]), road, asphalt,
+                             imaging=Imaging(supersample=1), method=method)
+
+    cases.append(("stereo pair, ISO 8608 C, ss=1", lambda: stereo("fixed_point"), lambda: stereo("march")))
     tyre = Tyre()
     ccam, cpose = default_contact_camera(tyre)
     for ss in (1, 2):
         cases.append((f"contact patch, ss={ss}",
                       lambda ss=ss: render_contact_patch(ccam, cpose, ContactState(3.0, 1.0), tyre,
-                                                         imaging=Imaging(supersample=ss))))
+                                                         imaging=Imaging(supersample=ss)), None))
 
     print("dicvd.sim: one 640x480 frame, CPU time on one core (cv2.setNumThreads(1)), median of 5")
     print(f"  floor: plain cv2.remap of a frame           {1000 * floor:8.2f} ms")
     print(f"  naive per-ray python loop, full frame       {1000 * naive_full:8.0f} ms  (from a 32x24 crop)")
-    print("  target: well under 100 ms")
-    for name, fn in cases:
+    print("  target: well under 100 ms per frame (a stereo pair is two frames)")
+    print(f"  {'frame':<42s}{'new':>8s}     {'old (march)':>11s}  {'speed-up':>8s}   {'x floor':>7s}  {'x naive':>7s}")
+    for name, fn, old in cases:
         t = _cpu(fn)
-        print(f"  {name:<42s}{1000 * t:8.1f} ms   {t / floor:7.0f} x floor   {naive_full / t:6.0f} x faster than naive")
+        if old is not None:
+            t_old = _cpu(old)
+            o = f"{1000 * t_old:8.1f} ms  {t_old / t:7.1f}x"
+        else:
+            o = f"{'-':>11s}  {'':>8s}"
+        print(f"  {name:<42s}{1000 * t:8.1f} ms  {o}  {t / floor:7.0f}   {naive_full / t:7.0f}")
+    if "--no-demo" not in sys.argv:
+        demo_campaign()
+
+
+def demo_campaign() -> None:
+    """Wall and CPU time of writing the default demo campaign (target: under a minute)."""
+    from dicvd.sim.demo import write_demo_campaign
+
+    with tempfile.TemporaryDirectory() as tmp:
+        w0, c0 = time.perf_counter(), time.process_time()
+        write_demo_campaign(Path(tmp) / "demo")
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    print(f"  demo campaign (write_demo_campaign, one core): {wall:6.1f} s wall, {cpu:6.1f} s CPU   target: < 60 s")
 
 
 if __name__ == "__main__":

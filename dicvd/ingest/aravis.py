@@ -544,8 +544,12 @@ class _Camera:
         self.stats_window = {k: v - self.stats_start.get(k, 0) for k, v in end.items()}
 
     def drain(self) -> None:
-        """Frames Aravis completed before acquisition stopped."""
-        while self.n_target is None or self.received < self.n_target:
+        """Frames Aravis completed before acquisition stopped (and only those: the fake stream
+        keeps generating frames until it is destroyed, so "until empty" may never come)."""
+        _, n_output = self.stream.get_n_buffers()
+        for _ in range(n_output):
+            if self.n_target is not None and self.received >= self.n_target:
+                break
             buf = self.stream.try_pop_buffer()
             if buf is None:
                 break

@@ -819,8 +819,7 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
     st_all = wheel.states(t_all)
     road_all = mo.cumulative_integral(v_road.value, t_all) * 1000.0
     road_tex = _texture(p.texture if p.texture != "auto" else "asphalt", "flat", seed)
-    # The tread is the renderer's default (built once and cached; a seeded tread costs ~5 s more).
-    tread_tex = None
+    tread_tex = None  # the renderer's tread, seeded below from the scenario seed
     w = _Writer(run_dir, "cam0", p, (cam.width_px, cam.height_px))
     rows = np.empty(ft.size)
     try:
@@ -829,7 +828,7 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
             states = [cp.ContactState(float(r), float(np.degrees(a)), float(R))
                       for r, a, R in zip(road_all[sl], st_all.angle_rad[sl], st_all.rolling_radius_mm[sl])]
             fr = cp.render_contact_patch(cam, pose, states, tyre, road_tex, tread_tex, imaging=imaging,
-                                         seed=int(seed) * 1_000_003 + k)
+                                         seed=int(seed) * 1_000_003 + k, texture_seed=int(seed))
             rows[k] = fr.contact_row_px
             w.write(fr.image)
             if progress:

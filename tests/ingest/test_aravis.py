@@ -180,3 +180,17 @@ def test_writer_overrun_is_reported_not_silent(tmp_path, aravis, monkeypatch):
     assert len(c.dropped_frame_ids) == c.n_queue_overruns and c.n_underruns == 0
     ids, status, _ = _check_accounting(s, tmp_path / "slow.zarr")
     assert np.count_nonzero(status == 4) == c.n_queue_overruns and len(ids) == 120
+
+
+def test_hardware_trigger_features_are_set(tmp_path, aravis):
+    """Hardware trigger: FrameStart on Line0, rising edge (the fake camera has no real line, so
+    only the GenICam features are checked; frames, if any, are accounted as usual)."""
+    from dicvd.ingest.aravis import CameraConfig, acquire
+    s = acquire("Fake_1", tmp_path / "hw.zarr", seconds=0.3,
+                config=CameraConfig(width_px=320, height_px=240, trigger="hardware",
+                                    trigger_source="Line0", trigger_activation="RisingEdge"))
+    st = s.cameras["left"].settings
+    assert (st["TriggerMode"], st["TriggerSource"], st["TriggerActivation"]) == ("On", "Line0", "RisingEdge")
+    assert s.stopped_by == "seconds"
+    if s.frames_received:
+        _check_accounting(s, tmp_path / "hw.zarr")

@@ -64,7 +64,7 @@ CORNER_NAMES = ("top-left", "top-right", "bottom-left", "bottom-right")
 
 
 def coverage(image_points_px, image_size_px: tuple[int, int], grid: tuple[int, int] = (8, 6), *,
-             corner_tol: float = 0.06, centre_px=None) -> dict:
+             corner_tol: float = 0.08, centre_px=None) -> dict:
     """How much of the image the target points cover, and whether they reach the image corners.
 
     Returns ``hull_fraction`` (convex hull of all points / image area), ``cells_fraction``
@@ -73,8 +73,9 @@ def coverage(image_points_px, image_size_px: tuple[int, int], grid: tuple[int, i
     ``corner_radius_px`` (per corner, its distance from ``centre_px``, default the image centre)
     and ``reached_radius_px`` (per corner, the largest distance from the centre of a point in
     that corner's quadrant: beyond it the distortion polynomial is extrapolated),
-    ``corners_covered`` (every gap within ``corner_tol`` x the image diagonal, 48 px for
-    640 x 480) and ``message`` (empty when covered, else which corners and what to do).
+    ``corners_covered`` (every gap within ``corner_tol`` x the image diagonal, 64 px for
+    640 x 480; on the simulated 4 mm lens gaps up to ~55 px kept the whole-image distortion field
+    within 0.1 px) and ``message`` (empty when covered, else which corners and what to do).
     """
     pts = np.asarray(image_points_px, np.float32).reshape(-1, 2)
     w, h = image_size_px

@@ -107,39 +107,70 @@ def target_extent_mm(target: TargetSpec, look: TargetLook = TargetLook()) -> tup
 
 
 def target_pattern(target: TargetSpec, x_mm: np.ndarray, y_mm: np.ndarray,
-                   look: TargetLook = TargetLook()) -> np.ndarray:
-    """Grey level of the target at target-frame points (same shape as ``x_mm``), background outside."""
+                   look: TargetLook = TargetLook(), footprint_mm: tuple | None = None) -> np.ndarray:
+    """Grey level of the target at target-frame points (same shape as ``x_mm``), background outside.
+
+    ``footprint_mm`` = (wx, wy), arrays like ``x_mm`` or scalars: half-extent along x and y of the
+    area each sample stands for. Given, the black/white edges of the pattern become linear ramps
+    of that half-width (the box-filtered step, i.e. analytic anti-aliasing), so the edges are not
+    quantised to the sample grid; None gives hard edges.
+    """
     x = np.asarray(x_mm)
     y = np.asarray(y_mm)
     s = float(target.square_mm)
     x0, x1, y0, y1 = target_extent_mm(target, look)
     on_board = (x >= x0) & (x < x1) & (y >= y0) & (y < y1)
-    dark = np.zeros(x.shape, bool)
+    dt = x.dtype if x.dtype.kind == "f" else np.dtype(float)
+    if footprint_mm is None:
+        wx = wy = None
+    else:
+        wx = np.maximum(np.asarray(footprint_mm[0], dt), dt.type(1e-6))
+        wy = np.maximum(np.asarray(footprint_mm[1], dt), dt.type(1e-6))
     if target.kind == "chessboard":
         a = np.floor(x / s)
         b = np.floor(y / s)
         in_squares = (a >= -1) & (a <= target.cols - 1) & (b >= -1) & (b <= target.rows - 1)
         # Square (a, b) is black when a + b is even, so inner corner (0, 0) is a black/white saddle.
-        dark = in_squares & (((a + b) % 2) == 0)
-    elif target.kind == "circles":
-        ci = np.clip(np.round(x / s), 0, target.cols - 1)
-        cj = np.clip(np.round(y / s), 0, target.rows - 1)
-        r = look.circle_radius * s
-        dark = (x - ci * s) ** 2 + (y - cj * s) ** 2 < r * r
-    else:  # acircles: circle j of row i at ((2 j + i % 2) s, i s)
-        i = np.clip(np.round(y / s), 0, target.rows - 1)
-        off = i % 2
-        j = np.clip(np.round((x / s - off) / 2.0), 0, target.cols - 1)
-        r = look.acircle_radius * s
-        dark = (x - (2 * j + off) * s) ** 2 + (y - i * s) ** 2 < r * r
-    dt = x.dtype if x.dtype.kind == "f" else np.dtype(float)
-    out = np.where(dark, dt.type(look.black), dt.type(look.white))
+        if wx is None:
+            dark = (in_squares & (((a + b) % 2) == 0)).astype(dt)
+        else:
+            # +-1 square parity along each axis, ramped over the footprint at each grid line.
+            def ramp(u, w, k):
+                du = u - k * dt.type(s)                    # distance past the line on the left
+                d = np.minimum(du, dt.type(s) - du)        # to the nearest grid line, >= 0
+                sign = np.where((k % 2) == 0, dt.type(1), dt.type(-1))
+                return sign * np.minimum(d / w, dt.type(1))
+            px = ramp(x, wx, a)
+            py = ramp(y, wy, b)
+            # Outside the squares (the white margin) the parity is white; ramp at the outer lines.
+            ox = np.clip(np.minimum(x - dt.type(-s), dt.type(target.cols * s) - x) / wx, -1, 1)
+            oy = np.clip(np.minimum(y - dt.type(-s), dt.type(target.rows * s) - y) / wy, -1, 1)
+            inside = np.clip(np.minimum(ox, oy), 0, 1)
+            dark = inside * (0.5 * (1 + px * py))
+    else:
+        if target.kind == "circles":
+            ci = np.clip(np.round(x / s), 0, target.cols - 1)
+            cj = np.clip(np.round(y / s), 0, target.rows - 1)
+            dx, dy, r = x - ci * s, y - cj * s, look.circle_radius * s
+        else:  # acircles: circle j of row i at ((2 j + i % 2) s, i s)
+            i = np.clip(np.round(y / s), 0, target.rows - 1)
+            off = i % 2
+            j = np.clip(np.round((x / s - off) / 2.0), 0, target.cols - 1)
+            dx, dy, r = x - (2 * j + off) * s, y - i * s, look.acircle_radius * s
+        if wx is None:
+            dark = (dx ** 2 + dy ** 2 < r * r).astype(dt)
+        else:
+            rho = np.sqrt(dx ** 2 + dy ** 2)
+            # Footprint along the radial direction.
+            w = np.sqrt((wx * dx) ** 2 + (wy * dy) ** 2) / np.maximum(rho, dt.type(1e-6))
+            dark = np.clip(0.5 + 0.5 * (dt.type(r) - rho) / np.maximum(w, dt.type(1e-6)), 0, 1)
+    out = dt.type(look.white) + dark.astype(dt) * dt.type(look.black - look.white)
     return np.where(on_board, out, dt.type(look.background))
 
 
 def render_target(target: TargetSpec, camera: Camera, rvec, tvec, *, supersample: int = 3,
                   noise_sigma: float = 1.5, blur_sigma_px: float = 0.5, rng: np.random.Generator | None = None,
-                  look: TargetLook = TargetLook()) -> np.ndarray:
+                  look: TargetLook = TargetLook(), antialias: bool = True) -> np.ndarray:
     """Render one view of the target as uint8 (H, W).
 
     Example
@@ -161,7 +192,10 @@ def render_target(target: TargetSpec, camera: Camera, rvec, tvec, *, supersample
     lam = np.where(valid, lam, np.float32(0.0))
     xb = lam * ((rx * np.float32(r0[0]) + ry * np.float32(r0[1])) + np.float32(r0[2])) - np.float32(r0 @ t)
     yb = lam * ((rx * np.float32(r1[0]) + ry * np.float32(r1[1])) + np.float32(r1[2])) - np.float32(r1 @ t)
-    grey = target_pattern(target, xb, yb, look)
+    # Half-extent of each sub-sample's footprint on the board (for the anti-aliased pattern).
+    fx_ = 0.5 * (np.abs(np.gradient(xb, axis=1)) + np.abs(np.gradient(xb, axis=0)))
+    fy_ = 0.5 * (np.abs(np.gradient(yb, axis=1)) + np.abs(np.gradient(yb, axis=0)))
+    grey = target_pattern(target, xb, yb, look, footprint_mm=(fx_, fy_) if antialias else None)
     grey = np.where(valid, grey, np.float32(look.background))
     h, w = camera.height_px, camera.width_px
     s = int(supersample)
@@ -381,14 +415,14 @@ def _tilted(rng, tilt_deg, max_roll_deg) -> np.ndarray:
 
 def coverage_target_poses(target: TargetSpec, camera: Camera, n: int, rng: np.random.Generator, *,
                           rig: StereoRig | None = None, fill_range: tuple[float, float] = (0.3, 0.6),
-                          tilt_deg: tuple[float, float] = (30.0, 45.0), max_roll_deg: float = 10.0,
+                          tilt_deg: tuple[float, float] | None = None, max_roll_deg: float = 10.0,
                           corner_share: float = 0.6, candidates: int = 10, margin_px: float = 4.0,
                           look: TargetLook = TargetLook()) -> tuple[np.ndarray, np.ndarray]:
     """A test engineer's calibration view plan (rvecs, tvecs, each (n, 3)), the whole board in view.
 
-    Every board is tilted by 30-45 deg (``tilt_deg``) about an oblique axis, i.e. about both the
-    camera x and y axes (tilt makes focal length observable; beyond ~45 deg OpenCV's circle-grid
-    finder starts to fail), and rolled a little in plane (``max_roll_deg``, so the grid numbering
+    Every board is tilted by 30-45 deg (``tilt_deg``; 30-40 deg for circle grids, which OpenCV's
+    grid finder starts to miss beyond ~40 deg) about an oblique axis, i.e. about both the camera x
+    and y axes (tilt makes focal length observable), and rolled a little in plane (``max_roll_deg``, so the grid numbering
     stays unambiguous); board sizes in the image (``fill_range``, board width / image width) are
     spread evenly over the plan, i.e. several distances.
 
@@ -408,6 +442,8 @@ def coverage_target_poses(target: TargetSpec, camera: Camera, n: int, rng: np.ra
     """
     if n < 4:
         raise DicvdError(f"coverage_target_poses: the coverage plan needs at least 4 views, got {n}")
+    if tilt_deg is None:
+        tilt_deg = (30.0, 45.0) if target.kind == "chessboard" else (30.0, 40.0)
     cams = [("left", camera)] if rig is None else [("left", rig.left), ("right", rig.right)]
     x0, x1, y0, y1 = target_extent_mm(target, look)
     centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])

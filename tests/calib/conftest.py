@@ -1,6 +1,6 @@
 """Shared fixtures of the calibration tests: real OpenCV data paths and simulated target sets.
 
-Simulated sets are rendered once per session (a few seconds) and shared by the tests.
+Simulated sets (``simcases``: the coverage view plan) are rendered once per session and shared.
 """
 from __future__ import annotations
 
@@ -31,20 +31,17 @@ def right_images(opencv_stereo_dir) -> list[Path]:
 
 @pytest.fixture(scope="session")
 def sim_chessboard():
-    from dicvd.calib.targets import TargetSpec
-    from dicvd.sim.targets import simulate_mono_views
-    return simulate_mono_views(TargetSpec("chessboard", 11, 8, 15.0), n_views=14, seed=2, blur_sigma_px=1.0)
+    from tests.calib import simcases
+    return simcases.chessboard_views()
 
 
 @pytest.fixture(scope="session")
 def sim_circles():
-    from dicvd.calib.targets import TargetSpec
-    from dicvd.sim.targets import simulate_mono_views
-    return simulate_mono_views(TargetSpec("circles", 9, 7, 18.0), n_views=20, seed=1, blur_sigma_px=1.0)
+    from tests.calib import simcases
+    return simcases.circles_views()
 
 
 @pytest.fixture(scope="session")
 def sim_stereo():
-    from dicvd.calib.targets import TargetSpec
-    from dicvd.sim.targets import simulate_stereo_views
-    return simulate_stereo_views(TargetSpec("circles", 9, 7, 18.0), n_views=14, seed=5, blur_sigma_px=1.0)
+    from tests.calib import simcases
+    return simcases.stereo_views()

@@ -7,8 +7,8 @@ Cases (all with the default 4 mm-lens distortion, k1, k2, p1, p2; the simulator 
 
 - ``chessboard``: 11 x 8 inner corners, 15 mm squares, 20 views of the coverage plan;
 - ``circles``: 9 x 7 symmetric circle grid, 18 mm spacing, 20 views;
-- ``stereo``: the same circle grid, 24 views of the rig plan (8 corner views per camera, 8 pairs
-  seen by both cameras).
+- ``stereo``: the same circle grid, 32 views of the rig plan (12 corner views per camera, i.e. 3
+  per image corner, and 8 pairs seen by both cameras; with 2 per corner some seeds reached 0.12 px).
 """
 from __future__ import annotations
 
@@ -23,7 +23,7 @@ from dicvd.sim.targets import simulate_mono_views, simulate_stereo_views
 CHESSBOARD = TargetSpec("chessboard", 11, 8, 15.0)
 CIRCLES = TargetSpec("circles", 9, 7, 18.0)
 N_MONO_VIEWS = 20
-N_STEREO_VIEWS = 24
+N_STEREO_VIEWS = 32
 SEEDS = {"chessboard": 2, "circles": 1, "stereo": 5}  # the fixed seeds of the test suite
 
 
@@ -36,7 +36,8 @@ def circles_views(seed: int = SEEDS["circles"]):
 
 
 def stereo_views(seed: int = SEEDS["stereo"]):
-    return simulate_stereo_views(CIRCLES, n_views=N_STEREO_VIEWS, seed=seed, blur_sigma_px=1.0, plan="coverage")
+    return simulate_stereo_views(CIRCLES, n_views=N_STEREO_VIEWS, seed=seed, blur_sigma_px=1.0, plan="coverage",
+                                 corner_share=0.75)
 
 
 def calibrate_mono_views(v):

@@ -1,9 +1,11 @@
-"""Acceptance on rendered targets with known truth (lens distortion included).
+"""Acceptance on rendered targets with known truth (lens distortion included), the issue's tolerances.
 
-Tolerances: K within 0.5 %; distortion model (undistortion displacement field, each model in
-its own K) within 0.1 px wherever the target points reached (convex hull, ~70 % of the image)
-and within 0.3 px at the extreme image corners, which no fully visible target reaches and
-where the polynomial is extrapolated; baseline within 0.5 %; rectified row error < 0.1 px.
+K within 0.5 %; the distortion model (undistortion displacement field, each model in its own K)
+within 0.1 px over the whole image (a grid over the full frame, the four extreme corners
+included); baseline within 0.5 %; rectified row error < 0.1 px. The views follow the coverage
+plan of :func:`dicvd.sim.targets.coverage_target_poses` (boards in every image corner, tilted
+30-45 deg, several distances); ``tests/calib/sweep_sim_accuracy.py`` runs the same cases over
+more seeds (not part of the suite).
 """
 from __future__ import annotations
 
@@ -11,19 +13,9 @@ import cv2
 import numpy as np
 import pytest
 
-from dicvd.calib import (DetectionParams, MonoParams, StereoParams, calibrate_mono_images, calibrate_stereo_images,
-                         coverage, detect_targets, epipolar_errors, rectification_maps, remap_stack)
-from dicvd.calib.undistort import distortion_displacement
-
-
-def field_errors(cam, cal, step_px=8):
-    """(max over the image, max inside the hull of the detected points) of the displacement-field difference."""
-    grid, d_true = distortion_displacement(cam.K, cam.dist, cal.image_size_px, step_px=step_px)
-    _, d_est = distortion_displacement(cal.K, cal.dist, cal.image_size_px, step_px=step_px)
-    err = np.linalg.norm(d_true - d_est, axis=1)
-    hull = cv2.convexHull(cal.image_points_px.reshape(-1, 2).astype(np.float32))
-    inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in grid])
-    return float(err.max()), float(err[inside].max())
+from dicvd.calib import coverage, detect_targets, epipolar_errors, quality_report, rectification_maps, remap_stack
+from tests.calib import simcases
+from tests.calib.simcases import field_errors
 
 
 def check_K(cam, K, rel=0.005):
@@ -35,24 +27,38 @@ def check_K(cam, K, rel=0.005):
 
 def test_mono_chessboard_with_distortion(sim_chessboard):
     v = sim_chessboard
-    cal = calibrate_mono_images(list(v.images), v.target, MonoParams(exclude_outliers=True), names=v.names)
+    cal = simcases.calibrate_mono_views(v)
     check_K(v.camera, cal.K)
     assert cal.rms_px < 0.1
     whole, hull = field_errors(v.camera, cal)
-    # cornerSubPix's pixel-locking (~0.05 px RMS on these renders) limits chessboards.
-    assert hull < 0.1
-    assert whole < 0.5
-    assert coverage(cal.image_points_px, cal.image_size_px)["hull_fraction"] > 0.6
+    assert whole < 0.1
+    cov = coverage(cal.image_points_px, cal.image_size_px)
+    assert cov["hull_fraction"] > 0.8 and cov["corners_covered"], cov["message"]
 
 
 def test_mono_circles_with_distortion(sim_circles):
     v = sim_circles
-    cal = calibrate_mono_images(list(v.images), v.target, MonoParams(exclude_outliers=True), names=v.names)
+    cal = simcases.calibrate_mono_views(v)
     check_K(v.camera, cal.K, rel=0.001)
     assert cal.rms_px < 0.05
     whole, hull = field_errors(v.camera, cal)
-    assert hull < 0.1
-    assert whole < 0.3
+    assert whole < 0.1
+
+
+def test_coverage_says_when_corners_are_not_covered(sim_circles):
+    """A set without the corner views: the report names the corners and the extrapolated radius."""
+    v = sim_circles
+    dets = detect_targets(list(v.images), v.target)
+    pts = np.concatenate([d.corners_px for d in dets if d.found])
+    full = coverage(pts, (640, 480))
+    assert full["corners_covered"] and full["message"] == ""
+    # Drop every point within 120 px of the top-left corner.
+    far = pts[np.hypot(pts[:, 0], pts[:, 1]) > 120]
+    cov = coverage(far, (640, 480))
+    assert not cov["corners_covered"]
+    assert cov["message"].startswith("image corners not covered: top-left")
+    assert "distortion extrapolated beyond r = " in cov["message"] and "top-right" not in cov["message"]
+    assert cov["corner_gaps_px"]["top-left"] > 120 > full["corner_gaps_px"]["top-left"]
 
 
 def test_detected_points_match_truth(sim_circles):
@@ -68,9 +74,7 @@ def test_detected_points_match_truth(sim_circles):
 
 @pytest.fixture(scope="module")
 def stereo_cal(sim_stereo):
-    sv = sim_stereo
-    return calibrate_stereo_images(list(sv.left.images), list(sv.right.images), sv.left.target,
-                                   StereoParams(mono=MonoParams(exclude_outliers=True)))
+    return simcases.calibrate_stereo_views(sim_stereo)
 
 
 def test_stereo_with_distortion(sim_stereo, stereo_cal):
@@ -82,7 +86,11 @@ def test_stereo_with_distortion(sim_stereo, stereo_cal):
     assert np.degrees(np.arccos(np.clip(t_dir @ sv.rig.t_mm / sv.rig.baseline_mm, -1, 1))) < 0.1
     for cam, cal in ((sv.rig.left, st.left), (sv.rig.right, st.right)):
         check_K(cam, cal.K)
-        assert field_errors(cam, cal)[1] < 0.1
+        assert field_errors(cam, cal)[0] < 0.1
+        # Each camera's corner gaps are reported (with 2 corner views per corner some seeds lose one
+        # to detection and a gap goes past the 64 px advisory threshold, without leaving 0.1 px).
+        assert set(quality_report(cal)["coverage"]["corner_gaps_px"]) == {"top-left", "top-right", "bottom-left",
+                                                                         "bottom-right"}
     # Skipped (a camera missed the grid) and excluded pairs are listed, not fatal.
     assert len(st.view_names) + len(st.skipped_views) + len(st.excluded_views) == len(sv.left.images)
 

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dicvd.errors import DicvdError
+
 
 def canonical(obj):
     """Turn parameters into plain JSON types with a stable form (sorted keys, floats by repr)."""
@@ -93,15 +95,25 @@ def tree_digest(root: Path) -> dict:
 
 
 def stat_fingerprint(paths) -> str:
-    """Cheap fingerprint of source files by (path, size, mtime): a changed file changes it.
+    """Cheap fingerprint of source files by (name, size, mtime): a changed file changes it.
 
-    Recorded runs can be many GB, so sources are fingerprinted by metadata, not content.
+    Recorded runs can be many GB, so sources are fingerprinted by metadata, not content. Names
+    are relative and start with the source's own name (``cam0/000001.png``): two sources swapped
+    between cameras differ, while moving the whole campaign folder keeps the fingerprint.
+
+    Examples
+    --------
+    >>> stat_fingerprint(["run01/cam0", "run01/daq.csv"])            # doctest: +SKIP
+    '5f0c...'
     """
+    if isinstance(paths, (str, os.PathLike)):
+        paths = [paths]
     items = []
-    for p in paths:
-        p = Path(p)
+    for p in map(Path, paths):
+        if not p.exists():
+            raise DicvdError(f"{p}: source not found; fix the path in the campaign spec")
         for rel in tree_files(p):
             f = p if p.is_file() else p / rel
             st = f.stat()
-            items.append([str(p.resolve()), rel, st.st_size, st.st_mtime_ns])
+            items.append([rel if p.is_file() else f"{p.name}/{rel}", st.st_size, st.st_mtime_ns])
     return hash_json(items)

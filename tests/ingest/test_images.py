@@ -9,7 +9,7 @@ import pytest
 import zarr
 
 from dicvd.errors import DicvdError
-from dicvd.ingest import source_fingerprint
+from storage.fingerprint import stat_fingerprint as source_fingerprint
 from dicvd.ingest.daq import read_daq, sync_frames
 from dicvd.ingest.images import (ingest_frames, ingest_images, ingest_video,
                                  probe_images, read_header)

@@ -5,7 +5,8 @@ import numpy as np
 import pandas as pd
 import yaml
 
-from dicvd.ingest import ingest_frames, read_daq, read_references, source_fingerprint, sync_frames
+from dicvd.ingest import ingest_frames, read_daq, read_references, sync_frames
+from storage.fingerprint import stat_fingerprint as source_fingerprint
 from dicvd.spec import load_spec
 from storage.frames import FrameStore
 from tests.ingest import synth

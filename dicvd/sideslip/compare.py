@@ -32,6 +32,7 @@ import pandas as pd
 from scipy import signal
 
 from dicvd.errors import DicvdError
+from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.vehicle import wrap_deg
 
 __all__ = ["correvit_frame", "ins_frame", "estimate_lag", "resample_reference", "segments_from_setpoints",
@@ -173,6 +174,9 @@ class CompareParams:
     max_lag_s: float = 0.1
     correvit_lag_s: float = 0.0
     ins_lag_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        coerce_fields(self)
 
 
 @dataclass(frozen=True, eq=False)

@@ -27,12 +27,13 @@ import numpy as np
 import pandas as pd
 
 from dicvd.errors import DicvdError
+from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, as_intrinsics,
-                                  iter_frames, undistort_px)
+                                  _no_usable, direction_ransac, iter_frames, track_run, undistort_px)
 from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, as_mount, camera_to_vehicle, empty_row, motion_row,
                                     rows_to_frame)
 
-__all__ = ["PlanarParams", "direction_ransac", "PlanarOdometry", "estimate_planar", "run_pipeline"]
+__all__ = ["PlanarParams", "direction_ransac", "planar_sample", "PlanarOdometry", "estimate_planar", "run_pipeline"]
 
 
 @dataclass(frozen=True)
@@ -54,6 +55,8 @@ class PlanarParams:
     seed : int
         RANSAC random stream (results are reproducible).
     track, sampling : TrackParams, SamplingParams
+        The tracking this method is meant for (:func:`estimate_planar` tracks with them;
+        :func:`~dicvd.sideslip.estimate.estimate_from_tracks` ignores them).
     """
 
     angle_tol_deg: float = 2.0
@@ -65,53 +68,35 @@ class PlanarParams:
     track: TrackParams = field(default_factory=TrackParams)
     sampling: SamplingParams = field(default_factory=SamplingParams)
 
+    def __post_init__(self) -> None:
+        coerce_fields(self)
+        if self.n_hypotheses < 1 or self.min_inliers < 1:
+            raise DicvdError(f"PlanarParams: n_hypotheses and min_inliers must be >= 1, got "
+                             f"{self.n_hypotheses}, {self.min_inliers}")
 
-def direction_ransac(flow_px: np.ndarray, angle_tol_deg: float = 2.0, magnitude_tol: float = 0.05,
-                     min_px_tol: float = 0.3, n_hypotheses: int = 64,
-                     rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Direction of travel by RANSAC on flow vectors; ``(mean_flow_px (2,), inliers (N,))``.
 
-    Each hypothesis is one feature's flow; a feature agrees when its direction is within
-    ``angle_tol_deg`` (compared over the full circle, no folding) and its length within
-    ``magnitude_tol`` (relative, at least ``min_px_tol``). All hypotheses are scored at once
-    (an (n_hypotheses, N) array), the best one's inliers are averaged, and the inliers are
-    taken once more around that mean.
-
-    Examples
-    --------
-    >>> f = np.array([[-1.0, -1.7320508]] * 20 + [[1.0, 0.0]] * 3)   # -120 deg travel
-    >>> m, inl = direction_ransac(f)
-    >>> round(float(np.degrees(np.arctan2(m[1], m[0]))), 4), int(inl.sum())
-    (-120.0, 20)
-    """
-    f = np.asarray(flow_px, dtype=np.float64).reshape(-1, 2)
-    n = f.shape[0]
-    if n == 0:
-        return np.full(2, np.nan), np.zeros(0, bool)
-    rng = np.random.default_rng(0) if rng is None else rng
-    mag = np.hypot(f[:, 0], f[:, 1])
-    tol = np.radians(angle_tol_deg)
-
-    def agree(h):
-        # h: (H, 2) hypothesis flows -> (H, N) agreement
-        hm = np.hypot(h[:, 0], h[:, 1])[:, None]
-        # angle between each flow and each hypothesis over the full circle, from cross and dot
-        dang = np.arctan2(h[:, 0, None] * f[None, :, 1] - h[:, 1, None] * f[None, :, 0],
-                          h[:, 0, None] * f[None, :, 0] + h[:, 1, None] * f[None, :, 1])
-        dmag = np.abs(mag[None, :] - hm)
-        near = np.hypot(f[None, :, 0] - h[:, 0, None], f[None, :, 1] - h[:, 1, None]) <= min_px_tol
-        # direction + length test; a tiny flow has no reliable direction, so a vector distance too
-        return ((np.abs(dang) <= tol) & (dmag <= np.maximum(magnitude_tol * hm, min_px_tol))) | near
-
-    hyp = rng.choice(n, size=min(n_hypotheses, n), replace=False)
-    inl = agree(f[hyp])
-    best = inl[int(np.argmax(inl.sum(axis=1)))]
-    mean = f[best].mean(axis=0)
-    # Re-take the inliers around the mean model (less dependent on the one drawn feature).
-    best = agree(mean[None, :])[0]
-    if np.any(best):
-        mean = f[best].mean(axis=0)
-    return mean, best
+def planar_sample(pts0_px: np.ndarray, pts1_px: np.ndarray, t0_s: float, t1_s: float, K: np.ndarray,
+                  dist: np.ndarray, mount: Mount, params: PlanarParams, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
+    """One planar sample from the correspondences of an interval; ``(row, inliers)``."""
+    p = params
+    n = len(pts0_px)
+    u0 = undistort_px(pts0_px, K, dist)
+    u1 = undistort_px(pts1_px, K, dist)
+    flow = u1 - u0
+    mean, inl = direction_ransac(flow, p.angle_tol_deg, p.magnitude_tol, p.min_px_tol, p.n_hypotheses, rng)
+    k = int(np.count_nonzero(inl))
+    if k < p.min_inliers:
+        return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers}", n, k), inl
+    dt = t1_s - t0_s
+    # A ground point at depth Z moves by -f T / Z when the camera translates by T.
+    z_m = mount.height_mm / 1000.0
+    v_cam = np.array([-mean[0] * z_m / K[0, 0], -mean[1] * z_m / K[1, 1], 0.0]) / dt
+    v_body, _ = camera_to_vehicle(v_cam, np.zeros(3), mount)
+    resid = float(np.sqrt(np.mean(np.sum((flow[inl] - mean) ** 2, axis=1))))
+    row = motion_row(t0_s, t1_s, v_body, np.full(3, np.nan), n_features=n, n_inliers=k, residual=resid,
+                     flow_px=float(np.hypot(*mean)))
+    row["vz_m_s"] = np.nan  # not observable from planar flow
+    return row, inl
 
 
 class PlanarOdometry(KeyFrameOdometry):
@@ -127,33 +112,18 @@ class PlanarOdometry(KeyFrameOdometry):
     columns = SAMPLE_COLUMNS
 
     def __init__(self, K: np.ndarray, dist: np.ndarray, mount: Mount, params: PlanarParams = PlanarParams()):
-        super().__init__(params.track, params.sampling)
+        super().__init__(params.track, params.sampling, K, dist, mount=mount)
         self.K, self.dist, self.mount, self.params = K, dist, mount, params
-        self._rng = np.random.default_rng(params.seed)
+        self._est_rng = np.random.default_rng(params.seed)
 
     def estimate(self, res: TrackResult, t0_s: float, t1_s: float, image, right):
-        p = self.params
-        u0 = undistort_px(res.pts0, self.K, self.dist)
-        u1 = undistort_px(res.pts1, self.K, self.dist)
-        flow = u1 - u0
-        mean, inl = direction_ransac(flow, p.angle_tol_deg, p.magnitude_tol, p.min_px_tol, p.n_hypotheses, self._rng)
-        k = int(np.count_nonzero(inl))
-        if k < p.min_inliers:
-            return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers}", len(res), k), inl
-        dt = t1_s - t0_s
-        # A ground point at depth Z moves by -f T / Z when the camera translates by T.
-        z_m = self.mount.height_mm / 1000.0
-        v_cam = np.array([-mean[0] * z_m / self.K[0, 0], -mean[1] * z_m / self.K[1, 1], 0.0]) / dt
-        v_body, w_body = camera_to_vehicle(v_cam, np.zeros(3), self.mount)
-        resid = float(np.sqrt(np.mean(np.sum((flow[inl] - mean) ** 2, axis=1))))
-        row = motion_row(t0_s, t1_s, v_body, np.full(3, np.nan), n_features=len(res), n_inliers=k,
-                         residual=resid, flow_px=float(np.hypot(*mean)))
-        row["vz_m_s"] = np.nan  # not observable from planar flow
-        return row, inl
+        return planar_sample(res.pts0, res.pts1, t0_s, t1_s, self.K, self.dist, self.mount, self.params,
+                             self._est_rng)
 
 
 def run_pipeline(odo: KeyFrameOdometry, frames, t_s, right_frames=None) -> pd.DataFrame:
-    """Feed frames (stack or chunks) through a pipeline and collect its samples."""
+    """Feed frames (stack or chunks) through a frame-by-frame pipeline and collect its samples
+    (the live route; :func:`estimate_planar` goes through the track table instead)."""
     rows = []
     if right_frames is None:
         for img, t in iter_frames(frames, t_s):
@@ -171,10 +141,7 @@ def run_pipeline(odo: KeyFrameOdometry, frames, t_s, right_frames=None) -> pd.Da
     if odo.n_frames < 2:
         raise DicvdError(f"side-slip: {odo.n_frames} frame(s); need at least 2 overlapping frames")
     if not df["quality_ok"].any():
-        reasons = df["reason"].str.split(":").str[0].value_counts().to_dict() if len(df) else {}
-        why = reasons or "no motion reached the sampling threshold"
-        raise DicvdError(f"side-slip: no usable sample in {odo.n_frames} frames ({why}); check exposure/focus, "
-                         "the texture of the road, or lower sampling.min_motion_px")
+        raise _no_usable(odo.n_frames, list(df["reason"]))
     return df
 
 
@@ -211,6 +178,7 @@ def estimate_planar(frames, t_s, camera, mount, params: PlanarParams = PlanarPar
     ...
     dicvd.errors.DicvdError: side-slip: no usable sample in 3 frames ({'textureless': 3}); check exposure/focus, the texture of the road, or lower sampling.min_motion_px
     """
-    K, dist = as_intrinsics(camera)
-    odo = PlanarOdometry(K, dist, as_mount(mount), params)
-    return run_pipeline(odo, frames, t_s)
+    from dicvd.sideslip.estimate import estimate_from_tracks
+
+    intervals, tracks = track_run(frames, t_s, camera, params.track, params.sampling, mount=mount)
+    return estimate_from_tracks("planar", intervals, tracks, camera, mount, params)

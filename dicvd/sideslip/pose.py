@@ -30,11 +30,13 @@ import cv2
 import numpy as np
 import pandas as pd
 
-from dicvd.sideslip.planar import direction_ransac, run_pipeline
-from dicvd.sideslip.track import KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, as_intrinsics, normalise_px
-from dicvd.sideslip.vehicle import SAMPLE_COLUMNS, Mount, as_mount, camera_to_vehicle, empty_row, motion_row
+from dicvd.errors import DicvdError
+from dicvd.sideslip.params import coerce_fields
+from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, direction_ransac,
+                                  normalise_px, track_run)
+from dicvd.sideslip.vehicle import SAMPLE_COLUMNS, Mount, camera_to_vehicle, empty_row, fit_plane, motion_row
 
-__all__ = ["PoseParams", "relative_pose", "fit_plane", "PoseOdometry", "estimate_pose"]
+__all__ = ["PoseParams", "relative_pose", "fit_plane", "pose_sample", "PoseOdometry", "estimate_pose"]
 
 _METHODS = {"magsac": cv2.USAC_MAGSAC, "usac": cv2.USAC_DEFAULT, "usac_accurate": cv2.USAC_ACCURATE,
             "ransac": cv2.RANSAC, "lmeds": cv2.LMEDS}
@@ -65,6 +67,14 @@ class PoseParams:
     lever_arm : bool
         Report the vehicle-origin velocity (remove omega x r of the mount); the ground point
         under the camera is what the images see best.
+    max_normal_deg : float
+        The ground plane of the triangulated inliers must be within this angle of the plane
+        the mount says the camera looks at. Points on a plane satisfy *two* essential matrices
+        (the true one and its planar twin, which swaps the roles of translation and plane
+        normal: a vertical velocity as large as the forward one and ~4 deg of pitch per
+        sample); when the robust estimator returns the twin, the true solution is recovered
+        from the plane's homography (``cv2.decomposeHomographyMat``) and re-checked. 0
+        disables the check.
     track, sampling : TrackParams, SamplingParams
     """
 
@@ -78,28 +88,17 @@ class PoseParams:
     min_inliers: int = 15
     max_depth: float = 1.0e4
     lever_arm: bool = True
+    max_normal_deg: float = 25.0
     seed: int = 0
     track: TrackParams = field(default_factory=TrackParams)
     sampling: SamplingParams = field(default_factory=SamplingParams)
 
-
-def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:
-    """Least-squares plane ``n . X = d`` through (N, 3) points; ``(n, d, rms)``, ``d >= 0``.
-
-    Examples
-    --------
-    >>> n, d, rms = fit_plane(np.array([[0, 0, 5.0], [1, 0, 5], [0, 1, 5], [1, 1, 5]]))
-    >>> np.round(n, 9).tolist(), round(d, 9), round(rms, 9)
-    ([0.0, 0.0, 1.0], 5.0, 0.0)
-    """
-    X = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    c = X.mean(axis=0)
-    _, s, vt = np.linalg.svd(X - c, full_matrices=False)
-    n = vt[2]
-    d = float(n @ c)
-    if d < 0:  # orient the normal away from the camera, so d is the camera's distance
-        n, d = -n, -d
-    return n, d, float(s[2] / np.sqrt(len(X)))
+    def __post_init__(self) -> None:
+        coerce_fields(self)
+        if self.method not in _METHODS:
+            raise DicvdError(f"PoseParams: method must be one of {sorted(_METHODS)}, got {self.method!r}")
+        if not self.threshold_px > 0:
+            raise DicvdError(f"PoseParams: threshold_px must be > 0, got {self.threshold_px!r}")
 
 
 def relative_pose(n0: np.ndarray, n1: np.ndarray, params: PoseParams = PoseParams(), f_px: float = 500.0):
@@ -129,59 +128,104 @@ def relative_pose(n0: np.ndarray, n1: np.ndarray, params: PoseParams = PoseParam
     return R, t.ravel(), inl, X0
 
 
+def pose_sample(pts0_px: np.ndarray, pts1_px: np.ndarray, t0_s: float, t1_s: float, K: np.ndarray,
+                dist: np.ndarray, mount: Mount, params: PoseParams, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
+    """One pose-method sample from the correspondences of an interval; ``(row, inliers)``."""
+    p = params
+    n = len(pts0_px)
+    n0 = normalise_px(pts0_px, K, dist)
+    n1 = normalise_px(pts1_px, K, dist)
+    f = float(K[0, 0])
+    keep = np.ones(n, bool)
+    if p.prefilter:
+        _, keep = direction_ransac((n1 - n0) * f, p.prefilter_angle_deg, p.prefilter_magnitude_tol, 0.5, 32, rng)
+        if np.count_nonzero(keep) < p.min_inliers:
+            keep = np.ones(n, bool)
+    idx = np.nonzero(keep)[0]
+    inl = np.zeros(n, bool)
+    if len(idx) < 5:
+        return empty_row(t0_s, t1_s, f"too few inliers: {len(idx)} < 5 (essential matrix)", n, 0), inl
+    R, t, inl_sub, X0 = relative_pose(n0[idx], n1[idx], p, f)
+    k = int(inl_sub.sum())
+    inl[idx[inl_sub]] = True
+    if R is None or k < p.min_inliers:
+        return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers} (essential matrix)", n, k), inl
+    nrm, d, _ = fit_plane(X0[inl_sub])
+    if not d > 0:
+        return empty_row(t0_s, t1_s, "degenerate: ground plane through the camera", n, k), inl
+    n_exp = -mount.R_body_cam[2]  # camera-frame normal of the nominal ground, pointing away from the camera
+    cos_max = np.cos(np.radians(p.max_normal_deg))
+    if p.max_normal_deg > 0 and nrm @ n_exp < cos_max:
+        twin = _plane_twin(R, t, nrm, d, n_exp, cos_max, n0[idx], n1[idx], inl_sub, p)
+        if twin is None:
+            ang = float(np.degrees(np.arccos(np.clip(nrm @ n_exp, -1, 1))))
+            return empty_row(t0_s, t1_s, f"degenerate: ground plane {ang:.0f} deg from the mount's "
+                             f"(> {p.max_normal_deg:g})", n, k), inl
+        R, t, inl_sub, X0, nrm, d = twin
+        k = int(inl_sub.sum())
+        inl = np.zeros(n, bool)
+        inl[idx[inl_sub]] = True
+        if k < p.min_inliers:
+            return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers} (essential matrix)", n, k), inl
+    dt = t1_s - t0_s
+    scale_m = mount.height_mm / 1000.0 / d  # metres per unit of |t|
+    c1 = -R.T @ t  # camera 1 centre in camera 0 coordinates
+    rvec, _ = cv2.Rodrigues(R.T)  # camera 1 axes relative to camera 0
+    v_cam = c1 * scale_m / dt
+    w_cam = rvec.ravel() / dt
+    if p.lever_arm:
+        v_body, w_body = camera_to_vehicle(v_cam, w_cam, mount)
+    else:  # velocity of the camera itself
+        v_body, w_body = mount.R_body_cam @ v_cam, mount.R_body_cam @ w_cam
+    # residual: RMS epipolar (Sampson) distance of the inliers, in pixels
+    E = _skew(t) @ R
+    x0 = np.column_stack([n0[inl], np.ones(k)])
+    x1 = np.column_stack([n1[inl], np.ones(k)])
+    Ex0, Etx1 = x0 @ E.T, x1 @ E
+    num = np.einsum("ij,ij->i", x1, Ex0)
+    den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
+    resid = float(np.sqrt(np.mean(num ** 2 / np.maximum(den, 1e-30))) * f)
+    row = motion_row(t0_s, t1_s, v_body, w_body, n_features=n, n_inliers=k, residual=resid)
+    return row, inl
+
+
 class PoseOdometry(KeyFrameOdometry):
     """Pose method as a frame-by-frame pipeline (KISS-ICP style)."""
 
     columns = SAMPLE_COLUMNS
 
     def __init__(self, K: np.ndarray, dist: np.ndarray, mount: Mount, params: PoseParams = PoseParams()):
-        super().__init__(params.track, params.sampling)
+        super().__init__(params.track, params.sampling, K, dist, mount=mount)
         self.K, self.dist, self.mount, self.params = K, dist, mount, params
-        self._rng = np.random.default_rng(params.seed)
+        self._est_rng = np.random.default_rng(params.seed)
         cv2.setRNGSeed(params.seed)
 
     def estimate(self, res: TrackResult, t0_s: float, t1_s: float, image, right):
-        p = self.params
-        n0 = normalise_px(res.pts0, self.K, self.dist)
-        n1 = normalise_px(res.pts1, self.K, self.dist)
-        f = float(self.K[0, 0])
-        keep = np.ones(len(n0), bool)
-        if p.prefilter:
-            _, keep = direction_ransac((n1 - n0) * f, p.prefilter_angle_deg, p.prefilter_magnitude_tol, 0.5, 32,
-                                       self._rng)
-            if np.count_nonzero(keep) < p.min_inliers:
-                keep = np.ones(len(n0), bool)
-        idx = np.nonzero(keep)[0]
-        R, t, inl_sub, X0 = relative_pose(n0[idx], n1[idx], p, f)
-        inl = np.zeros(len(n0), bool)
-        inl[idx[inl_sub]] = True
-        k = int(inl_sub.sum())
-        if R is None or k < p.min_inliers:
-            return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers} (essential matrix)",
-                             len(res), k), inl
-        nrm, d, _ = fit_plane(X0[inl_sub])
-        if not d > 0:
-            return empty_row(t0_s, t1_s, "degenerate: ground plane through the camera", len(res), k), inl
-        dt = t1_s - t0_s
-        scale_m = self.mount.height_mm / 1000.0 / d  # metres per unit of |t|
-        c1 = -R.T @ t  # camera 1 centre in camera 0 coordinates
-        rvec, _ = cv2.Rodrigues(R.T)  # camera 1 axes relative to camera 0
-        v_cam = c1 * scale_m / dt
-        w_cam = rvec.ravel() / dt
-        if p.lever_arm:
-            v_body, w_body = camera_to_vehicle(v_cam, w_cam, self.mount)
-        else:  # velocity of the camera itself
-            v_body, w_body = self.mount.R_body_cam @ v_cam, self.mount.R_body_cam @ w_cam
-        # residual: RMS epipolar (Sampson) distance of the inliers, in pixels
-        E = _skew(t) @ R
-        x0 = np.column_stack([n0[inl], np.ones(k)])
-        x1 = np.column_stack([n1[inl], np.ones(k)])
-        Ex0, Etx1 = x0 @ E.T, x1 @ E
-        num = np.einsum("ij,ij->i", x1, Ex0)
-        den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
-        resid = float(np.sqrt(np.mean(num ** 2 / np.maximum(den, 1e-30))) * f)
-        row = motion_row(t0_s, t1_s, v_body, w_body, n_features=len(res), n_inliers=k, residual=resid)
-        return row, inl
+        return pose_sample(res.pts0, res.pts1, t0_s, t1_s, self.K, self.dist, self.mount, self.params,
+                           self._est_rng)
+
+
+def _plane_twin(R, t, nrm, d, n_exp, cos_max, n0, n1, inl, params: PoseParams):
+    """The other essential matrix of points on a plane: from the plane homography
+    ``H = R + t n^T / d`` (the same for both solutions), its decomposition closest to the
+    expected ground normal, then cheirality and triangulation again. None if none fits."""
+    H = R + np.outer(t, nrm) / d
+    _, Rs, ts, ns = cv2.decomposeHomographyMat(H, np.eye(3))
+    score = [float(np.ravel(nn) @ n_exp) for nn in ns]
+    i = int(np.argmax(score))
+    if score[i] < cos_max or not np.linalg.norm(ts[i]) > 0:
+        return None
+    E = _skew(np.ravel(ts[i])) @ Rs[i]
+    mask = inl.astype(np.uint8).reshape(-1, 1)
+    _, R2, t2, m2, X = cv2.recoverPose(E, n0, n1, cameraMatrix=np.eye(3), distanceThresh=params.max_depth, mask=mask)
+    inl2 = m2.ravel() > 0
+    if inl2.sum() < 3:
+        return None
+    X0 = (X[:3] / X[3]).T
+    nrm2, d2, _ = fit_plane(X0[inl2])
+    if not d2 > 0 or nrm2 @ n_exp < cos_max:
+        return None
+    return R2, t2.ravel(), inl2, X0, nrm2, d2
 
 
 def _skew(v: np.ndarray) -> np.ndarray:
@@ -195,6 +239,7 @@ def estimate_pose(frames, t_s, camera, mount, params: PoseParams = PoseParams())
     and the rates are measured too, and ``residual`` is the RMS Sampson distance (px).
     The velocities are scaled with the nominal mount height (thesis 5.3).
     """
-    K, dist = as_intrinsics(camera)
-    odo = PoseOdometry(K, dist, as_mount(mount), params)
-    return run_pipeline(odo, frames, t_s)
+    from dicvd.sideslip.estimate import estimate_from_tracks
+
+    intervals, tracks = track_run(frames, t_s, camera, params.track, params.sampling, mount=mount)
+    return estimate_from_tracks("pose", intervals, tracks, camera, mount, params)

@@ -17,6 +17,15 @@ check). What makes it fast (DESIGN.md's measured costs: corner detection ~6 ms, 
 When LK fails (too few good tracks: a jump, a dropped frame, a speed change the prediction
 missed) the pair is matched with SIFT instead (thesis 4.1.2: slower but takes large motions).
 
+Tracking and estimation are two steps with a table between them (:func:`track_run`): the
+tracker prunes its correspondences on its own -- LK error, forward-backward, and a cheap
+direction/magnitude consistency RANSAC on the undistorted flow (wide tolerances, so roll,
+pitch and yaw rates pass) -- and keeps every surviving feature as a key feature of the next
+interval; the estimators (:mod:`dicvd.sideslip.estimate`) then work from the stored
+correspondences alone, so new estimator parameters need no re-tracking. For a stereo rig the
+tracker also stores each feature's 3D point at both ends of every interval (sparse left->right
+matching at the key frame and at the tracked frame).
+
 Example
 -------
 >>> rng = np.random.default_rng(0)
@@ -36,9 +45,13 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
+import pandas as pd
 
 from dicvd.errors import DicvdError
-from dicvd.sideslip.vehicle import empty_row
+from dicvd.sideslip.camera import as_intrinsics, normalise_px, undistort_px
+from dicvd.sideslip.params import coerce_fields
+from dicvd.sideslip.stereomatch import StereoGeometry, as_stereo, ground_depth_mm, kabsch_ransac, match_stereo
+from dicvd.sideslip.vehicle import Mount, as_mount, empty_row, fit_plane
 
 __all__ = [
     "TrackParams",
@@ -49,7 +62,14 @@ __all__ = [
     "sift_match",
     "image_quality",
     "FeatureTracker",
+    "Interval",
+    "KeyFrameTracker",
     "KeyFrameOdometry",
+    "direction_ransac",
+    "track_run",
+    "INTERVAL_COLUMNS",
+    "TRACK_COLUMNS",
+    "XYZ_COLUMNS",
     "as_intrinsics",
     "undistort_px",
     "normalise_px",
@@ -96,6 +116,23 @@ class TrackParams:
     sift_features, sift_ratio, sift_downscale : int, float, int
         SIFT keypoints per image, Lowe ratio, image down-scaling (SIFT costs ~380 ms full frame,
         ~70 ms at half size).
+    consistency : bool
+        Keep only the tracks that move together: a one-feature RANSAC on the undistorted flow
+        (:func:`direction_ransac`) with the wide tolerances below. It replaces the estimator's
+        inliers as the pruning of the key features (body rates, yaw about the optical axis and
+        the parallax of rough ground stay well inside them).
+    consistency_angle_deg, consistency_magnitude_tol, consistency_min_px : float
+        Direction tolerance, relative length tolerance and its floor (px).
+    stereo_win_size_px : int
+        LK window of the left -> right match (0: ``win_size_px``).
+    stereo_max_level : int
+        Pyramid levels of the left -> right LK (the disparity guess is within a few pixels).
+    stereo_epipolar_max_px : float
+        Left-right matches whose triangulated point reprojects further than this are rejected.
+    stereo_carry_mm : float
+        Stereo: a feature whose 3D points at the two ends of the interval disagree with the
+        rigid motion of the others by more than this (a loose 3D RANSAC) is stored but not
+        carried into the next interval (its 3D point is suspect); 0 disables the check.
     """
 
     max_features: int = 120
@@ -119,8 +156,17 @@ class TrackParams:
     sift_features: int = 800
     sift_ratio: float = 0.75
     sift_downscale: int = 2
+    consistency: bool = True
+    consistency_angle_deg: float = 10.0
+    consistency_magnitude_tol: float = 0.3
+    consistency_min_px: float = 1.0
+    stereo_win_size_px: int = 0
+    stereo_max_level: int = 2
+    stereo_epipolar_max_px: float = 0.5
+    stereo_carry_mm: float = 1.0
 
     def __post_init__(self) -> None:
+        coerce_fields(self)
         if self.detector not in ("fast", "gftt"):
             raise DicvdError(f"TrackParams: detector must be 'fast' or 'gftt', got {self.detector!r}")
         if not 0 < self.min_features <= self.max_features:
@@ -128,6 +174,9 @@ class TrackParams:
                              f"{self.min_features}, {self.max_features}")
         if self.win_size_px < 5 or self.win_size_px % 2 == 0:
             raise DicvdError(f"TrackParams: win_size_px must be odd and >= 5, got {self.win_size_px}")
+        w = self.stereo_win_size_px
+        if w != 0 and (w < 5 or w % 2 == 0):
+            raise DicvdError(f"TrackParams: stereo_win_size_px must be 0 or odd and >= 5, got {w}")
 
 
 @dataclass(frozen=True)
@@ -162,6 +211,13 @@ class SamplingParams:
     min_contrast_dn: float = 4.0
     max_anisotropy: float = 0.85
 
+    def __post_init__(self) -> None:
+        coerce_fields(self)
+        if not self.min_motion_px > 0:
+            raise DicvdError(f"SamplingParams: min_motion_px must be > 0, got {self.min_motion_px!r}")
+        if not self.max_hold_s > 0:
+            raise DicvdError(f"SamplingParams: max_hold_s must be > 0, got {self.max_hold_s!r}")
+
 
 @dataclass(frozen=True, eq=False)
 class TrackResult:
@@ -177,6 +233,11 @@ class TrackResult:
         ``"lk"`` or ``"sift"``.
     n_key : int
         Key features that were tracked.
+    feature : ndarray (M,) int or None
+        Track id of each correspondence (a feature keeps its id while it is tracked).
+    xyz0, xyz1 : ndarray (M, 3) or None
+        Stereo: 3D points (mm, left camera frame) in the key and the current frame, NaN where
+        the left -> right match failed.
     """
 
     pts0: np.ndarray
@@ -184,54 +245,23 @@ class TrackResult:
     index: np.ndarray
     tracker: str
     n_key: int
+    feature: np.ndarray | None = None
+    xyz0: np.ndarray | None = None
+    xyz1: np.ndarray | None = None
 
     @property
     def flow_px(self) -> np.ndarray:
         return self.pts1 - self.pts0
 
+    def subset(self, rows) -> "TrackResult":
+        """The correspondences ``rows`` (mask or indices) select."""
+        rows = np.asarray(rows)
+        pick = (lambda a: None if a is None else a[rows])
+        return TrackResult(self.pts0[rows], self.pts1[rows], self.index[rows], self.tracker, self.n_key,
+                           pick(self.feature), pick(self.xyz0), pick(self.xyz1))
+
     def __len__(self) -> int:
         return int(self.pts0.shape[0])
-
-
-# ---------------------------------------------------------------------------------------------
-# Camera helpers
-# ---------------------------------------------------------------------------------------------
-def as_intrinsics(camera) -> tuple[np.ndarray, np.ndarray]:
-    """``(K, dist)`` from a sim ``Camera``, a calibration (``.K``, ``.dist``) or a ``(K, dist)`` pair."""
-    if isinstance(camera, tuple) and len(camera) == 2:
-        K, dist = camera
-    elif hasattr(camera, "K") and hasattr(camera, "dist"):
-        K, dist = camera.K, camera.dist
-    else:
-        raise DicvdError(f"camera: expected an object with K and dist (or a (K, dist) pair), got {type(camera).__name__}")
-    K = np.asarray(K, dtype=np.float64).reshape(3, 3)
-    dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64).ravel()
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise DicvdError(f"camera: focal lengths must be positive, K = {K.tolist()}")
-    return K, dist
-
-
-def normalise_px(pts_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Raw pixels (N, 2) -> undistorted normalised coordinates (N, 2) (z = 1 rays)."""
-    p = np.asarray(pts_px, dtype=np.float64).reshape(-1, 1, 2)
-    if p.shape[0] == 0:
-        return np.zeros((0, 2))
-    if np.any(dist):
-        xy = cv2.undistortPointsIter(p, K, dist, None, None,
-                                     (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 1e-10))
-        return xy.reshape(-1, 2)
-    # No distortion: a plain affine map, far cheaper than undistortPoints.
-    q = p.reshape(-1, 2)
-    return np.column_stack([(q[:, 0] - K[0, 2]) / K[0, 0] - K[0, 1] * (q[:, 1] - K[1, 2]) / (K[0, 0] * K[1, 1]),
-                            (q[:, 1] - K[1, 2]) / K[1, 1]])
-
-
-def undistort_px(pts_px: np.ndarray, K: np.ndarray, dist: np.ndarray) -> np.ndarray:
-    """Raw pixels -> pixels of the ideal pinhole camera with the same K (P = K)."""
-    if not np.any(dist):
-        return np.asarray(pts_px, dtype=np.float64).reshape(-1, 2)
-    n = normalise_px(pts_px, K, dist)
-    return np.column_stack([K[0, 0] * n[:, 0] + K[0, 1] * n[:, 1] + K[0, 2], K[1, 1] * n[:, 1] + K[1, 2]])
 
 
 # ---------------------------------------------------------------------------------------------
@@ -403,6 +433,57 @@ def image_quality(image: np.ndarray) -> tuple[float, float]:
 
 
 # ---------------------------------------------------------------------------------------------
+# Consistency of the flow (the tracker's own outlier rejection; the planar method's RANSAC)
+# ---------------------------------------------------------------------------------------------
+def direction_ransac(flow_px: np.ndarray, angle_tol_deg: float = 2.0, magnitude_tol: float = 0.05,
+                     min_px_tol: float = 0.3, n_hypotheses: int = 64,
+                     rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Direction of travel by RANSAC on flow vectors; ``(mean_flow_px (2,), inliers (N,))``.
+
+    Each hypothesis is one feature's flow; a feature agrees when its direction is within
+    ``angle_tol_deg`` (compared over the full circle, no folding) and its length within
+    ``magnitude_tol`` (relative, at least ``min_px_tol``). All hypotheses are scored at once
+    (an (n_hypotheses, N) array), the best one's inliers are averaged, and the inliers are
+    taken once more around that mean.
+
+    Examples
+    --------
+    >>> f = np.array([[-1.0, -1.7320508]] * 20 + [[1.0, 0.0]] * 3)   # -120 deg travel
+    >>> m, inl = direction_ransac(f)
+    >>> round(float(np.degrees(np.arctan2(m[1], m[0]))), 4), int(inl.sum())
+    (-120.0, 20)
+    """
+    f = np.asarray(flow_px, dtype=np.float64).reshape(-1, 2)
+    n = f.shape[0]
+    if n == 0:
+        return np.full(2, np.nan), np.zeros(0, bool)
+    rng = np.random.default_rng(0) if rng is None else rng
+    mag = np.hypot(f[:, 0], f[:, 1])
+    tol = np.radians(angle_tol_deg)
+
+    def agree(h):
+        # h: (H, 2) hypothesis flows -> (H, N) agreement
+        hm = np.hypot(h[:, 0], h[:, 1])[:, None]
+        # angle between each flow and each hypothesis over the full circle, from cross and dot
+        dang = np.arctan2(h[:, 0, None] * f[None, :, 1] - h[:, 1, None] * f[None, :, 0],
+                          h[:, 0, None] * f[None, :, 0] + h[:, 1, None] * f[None, :, 1])
+        dmag = np.abs(mag[None, :] - hm)
+        near = np.hypot(f[None, :, 0] - h[:, 0, None], f[None, :, 1] - h[:, 1, None]) <= min_px_tol
+        # direction + length test; a tiny flow has no reliable direction, so a vector distance too
+        return ((np.abs(dang) <= tol) & (dmag <= np.maximum(magnitude_tol * hm, min_px_tol))) | near
+
+    hyp = rng.choice(n, size=min(n_hypotheses, n), replace=False)
+    inl = agree(f[hyp])
+    best = inl[int(np.argmax(inl.sum(axis=1)))]
+    mean = f[best].mean(axis=0)
+    # Re-take the inliers around the mean model (less dependent on the one drawn feature).
+    best = agree(mean[None, :])[0]
+    if np.any(best):
+        mean = f[best].mean(axis=0)
+    return mean, best
+
+
+# ---------------------------------------------------------------------------------------------
 # Tracker with kept tracks and prediction
 # ---------------------------------------------------------------------------------------------
 class FeatureTracker:
@@ -412,20 +493,29 @@ class FeatureTracker:
     features into ``image`` (``shift_px``: predicted displacement, the initial LK flow);
     ``advance(result, keep)`` makes the tracked frame the new key frame, keeping the tracked
     points that ``keep`` selects and detecting new corners only if fewer than
-    ``min_features`` survive.
+    ``min_features`` survive. Every feature has a track id (``key_ids``) that it keeps while
+    it is tracked.
     """
 
     def __init__(self, params: TrackParams = TrackParams()):
         self.params = params
         self.key_image: np.ndarray | None = None
         self.key_pts = np.zeros((0, 2), np.float32)
+        self.key_ids = np.zeros(0, np.int64)
         self._cur_image = None
+        self._next_id = 0
         self.n_detections = 0
+
+    def _new_ids(self, n: int) -> np.ndarray:
+        ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
+        self._next_id += n
+        return ids
 
     def start(self, image: np.ndarray) -> int:
         """Set the key frame and detect its corners; returns how many."""
         self.key_image = image
         self.key_pts = detect_corners(image, self.params)
+        self.key_ids = self._new_ids(len(self.key_pts))
         self.n_detections += 1
         return len(self.key_pts)
 
@@ -443,9 +533,9 @@ class FeatureTracker:
         good &= (pts1[:, 0] >= b) & (pts1[:, 0] < w - b) & (pts1[:, 1] >= b) & (pts1[:, 1] < h - b)
         idx = np.nonzero(good)[0]
         if len(idx) >= p.min_tracks or not p.sift_fallback:
-            return TrackResult(self.key_pts[idx], pts1[idx], idx, "lk", len(self.key_pts))
+            return TrackResult(self.key_pts[idx], pts1[idx], idx, "lk", len(self.key_pts), self.key_ids[idx])
         s0, s1 = sift_match(self.key_image, image, p)
-        return TrackResult(s0, s1, np.full(len(s0), -1), "sift", len(self.key_pts))
+        return TrackResult(s0, s1, np.full(len(s0), -1), "sift", len(self.key_pts), self._new_ids(len(s0)))
 
     def advance(self, result: TrackResult, keep: np.ndarray | None = None) -> np.ndarray:
         """Make the last tracked frame the key frame; returns the rows of ``result`` kept.
@@ -459,44 +549,133 @@ class FeatureTracker:
             keep = np.zeros(len(result), bool)  # SIFT keypoints are poor LK features: start afresh
         kept = np.nonzero(keep)[0][: self.params.max_features]
         pts = result.pts1[kept].astype(np.float32)
+        ids = (result.feature[kept] if result.feature is not None else self._new_ids(len(kept))).astype(np.int64)
         self.key_image, self._cur_image = self._cur_image, None
         if len(pts) < self.params.min_features:
             new = detect_corners(self.key_image, self.params, pts)
             self.n_detections += 1
-            pts = np.vstack([pts, new]) if len(new) else pts
+            if len(new):
+                pts = np.vstack([pts, new])
+                ids = np.concatenate([ids, self._new_ids(len(new))])
         self.key_pts = pts
+        self.key_ids = ids
         return kept
 
 
 # ---------------------------------------------------------------------------------------------
-# Variable-frequency sampling pipeline (shared by the planar, pose and stereo methods)
+# Variable-frequency sampling (thesis 5.2.1), shared by the planar, pose and stereo methods
 # ---------------------------------------------------------------------------------------------
-class KeyFrameOdometry:
-    """Variable-frequency sampling around a :class:`FeatureTracker` (thesis figs 5.3, 5.6, 5.8).
+@dataclass(eq=False)
+class Interval:
+    """One sample interval of :class:`KeyFrameTracker`: key frame -> tracked frame.
 
-    ``register_frame(image, t_s)`` returns a sample row (dict) when one completes, else
-    ``None``. Subclasses implement :meth:`estimate` (the method proper) and may hook
-    :meth:`on_key` (the stereo method keeps 3D points per feature).
+    Flagged intervals (``quality_ok`` False) carry their ``reason`` and no ``result``.
     """
 
-    columns: tuple = ()
+    frame0: int
+    frame1: int
+    t0_s: float
+    t1_s: float
+    n_features: int = 0
+    flow_px: float = float("nan")
+    tracker: str = ""
+    quality_ok: bool = False
+    reason: str = ""
+    result: TrackResult | None = None
 
-    def __init__(self, track: TrackParams, sampling: SamplingParams):
+    def flagged_row(self) -> dict:
+        """The interval as a flagged sample row (NaN values, its reason)."""
+        return empty_row(self.t0_s, self.t1_s, self.reason, n_features=self.n_features, flow_px=self.flow_px,
+                         tracker=self.tracker)
+
+
+class KeyFrameTracker:
+    """Variable-frequency sampling around a :class:`FeatureTracker` (thesis figs 5.3, 5.6, 5.8).
+
+    ``register_frame(image, t_s, right)`` returns an :class:`Interval` when a sample interval
+    completes (or is flagged), else ``None``. The key frame ``I_t`` is held and later frames
+    tracked until the features moved ``sampling.min_motion_px``; the correspondences are pruned
+    by the tracker alone (LK error, forward-backward, flow consistency) and every surviving
+    feature is kept as a key feature of the next interval. With a stereo rig (``geo``) each
+    correspondence gets its 3D point in the key frame and in the tracked frame.
+
+    Parameters
+    ----------
+    track, sampling : TrackParams, SamplingParams
+    K, dist : ndarray, optional
+        Intrinsics of the (left) camera: the consistency check runs on undistorted flow.
+    geo : StereoGeometry, optional
+        Stereo rig; then ``register_frame`` needs the right image.
+    mount : Mount, optional
+        Mounting of the (left) camera: the ground plane is the first stereo depth guess.
+    """
+
+    def __init__(self, track: TrackParams = TrackParams(), sampling: SamplingParams = SamplingParams(),
+                 K: np.ndarray | None = None, dist: np.ndarray | None = None, geo: StereoGeometry | None = None,
+                 mount: Mount | None = None, seed: int = 0):
         self.track_params = track
         self.sampling = sampling
+        self.K = None if K is None else np.asarray(K, dtype=np.float64)
+        self.dist = np.zeros(5) if dist is None else np.asarray(dist, dtype=np.float64)
+        self.geo = geo
+        if geo is not None and self.K is None:
+            self.K, self.dist = geo.K1, geo.d1
+        self.mount = Mount() if mount is None else mount
         self.tracker = FeatureTracker(track)
+        self._rng = np.random.default_rng(seed)
         self.t_key: float | None = None
+        self.frame_key = -1
         self.v_px_s: np.ndarray | None = None  # image motion of the last sample, for the prediction
         self.n_tracked = 0  # frames actually tracked (the rest were skipped by the prediction)
         self.n_frames = 0
+        self.key_xyz = np.zeros((0, 3))
+        self.key_right: np.ndarray | None = None
+        self._plane: tuple | None = None  # last ground plane (camera frame): depth guess of new features
 
-    # -- hooks ---------------------------------------------------------------------------------
-    def estimate(self, res: TrackResult, t0_s: float, t1_s: float, image, right) -> tuple[dict, np.ndarray]:
-        raise NotImplementedError
+    # -- stereo --------------------------------------------------------------------------------
+    def _depth_guess(self, pts_px: np.ndarray) -> np.ndarray:
+        nl = normalise_px(pts_px, self.geo.K1, self.geo.d1)
+        return ground_depth_mm(np.column_stack([nl, np.ones(len(nl))]), self.mount, self._plane)
 
-    def on_key(self, image, right, kept: np.ndarray) -> None:
-        """Called after a new key frame is set; ``kept``: rows of the last result carried over
-        (they are the first ``len(kept)`` key features, newly detected ones follow)."""
+    def _match(self, left, right, pts_px, depth_mm=None) -> np.ndarray:
+        if len(pts_px) == 0:
+            return np.zeros((0, 3))
+        z = self._depth_guess(pts_px) if depth_mm is None else depth_mm
+        X, _ = match_stereo(left, right, pts_px, z, self.geo, self.track_params)
+        return X
+
+    def _key_xyz(self, image, right, carried: np.ndarray | None) -> None:
+        """3D points of the new key features: carried over where known, matched where not."""
+        if self.geo is None:
+            return
+        n = len(self.tracker.key_pts)
+        xyz = np.full((n, 3), np.nan)
+        if carried is not None and len(carried):
+            xyz[:len(carried)] = carried
+        miss = ~np.isfinite(xyz).all(axis=1)
+        if miss.any():
+            xyz[miss] = self._match(image, right, self.tracker.key_pts[miss])
+        self.key_xyz = xyz
+        self.key_right = right
+
+    def _update_plane(self, X: np.ndarray) -> None:
+        X = X[np.isfinite(X).all(axis=1)]
+        if len(X) >= 3:
+            nrm, d, _ = fit_plane(X)
+            if d > 0 and nrm[2] > 0.5:
+                self._plane = (nrm, d)
+
+    def _rigid_consistent(self, X0: np.ndarray, X1: np.ndarray) -> np.ndarray:
+        """Features to carry: those without both 3D points, and those moving rigidly with the rest."""
+        tol = self.track_params.stereo_carry_mm
+        n = len(X0)
+        valid = np.isfinite(X0).all(axis=1) & np.isfinite(X1).all(axis=1)
+        if tol <= 0 or valid.sum() < 6:
+            return np.ones(n, bool)
+        _, _, inl, _ = kabsch_ransac(X0[valid], X1[valid], tol, 64, 1, self._rng)
+        carry = np.ones(n, bool)
+        carry[np.nonzero(valid)[0][~inl]] = False
+        return carry
 
     # -- helpers -------------------------------------------------------------------------------
     def _frame_reason(self, image: np.ndarray) -> str:
@@ -508,27 +687,44 @@ class KeyFrameOdometry:
             return f"motion blur: texture anisotropy {aniso:.2f} > {s.max_anisotropy:g}"
         return ""
 
-    def _set_key(self, image, right, t_s: float) -> dict | None:
+    def _set_key(self, image, right, t_s: float, frame: int) -> Interval | None:
         reason = self._frame_reason(image)
         if reason:
             self.t_key = None
-            return empty_row(t_s, t_s, reason)
+            return Interval(frame, frame, t_s, t_s, reason=reason)
         n = self.tracker.start(image)
         if n < self.track_params.min_tracks:
             self.t_key = None
-            return empty_row(t_s, t_s, f"textureless: {n} corners < {self.track_params.min_tracks}", n_features=n)
-        self.t_key = t_s
-        self.on_key(image, right, np.zeros(0, np.int64))
+            return Interval(frame, frame, t_s, t_s, n_features=n,
+                            reason=f"textureless: {n} corners < {self.track_params.min_tracks}")
+        self.t_key, self.frame_key = t_s, frame
+        self._key_xyz(image, right, None)
         return None
 
+    def _consistent(self, res: TrackResult) -> np.ndarray:
+        p = self.track_params
+        if not p.consistency or len(res) == 0:
+            return np.ones(len(res), bool)
+        if self.K is not None:
+            flow = undistort_px(res.pts1, self.K, self.dist) - undistort_px(res.pts0, self.K, self.dist)
+        else:
+            flow = res.flow_px
+        _, keep = direction_ransac(flow, p.consistency_angle_deg, p.consistency_magnitude_tol, p.consistency_min_px,
+                                   32, self._rng)
+        return keep
+
     # -- main ----------------------------------------------------------------------------------
-    def register_frame(self, image: np.ndarray, t_s: float, right: np.ndarray | None = None) -> dict | None:
+    def register_frame(self, image: np.ndarray, t_s: float, right: np.ndarray | None = None) -> Interval | None:
+        frame = self.n_frames
         self.n_frames += 1
         if image.ndim != 2:
             raise DicvdError(f"frames must be grey [H, W] images, got shape {image.shape}")
+        if self.geo is not None and right is None:
+            raise DicvdError("stereo tracking: register_frame needs the right image too")
         if self.t_key is None:
-            return self._set_key(image, right, t_s)
+            return self._set_key(image, right, t_s, frame)
         s = self.sampling
+        tp = self.track_params
         dt = t_s - self.t_key
         if not dt > 0:
             raise DicvdError(f"frame times must increase: t = {t_s!r} s after key frame at {self.t_key!r} s")
@@ -537,21 +733,21 @@ class KeyFrameOdometry:
             shift = self.v_px_s * dt
             if np.hypot(*shift) < s.skip_margin * s.min_motion_px and dt < min(s.max_skip_s, s.max_hold_s):
                 return None  # cannot have moved far enough yet: not even tracked
+        f0, t0 = self.frame_key, self.t_key
         reason = self._frame_reason(image)
         if reason:
             # A bad frame cannot be a key frame: drop the key, keep the prediction.
-            row = empty_row(self.t_key, t_s, reason)
             self.t_key = None
-            return row
+            return Interval(f0, frame, t0, t_s, reason=reason)
         self.n_tracked += 1
         res = self.tracker.track(image, shift)
         n = len(res)
-        if n < self.track_params.min_tracks:
-            row = empty_row(self.t_key, t_s, f"tracking failed: {n} good tracks < {self.track_params.min_tracks}",
-                            n_features=n, tracker=res.tracker)
+        if n < tp.min_tracks:
+            iv = Interval(f0, frame, t0, t_s, n_features=n, tracker=res.tracker,
+                          reason=f"tracking failed: {n} good tracks < {tp.min_tracks}")
             self.v_px_s = None
-            self._set_key(image, right, t_s)
-            return row
+            self._set_key(image, right, t_s, frame)
+            return iv
         flow = np.median(res.flow_px, axis=0)
         moved = float(np.hypot(*flow))
         if moved < s.min_motion_px and dt < s.max_hold_s:
@@ -559,24 +755,198 @@ class KeyFrameOdometry:
                 self.v_px_s = flow / dt  # refine the prediction, hold I_t
             return None
         if moved < s.min_motion_px:
-            row = empty_row(self.t_key, t_s, f"no motion: {moved:.2f} px in {dt:.3f} s < {s.min_motion_px:g} px",
-                            n_features=n, flow_px=moved, tracker=res.tracker)
+            iv = Interval(f0, frame, t0, t_s, n_features=n, flow_px=moved, tracker=res.tracker,
+                          reason=f"no motion: {moved:.2f} px in {dt:.3f} s < {s.min_motion_px:g} px")
             self.v_px_s = flow / dt
-            kept = self.tracker.advance(res)
-            self.t_key = t_s
-            self.on_key(image, right, kept)
-            return row
-        row, inliers = self.estimate(res, self.t_key, t_s, image, right)
-        row.setdefault("n_features", n)
-        row.setdefault("flow_px", moved)
-        row["tracker"] = res.tracker
+            self.tracker.advance(res)
+            self.t_key, self.frame_key = t_s, frame
+            self._key_xyz(image, right, None)  # the features moved: match them again
+            return iv
+        keep = self._consistent(res)
+        k = int(np.count_nonzero(keep))
+        if k < tp.min_tracks:
+            iv = Interval(f0, frame, t0, t_s, n_features=n, flow_px=moved, tracker=res.tracker,
+                          reason=f"tracking failed: {k} of {n} tracks move consistently < {tp.min_tracks}")
+            self.v_px_s = None
+            self._set_key(image, right, t_s, frame)
+            return iv
+        sub = res.subset(np.nonzero(keep)[0])
+        if self.geo is not None:
+            if sub.tracker == "lk":
+                X0 = self.key_xyz[sub.index]
+            else:  # SIFT matches are not key features: match them in the key pair now
+                X0 = self._match(self.tracker.key_image, self.key_right, sub.pts0)
+            # depth guess in the current frame: the point's key-frame depth (moves by vz dt only)
+            z = np.where(np.isfinite(X0[:, 2]), X0[:, 2], self._depth_guess(sub.pts1))
+            X1 = self._match(image, right, sub.pts1, z)
+            sub = TrackResult(sub.pts0, sub.pts1, sub.index, sub.tracker, sub.n_key, sub.feature, X0, X1)
+            self._update_plane(X1)
+            carry = self._rigid_consistent(X0, X1)
+        else:
+            carry = None
+        mean_flow = np.mean(sub.flow_px, axis=0)
         if s.predict:
-            f = np.mean(res.flow_px[inliers], axis=0) if np.count_nonzero(inliers) else flow
-            self.v_px_s = f / dt
-        kept = self.tracker.advance(res, inliers)
-        self.t_key = t_s
-        self.on_key(image, right, kept)
+            self.v_px_s = mean_flow / dt
+        kept = self.tracker.advance(sub, carry)
+        self.t_key, self.frame_key = t_s, frame
+        self._key_xyz(image, right, None if sub.xyz1 is None else sub.xyz1[kept])
+        return Interval(f0, frame, t0, t_s, n_features=len(sub), flow_px=float(np.hypot(*np.median(sub.flow_px, 0))),
+                        tracker=sub.tracker, quality_ok=True, result=sub)
+
+
+class KeyFrameOdometry(KeyFrameTracker):
+    """A :class:`KeyFrameTracker` with an estimator: frame-by-frame sample rows (KISS-ICP style).
+
+    ``register_frame(image, t_s)`` returns a sample row (dict) when one completes, else
+    ``None``. Subclasses implement :meth:`estimate` (the method proper) on the tracker's pruned
+    correspondences; the estimator's inliers no longer steer the tracking, so this gives the
+    same samples as :func:`track_run` followed by
+    :func:`~dicvd.sideslip.estimate.estimate_from_tracks`.
+    """
+
+    columns: tuple = ()
+
+    def estimate(self, res: TrackResult, t0_s: float, t1_s: float, image, right) -> tuple[dict, np.ndarray]:
+        raise NotImplementedError
+
+    def register_frame(self, image: np.ndarray, t_s: float, right: np.ndarray | None = None) -> dict | None:
+        iv = super().register_frame(image, t_s, right)
+        if iv is None:
+            return None
+        if not iv.quality_ok:
+            return iv.flagged_row()
+        row, _ = self.estimate(iv.result, iv.t0_s, iv.t1_s, image, right)
+        row.setdefault("n_features", iv.n_features)
+        row.setdefault("flow_px", iv.flow_px)
+        row["tracker"] = iv.tracker
         return row
+
+
+# ---------------------------------------------------------------------------------------------
+# Track a whole run into tables
+# ---------------------------------------------------------------------------------------------
+INTERVAL_COLUMNS = ("sample", "frame0", "frame1", "t0_s", "t1_s", "n_features", "flow_px", "tracker", "quality_ok",
+                    "reason")
+TRACK_COLUMNS = ("sample", "feature", "x0_px", "y0_px", "x1_px", "y1_px")
+XYZ_COLUMNS = ("X0_mm", "Y0_mm", "Z0_mm", "X1_mm", "Y1_mm", "Z1_mm")
+
+
+def _no_usable(n_frames: int, reasons: list[str]) -> DicvdError:
+    counts: dict = {}
+    for r in reasons:
+        k = r.split(":")[0]
+        counts[k] = counts.get(k, 0) + 1
+    why = counts or "no motion reached the sampling threshold"
+    return DicvdError(f"side-slip: no usable sample in {n_frames} frames ({why}); check exposure/focus, "
+                      "the texture of the road, or lower sampling.min_motion_px")
+
+
+def intervals_to_tables(intervals: list[Interval], stereo: bool) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """The ``(intervals, tracks)`` tables of :func:`track_run` from a list of :class:`Interval`."""
+    iv = pd.DataFrame({
+        "sample": np.arange(len(intervals), dtype=np.int64),
+        "frame0": np.array([i.frame0 for i in intervals], np.int64),
+        "frame1": np.array([i.frame1 for i in intervals], np.int64),
+        "t0_s": np.array([i.t0_s for i in intervals], float),
+        "t1_s": np.array([i.t1_s for i in intervals], float),
+        "n_features": np.array([i.n_features for i in intervals], np.int64),
+        "flow_px": np.array([i.flow_px for i in intervals], float),
+        "tracker": pd.Series([i.tracker for i in intervals], dtype=object).astype(str),
+        "quality_ok": np.array([i.quality_ok for i in intervals], bool),
+        "reason": pd.Series([i.reason for i in intervals], dtype=object).astype(str),
+    }, columns=list(INTERVAL_COLUMNS))
+    cols = {c: [] for c in TRACK_COLUMNS + (XYZ_COLUMNS if stereo else ())}
+    for k, i in enumerate(intervals):
+        r = i.result
+        if r is None:
+            continue
+        m = len(r)
+        cols["sample"].append(np.full(m, k, np.int64))
+        cols["feature"].append(np.asarray(r.feature if r.feature is not None else np.full(m, -1), np.int64))
+        p0, p1 = np.asarray(r.pts0, float), np.asarray(r.pts1, float)
+        for name, a in (("x0_px", p0[:, 0]), ("y0_px", p0[:, 1]), ("x1_px", p1[:, 0]), ("y1_px", p1[:, 1])):
+            cols[name].append(a)
+        if stereo:
+            x0 = r.xyz0 if r.xyz0 is not None else np.full((m, 3), np.nan)
+            x1 = r.xyz1 if r.xyz1 is not None else np.full((m, 3), np.nan)
+            for j, name in enumerate(XYZ_COLUMNS):
+                cols[name].append((x0 if j < 3 else x1)[:, j % 3].astype(float))
+    dtypes = {"sample": np.int64, "feature": np.int64}
+    tr = pd.DataFrame({c: (np.concatenate(v) if v else np.zeros(0, dtypes.get(c, float))) for c, v in cols.items()})
+    return iv, tr
+
+
+def track_run(frames, t_s, camera, params: TrackParams = TrackParams(), sampling: SamplingParams = SamplingParams(),
+              right=None, rig=None, mount=None) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Track a run with variable-frequency sampling: the correspondences every method estimates from.
+
+    Parameters
+    ----------
+    frames : ndarray [N, H, W] uint8, or iterable of [n, H, W] chunks (or of (chunk, t_s) pairs)
+        The (left) camera.
+    t_s : array_like (N,) or None
+        Frame times on the DAQ time base (None: the chunks carry them).
+    camera : object with ``K`` and ``dist`` (a ``dicvd.calib`` Calibration, a sim Camera) or
+        ``(K, dist)``; for a stereo run the left camera (None: the rig's left camera)
+    params, sampling : TrackParams, SamplingParams
+    right : like ``frames``, optional
+        The right camera of a stereo rig (synchronised with ``frames``); needs ``rig``.
+    rig : ``dicvd.calib`` StereoCalibration (``R``, ``T`` mm, ``left``/``right``), sim StereoRig
+        or StereoGeometry; only used with ``right``
+    mount : Mount, dict ``{height_mm, rpy_deg, xyz_mm}`` or object with ``height_mm``/``rpy_deg``
+        Needed for a stereo run (the ground plane is the first depth guess of the matching).
+
+    Returns
+    -------
+    intervals : DataFrame
+        One row per sample interval, flagged ones included: ``sample`` (int, row number),
+        ``frame0``, ``frame1`` (frame indices of the key and the tracked frame), ``t0_s``,
+        ``t1_s``, ``n_features``, ``flow_px`` (median flow), ``tracker`` (``lk`` / ``sift``),
+        ``quality_ok``, ``reason``.
+    tracks : DataFrame
+        One row per tracked feature per good interval: ``sample``, ``feature`` (track id),
+        ``x0_px``, ``y0_px``, ``x1_px``, ``y1_px`` (raw, distorted pixels); for stereo also
+        ``X0_mm, Y0_mm, Z0_mm, X1_mm, Y1_mm, Z1_mm`` (left camera frame; NaN where unmatched).
+
+    Raises
+    ------
+    DicvdError
+        Bad input (frames, times, camera, rig), fewer than 2 frames, or no good interval.
+    """
+    geo = None
+    if right is not None:
+        if rig is None:
+            raise DicvdError("track_run: right frames given but no stereo rig; pass rig= (a StereoCalibration)")
+        geo = as_stereo(rig)
+        if mount is None:
+            raise DicvdError("track_run: stereo tracking needs the mount of the left camera "
+                             "({height_mm, rpy_deg}) for the first depth guess")
+    if camera is None:
+        if geo is None:
+            raise DicvdError("track_run: camera is None; pass the calibration (K, dist) of the camera")
+        K, dist = geo.K1, geo.d1
+    else:
+        K, dist = as_intrinsics(camera)
+    m = as_mount(mount) if mount is not None else None
+    trk = KeyFrameTracker(params, sampling, K, dist, geo, m)
+    out: list[Interval] = []
+    if geo is None:
+        for img, t in iter_frames(frames, t_s):
+            iv = trk.register_frame(img, t)
+            if iv is not None:
+                out.append(iv)
+    else:
+        for (img, t), (rimg, _) in zip(iter_frames(frames, t_s), iter_frames(right, t_s), strict=True):
+            if rimg.shape != img.shape:
+                raise DicvdError(f"stereo frames: left {img.shape} and right {rimg.shape} differ in size")
+            iv = trk.register_frame(img, t, rimg)
+            if iv is not None:
+                out.append(iv)
+    if trk.n_frames < 2:
+        raise DicvdError(f"side-slip: {trk.n_frames} frame(s); need at least 2 overlapping frames")
+    if not any(i.quality_ok for i in out):
+        raise _no_usable(trk.n_frames, [i.reason for i in out])
+    return intervals_to_tables(out, geo is not None)
 
 
 def iter_frames(frames, t_s=None):

@@ -41,6 +41,7 @@ __all__ = [
     "SAMPLE_COLUMNS",
     "STEREO_COLUMNS",
     "empty_row",
+    "fit_plane",
 ]
 
 
@@ -146,6 +147,25 @@ def camera_to_vehicle(v_cam_m_s: np.ndarray, omega_cam_rad_s: np.ndarray, mount:
     w = R @ np.asarray(omega_cam_rad_s, dtype=float)
     v = R @ np.asarray(v_cam_m_s, dtype=float) - np.cross(w, mount.t_body_cam_m)
     return v, w
+
+
+def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """Least-squares plane ``n . X = d`` through (N, 3) points; ``(n, d, rms)``, ``d >= 0``.
+
+    Examples
+    --------
+    >>> n, d, rms = fit_plane(np.array([[0, 0, 5.0], [1, 0, 5], [0, 1, 5], [1, 1, 5]]))
+    >>> np.round(n, 9).tolist(), round(d, 9), round(rms, 9)
+    ([0.0, 0.0, 1.0], 5.0, 0.0)
+    """
+    X = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    c = X.mean(axis=0)
+    _, s, vt = np.linalg.svd(X - c, full_matrices=False)
+    n = vt[2]
+    d = float(n @ c)
+    if d < 0:  # orient the normal away from the camera, so d is the camera's distance
+        n, d = -n, -d
+    return n, d, float(s[2] / np.sqrt(len(X)))
 
 
 def slip_angle_deg(vx_m_s, vy_m_s):

@@ -18,6 +18,7 @@ import pytest
 sys.path.insert(0, str(Path(__file__).parent))
 import scenes  # noqa: E402
 
+from dicvd.sideslip import estimate_from_tracks, track_run, tracking_params  # noqa: E402
 from dicvd.sideslip.planar import estimate_planar  # noqa: E402
 from dicvd.sideslip.pose import estimate_pose  # noqa: E402
 from dicvd.sideslip.stereo import estimate_stereo  # noqa: E402
@@ -27,11 +28,16 @@ FPS = {1: 50.0, 5: 100.0, 10: 250.0, 20: 500.0, 40: 500.0}
 
 
 def run_all(c):
-    return {
-        "planar": estimate_planar(c.frames, c.t_s, c.camera, c.mount),
-        "pose": estimate_pose(c.frames, c.t_s, c.camera, c.mount),
-        "stereo": estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount),
-    }
+    """The three methods through the split: planar and pose share one mono tracking (their
+    default tracking is the same), stereo tracks with its own (60 px sampling, 3D points)."""
+    assert tracking_params("planar") == tracking_params("pose")
+    iv, tr = track_run(c.frames, c.t_s, c.camera, *tracking_params("planar"))
+    out = {m: estimate_from_tracks(m, iv, tr, c.camera, c.mount) for m in ("planar", "pose")}
+    if c.right is not None:
+        iv, tr = track_run(c.frames, c.t_s, c.rig.left, *tracking_params("stereo"), right=c.right, rig=c.rig,
+                           mount=c.mount)
+        out["stereo"] = estimate_from_tracks("stereo", iv, tr, c.rig.left, c.mount)
+    return out
 
 
 @pytest.mark.parametrize("speed_km_h", [5, 40])

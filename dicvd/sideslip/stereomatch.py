@@ -1,0 +1,177 @@
+"""Sparse stereo for the side-slip tracker: rig geometry, depth guesses, left -> right matching.
+
+Each left-image feature gets a 3D point from a *sparse* left -> right match: pyramidal LK from
+the left to the right image started at a disparity guess (the feature's previous depth, or a
+ground plane for new features; ~1.8 ms instead of a 24-50 ms block-matching disparity map),
+checked against the epipolar geometry and triangulated (``cv2.triangulatePoints`` on
+undistorted normalised coordinates with the rig's R, T).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from dicvd.errors import DicvdError
+from dicvd.sideslip.camera import as_intrinsics, normalise_px
+from dicvd.sideslip.vehicle import Mount
+
+__all__ = ["StereoGeometry", "as_stereo", "ground_depth_mm", "match_stereo", "kabsch", "kabsch_ransac"]
+
+
+@dataclass(frozen=True, eq=False)
+class StereoGeometry:
+    """Calibrated stereo rig: ``X_right = R @ X_left + T`` (``cv2.stereoCalibrate``), T in mm."""
+
+    K1: np.ndarray
+    d1: np.ndarray
+    K2: np.ndarray
+    d2: np.ndarray
+    R: np.ndarray
+    T_mm: np.ndarray
+
+
+def as_stereo(rig) -> StereoGeometry:
+    """A :class:`StereoGeometry` from a sim ``StereoRig`` (``left``, ``right``, ``R``, ``t_mm``),
+    a calibration (``left``/``right`` with ``K``/``dist``, ``R``, ``T``) or a StereoGeometry."""
+    if isinstance(rig, StereoGeometry):
+        return rig
+    try:
+        K1, d1 = as_intrinsics(rig.left)
+        K2, d2 = as_intrinsics(rig.right)
+        R = np.asarray(rig.R, dtype=np.float64).reshape(3, 3)
+        T = np.asarray(getattr(rig, "t_mm", None) if hasattr(rig, "t_mm") else rig.T, dtype=np.float64).ravel()
+    except AttributeError as e:
+        raise DicvdError(f"stereo rig: expected left/right cameras with K and dist, R and T (mm): {e}") from None
+    if T.shape != (3,) or not np.linalg.norm(T) > 0:
+        raise DicvdError(f"stereo rig: T must be a non-zero 3-vector in mm, got {T.tolist()}")
+    return StereoGeometry(K1, d1, K2, d2, R, T)
+
+
+def ground_depth_mm(rays: np.ndarray, mount: Mount, plane: tuple | None = None) -> np.ndarray:
+    """Depth guess (Z, mm) along camera rays (N, 3 with z = 1): a plane ``n . X = d`` in the
+    camera frame if given, else the flat ground of the mount."""
+    if plane is None:
+        # ground z_body = 0: (R_body_cam X)_z + h = 0  ->  n = -row 3, d = h
+        n, d = -mount.R_body_cam[2], mount.height_mm
+    else:
+        n, d = plane
+    denom = rays @ n
+    z = np.where(denom > 1e-6, d / np.maximum(denom, 1e-6), mount.height_mm)
+    return z
+
+
+def match_stereo(left: np.ndarray, right: np.ndarray, pts_px: np.ndarray, depth_mm: np.ndarray,
+                 geo: StereoGeometry, params) -> tuple[np.ndarray, np.ndarray]:
+    """3D points (N, 3, mm, left camera frame) of left-image features; ``(X, ok)``.
+
+    The right-image position predicted from ``depth_mm`` starts LK from left to right; the
+    match is triangulated and kept when it reprojects within ``params.stereo_epipolar_max_px``
+    in both views. ``params``: a :class:`~dicvd.sideslip.track.TrackParams`.
+    """
+    n = len(pts_px)
+    X = np.full((n, 3), np.nan)
+    if n == 0:
+        return X, np.zeros(0, bool)
+    nl = normalise_px(pts_px, geo.K1, geo.d1)
+    XL = np.column_stack([nl, np.ones(n)]) * np.asarray(depth_mm, dtype=np.float64)[:, None]
+    rvec, _ = cv2.Rodrigues(geo.R)
+    guess, _ = cv2.projectPoints(XL.reshape(-1, 1, 3), rvec, geo.T_mm, geo.K2, geo.d2)
+    ws = params.stereo_win_size_px or params.win_size_px
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, params.lk_iters, params.lk_eps)
+    pr, st, err = cv2.calcOpticalFlowPyrLK(left, right, np.ascontiguousarray(pts_px, np.float32).reshape(-1, 1, 2),
+                                           guess.astype(np.float32), winSize=(ws, ws),
+                                           maxLevel=params.stereo_max_level, criteria=crit,
+                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    pr = pr.reshape(-1, 2)
+    ok = st.ravel() == 1
+    err = err.ravel()
+    if ok.any():
+        ok &= err <= min(params.max_lk_error, params.lk_error_factor * max(float(np.median(err[ok])), 1.0))
+    h, w = right.shape[:2]
+    ok &= (pr[:, 0] >= 0) & (pr[:, 0] < w) & (pr[:, 1] >= 0) & (pr[:, 1] < h)
+    if not ok.any():
+        return X, ok
+    nr = normalise_px(pr, geo.K2, geo.d2)
+    P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P1 = np.hstack([geo.R, geo.T_mm.reshape(3, 1)])
+    Xh = cv2.triangulatePoints(P0, P1, nl.T.astype(np.float64), nr.T.astype(np.float64))
+    Xt = (Xh[:3] / Xh[3]).T
+    # epipolar check: reprojection of the triangulated point into both views (pixels)
+    xr = Xt @ geo.R.T + geo.T_mm
+    with np.errstate(invalid="ignore", divide="ignore"):
+        el = np.hypot(*(Xt[:, :2] / Xt[:, 2:3] - nl).T) * geo.K1[0, 0]
+        er = np.hypot(*(xr[:, :2] / xr[:, 2:3] - nr).T) * geo.K2[0, 0]
+    lim = params.stereo_epipolar_max_px
+    ok &= (Xt[:, 2] > 0) & (xr[:, 2] > 0) & (el <= lim) & (er <= lim)
+    X[ok] = Xt[ok]
+    return X, ok
+
+
+# ---------------------------------------------------------------------------------------------
+# Arun / Kabsch
+# ---------------------------------------------------------------------------------------------
+def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares rigid motion ``Q ~ R P + t`` (Arun et al. 1987; thesis eqs 5.20-5.25).
+
+    Batched: ``P``, ``Q`` of shape (..., N, 3) give ``R`` (..., 3, 3) and ``t`` (..., 3).
+    A reflection (det < 0) is turned into the nearest rotation (eq. 5.24).
+
+    Examples
+    --------
+    >>> P = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
+    >>> R, t = kabsch(P, P + [1.0, 2.0, 3.0])
+    >>> np.round(R, 12).tolist() == np.eye(3).tolist(), np.round(t, 12).tolist()
+    (True, [1.0, 2.0, 3.0])
+    """
+    P = np.asarray(P, dtype=np.float64)
+    Q = np.asarray(Q, dtype=np.float64)
+    cp = P.mean(axis=-2, keepdims=True)
+    cq = Q.mean(axis=-2, keepdims=True)
+    H = np.einsum("...ni,...nj->...ij", P - cp, Q - cq)  # eq. 5.21
+    U, _, Vt = np.linalg.svd(H)
+    V = np.swapaxes(Vt, -1, -2)
+    d = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))
+    d = np.where(d == 0, 1.0, d)
+    D = np.zeros(H.shape)
+    D[..., 0, 0] = 1.0
+    D[..., 1, 1] = 1.0
+    D[..., 2, 2] = d
+    R = V @ D @ np.swapaxes(U, -1, -2)  # eqs 5.23 / 5.24
+    t = cq[..., 0, :] - np.einsum("...ij,...j->...i", R, cp[..., 0, :])  # eq. 5.25
+    return R, t
+
+
+def kabsch_ransac(P: np.ndarray, Q: np.ndarray, threshold_mm: float, n_hypotheses: int = 128,
+                  refine_iters: int = 2, rng: np.random.Generator | None = None):
+    """Rigid motion ``Q ~ R P + t`` robust to outliers; ``(R, t, inliers, rms_mm)``.
+
+    Draws ``n_hypotheses`` 3-point samples, solves them all with one batched :func:`kabsch`,
+    scores all residuals ``||Q - (R P + t)||`` at once, keeps the hypothesis with the most
+    points within ``threshold_mm`` and refits to its inliers (thesis 5.4.1).
+    """
+    P = np.asarray(P, dtype=np.float64).reshape(-1, 3)
+    Q = np.asarray(Q, dtype=np.float64).reshape(-1, 3)
+    n = len(P)
+    if n < 3:
+        return None, None, np.zeros(n, bool), np.nan
+    rng = np.random.default_rng(0) if rng is None else rng
+    # 3 distinct indices per hypothesis: the first 3 of a random permutation of each row
+    idx = np.argpartition(rng.random((n_hypotheses, n)), 3, axis=1)[:, :3]
+    R, t = kabsch(P[idx], Q[idx])
+    res = np.linalg.norm(Q[None, :, :] - (np.einsum("hij,nj->hni", R, P) + t[:, None, :]), axis=2)
+    inl = res <= threshold_mm
+    best = int(np.argmax(inl.sum(axis=1)))
+    inliers = inl[best]
+    Rb, tb = R[best], t[best]
+    for _ in range(max(1, refine_iters)):
+        if inliers.sum() < 3:
+            break
+        Rb, tb = kabsch(P[inliers], Q[inliers])
+        r = np.linalg.norm(Q - (P @ Rb.T + tb), axis=1)
+        inliers = r <= threshold_mm
+    r = np.linalg.norm(Q - (P @ Rb.T + tb), axis=1)
+    rms = float(np.sqrt(np.mean(r[inliers] ** 2))) if inliers.any() else np.nan
+    return Rb, tb, inliers, rms

@@ -33,7 +33,7 @@ def acquire_stage(ctx):  # pragma: no cover -- external stages are never run by 
 
 
 def record(store: Store, campaign: str, run: str, cameras: dict[str, str], config, n_frames=None,
-           seconds=None, params: AcquireParams = AcquireParams(), progress: bool = True):
+           seconds=None, params: AcquireParams = AcquireParams(), progress: bool = True, on_frame=None):
     """Acquire from ``cameras`` ({name: device id}) into the run's ``acquire`` stage.
 
     Returns the AcquisitionSummary. Ctrl-C stops cleanly and keeps (publishes) what was acquired.
@@ -51,7 +51,8 @@ def record(store: Store, campaign: str, run: str, cameras: dict[str, str], confi
     bars = ProgressBars(f"{run}/acquire") if progress else None
     with store.write_stage(campaign, run, "acquire", manifest) as out:
         summary = acquire(cameras, out / "frames.zarr", n_frames=n_frames, seconds=seconds, config=config,
-                          progress=bars, store_config=FrameStoreConfig(params.chunk_frames, params.compressor))
+                          progress=bars, store_config=FrameStoreConfig(params.chunk_frames, params.compressor),
+                          on_frame=on_frame)
         doc = {"report": summary.report(), "ok": summary.ok, "stopped_by": summary.stopped_by,
                "duration_s": summary.duration_s, "mb_per_s": summary.mb_per_s,
                "cameras": {name: dataclasses.asdict(c) for name, c in summary.cameras.items()}}

@@ -450,8 +450,9 @@ def stream_statistics(stream) -> dict:
 class _Camera:
     """One camera's stream, grabber thread, queue and writer thread."""
 
-    def __init__(self, Aravis, name, device_id, cfg, frames_path, store_config, n_frames):
+    def __init__(self, Aravis, name, device_id, cfg, frames_path, store_config, n_frames, on_frame=None):
         self.Aravis, self.name, self.device_id, self.cfg = Aravis, name, device_id, cfg
+        self.on_frame = on_frame
         self.cam, self.settings = open_camera(device_id, cfg)
         x, y, w, h = self.settings["region"]
         self.shape_hw = (h, w)
@@ -519,6 +520,9 @@ class _Camera:
         self.received += 1
         self.n_bytes += self.frame_bytes
         self.queue.put((fid, t_dev, t_sys, code, data))
+        if self.on_frame is not None and data and code == STATUS_CODE["ok"]:
+            # live consumers (dicvd live) see complete frames as they arrive; they must not block
+            self.on_frame(self.name, np.frombuffer(data, self.dtype).reshape(self.shape_hw), fid, t_dev)
         if self.n_target is not None and self.received >= self.n_target:
             self.done.set()
 
@@ -681,7 +685,8 @@ def _camera_names(camera_ids) -> dict[str, str]:
 def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float | None = None,
             config: CameraConfig = CameraConfig(), stop_event: threading.Event | None = None,
             progress: Callable[[str, int, int | None], None] | None = None,
-            store_config: FrameStoreConfig = FrameStoreConfig()) -> AcquisitionSummary:
+            store_config: FrameStoreConfig = FrameStoreConfig(),
+            on_frame: Callable[[str, np.ndarray, int, int], None] | None = None) -> AcquisitionSummary:
     """Acquire frames from one camera or a stereo pair into ``frames_path``.
 
     Parameters
@@ -695,6 +700,9 @@ def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float
     stop_event : set it (from any thread) to stop; everything received is kept.
     progress : ``progress(camera, frames_received, n_frames)``, about 5 times a second.
     store_config : zarr chunking / compression.
+    on_frame : ``on_frame(camera, image, frame_id, t_device_ns)`` for every complete frame, from
+        the grabber thread as it arrives (a live display or estimator): it must return at once,
+        e.g. by putting the frame on a queue that drops when full.
 
     Returns
     -------
@@ -721,7 +729,7 @@ def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float
         clash = sorted(set(names) & set(zarr.open_group(str(frames_path), mode="r").array_keys()))
         if clash:
             raise DicvdError(f"{frames_path}: cameras {clash} already have frames; write a new store")
-    cams = [_Camera(Aravis, name, dev, config, frames_path, store_config, n_frames)
+    cams = [_Camera(Aravis, name, dev, config, frames_path, store_config, n_frames, on_frame)
             for name, dev in names.items()]  # opens and configures all before writing anything
     for c in cams:
         c.writer = FrameWriter(frames_path, c.name, c.shape_hw, c.dtype, store_config,

@@ -6,6 +6,10 @@ included); baseline within 0.5 %; rectified row error < 0.1 px. The views follow
 plan of :func:`dicvd.sim.targets.coverage_target_poses` (boards in every image corner, tilted
 30-45 deg, several distances); ``tests/calib/sweep_sim_accuracy.py`` runs the same cases over
 more seeds (not part of the suite).
+
+NOT YET ROBUST: the 8-seed sweep (seeds 0-7) gave whole-image field errors up to 0.137 px
+(chessboard, 4 of 8 seeds > 0.1) and 0.130 px (circles, 3 of 8 > 0.1); the fixed seeds here pass.
+K stayed within 0.05 % on every seed.
 """
 from __future__ import annotations
 

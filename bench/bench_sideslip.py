@@ -3,7 +3,7 @@
 Each method runs on the same simulated clip (flat asphalt, 500 fps camera, slip 5 deg) in two
 ways, timed in the same run:
 
-* ours: kept tracks, FAST re-detection in empty cells only, LK with a predicted initial flow
+* ours (the split: ``track_run`` then ``estimate_from_tracks``, timed separately too): kept tracks, FAST re-detection in empty cells only, LK with a predicted initial flow
   (one pyramid level), variable-frequency sampling that skips frames the prediction says
   cannot reach the threshold; pose: direction prefilter + USAC/MAGSAC; stereo: sparse LK
   left->right from a depth guess + vectorised Kabsch RANSAC;
@@ -32,9 +32,9 @@ sys.path.insert(0, str(REPO / "tests" / "sideslip"))
 
 import scenes  # noqa: E402
 
-from dicvd.sideslip.planar import PlanarOdometry, direction_ransac, run_pipeline  # noqa: E402
-from dicvd.sideslip.pose import PoseOdometry  # noqa: E402
-from dicvd.sideslip.stereo import StereoOdometry, as_stereo, kabsch_ransac  # noqa: E402
+import dicvd.sideslip as ss  # noqa: E402
+from dicvd.sideslip.planar import direction_ransac  # noqa: E402
+from dicvd.sideslip.stereo import as_stereo, kabsch_ransac  # noqa: E402
 from dicvd.sideslip.track import as_intrinsics  # noqa: E402
 from dicvd.sideslip.vehicle import as_mount, camera_to_vehicle, empty_row, motion_row, rows_to_frame  # noqa: E402
 
@@ -136,20 +136,31 @@ def naive_stereo(c):
     return rows_to_frame(rows)
 
 
-# ---- ours ----------------------------------------------------------------------------------
+# ---- ours: track_run -> estimate_from_tracks (the pipeline's track and estimate stages) ----
+TIMES: dict = {}
+
+
+def _split(c, method):
+    tp, sp = ss.tracking_params(method)
+    stereo = dict(right=c.right, rig=c.rig, mount=c.mount) if method == "stereo" else {}
+    t = time.perf_counter()
+    iv, tr = ss.track_run(c.frames, c.t_s, c.camera, tp, sp, **stereo)
+    t1 = time.perf_counter()
+    df = ss.estimate_from_tracks(method, iv, tr, c.camera, c.mount)
+    TIMES[method] = (t1 - t, time.perf_counter() - t1)
+    return df
+
+
 def ours_planar(c):
-    K, d = as_intrinsics(c.camera)
-    return run_pipeline(PlanarOdometry(K, d, as_mount(c.mount)), c.frames, c.t_s)
+    return _split(c, "planar")
 
 
 def ours_pose(c):
-    K, d = as_intrinsics(c.camera)
-    return run_pipeline(PoseOdometry(K, d, as_mount(c.mount)), c.frames, c.t_s)
+    return _split(c, "pose")
 
 
 def ours_stereo(c):
-    odo = StereoOdometry(as_stereo(c.rig), as_mount(c.mount))
-    return run_pipeline(odo, c.frames, c.t_s, c.right)
+    return _split(c, "stereo")
 
 
 def accuracy(c, df):
@@ -177,7 +188,10 @@ def main() -> None:
             tn, dfn = timed(lambda: naive(c), repeat=1)
             n = len(c.frames)
             fo, fn = n / to, n / tn
+            tt, te = TIMES[name]
             print(f"  {name:6s} ours  {fo:7.0f} fps (target >= {targets[name]})  {accuracy(c, dfo)}")
+            print(f"  {name:6s}       track {n / tt:7.0f} fps, estimate from tracks {1000 * te:.1f} ms "
+                  f"({n / te:.0f} fps)")
             print(f"  {name:6s} naive {fn:7.0f} fps                   {accuracy(c, dfn)}")
             print(f"  {name:6s} speed-up x{fo / fn:.1f}")
 

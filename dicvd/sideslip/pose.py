@@ -76,6 +76,11 @@ class PoseParams:
         from the plane's homography (``cv2.decomposeHomographyMat``) and re-checked. 0
         disables the check.
     track, sampling : TrackParams, SamplingParams
+        The tracking this method is meant for. Why 60 px of flow per sample (planar: 10 px):
+        the 5-point solution's error is a fixed fraction of a pixel per feature, so the
+        direction of travel and above all the rotation improve with the baseline; at 10 px
+        the slip RMS was 0.07 deg (5 km/h, 500 fps camera) and the rates tens of deg/s, at
+        60 px 0.02-0.03 deg and a few deg/s, with samples still at 35-250 Hz.
     """
 
     method: str = "magsac"
@@ -91,7 +96,7 @@ class PoseParams:
     max_normal_deg: float = 25.0
     seed: int = 0
     track: TrackParams = field(default_factory=TrackParams)
-    sampling: SamplingParams = field(default_factory=SamplingParams)
+    sampling: SamplingParams = field(default_factory=lambda: SamplingParams(min_motion_px=60.0))
 
     def __post_init__(self) -> None:
         coerce_fields(self)

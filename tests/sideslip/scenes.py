@@ -17,7 +17,7 @@ import numpy as np
 from dicvd.sim import heightfield, textures
 from dicvd.sim.camera import Camera, StereoRig
 from dicvd.sim.ground import Imaging, render_ground, render_stereo
-from dicvd.sim.motion import (Mount, Motion, Trajectory, body_response, camera_poses, constant_speed,
+from dicvd.sim.motion import (Mount, Motion, Scaled, Trajectory, body_response, camera_poses, constant_speed,
                               straight_run)
 
 #: light sensor noise, no vignetting/shading (shading of a height field is kept for rough clips)
@@ -47,11 +47,18 @@ def clip(speed_km_h: float = 20.0, slip_deg: float = 0.0, n_frames: int = 24, *,
          size: tuple = (640, 480), hfov_deg: float = 62.0, height_mm: float = 300.0, rough: bool = False,
          stereo: bool = False, baseline_mm: float = 100.0, texture: str = "asphalt", exposure_s: float = 1e-4,
          n_sub: int = 1, t0_s: float = 0.5, mount_rpy_deg: tuple = (180.0, 0.0, -90.0), imaging: Imaging = IMAGING,
-         seed: int = 0, gain: float = 1.0) -> Clip:
+         seed: int = 0, gain: float = 1.0, ride_gain: float = 1.0) -> Clip:
     """Render a straight run at a constant speed and slip set point (the thesis' gimbal test, 5.5).
 
     ``rough=True`` drives over Belgian paving (``sim.heightfield.belgian_paving``) with the
-    body's heave/roll/pitch from ``sim.motion.body_response``.
+    body's heave/roll/pitch from ``sim.motion.body_response``, multiplied by ``ride_gain``.
+
+    Why a gain: the simulator's ride is a modal model of the sprung body (1.3-1.8 Hz modes) on
+    the paving's low-frequency ISO-B base profile; the setts themselves (7-15 cycles/m, 40 Hz at
+    20 km/h) are filtered out, so the camera sees roll/pitch rates of only ~1 deg/s RMS and
+    ~2 mm of heave. A camera away from the CG or a stiffer vehicle sees several times that
+    (thesis fig. 5.15: near the wheel the slip oscillations are much larger); ``ride_gain=4``
+    gives ~4 deg/s roll and pitch rates, the ride that biases the planar method.
     """
     cam = Camera.from_fov(size[0], size[1], hfov_deg)
     mount = Mount(height_mm, mount_rpy_deg)
@@ -60,6 +67,9 @@ def clip(speed_km_h: float = 20.0, slip_deg: float = 0.0, n_frames: int = 24, *,
     if rough:
         surface = heightfield.belgian_paving(seed)
         motion = body_response(motion, surface.height_mm, t[-1] + 0.1)
+        if ride_gain != 1.0:
+            motion = motion.with_body(Scaled(motion.heave_mm, ride_gain), Scaled(motion.roll_deg, ride_gain),
+                                      Scaled(motion.pitch_deg, ride_gain))
         tex = _texture("paving" if texture == "asphalt" else texture, seed)
         height_fn = surface.height_mm
     else:

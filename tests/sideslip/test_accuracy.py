@@ -28,15 +28,18 @@ FPS = {1: 50.0, 5: 100.0, 10: 250.0, 20: 500.0, 40: 500.0}
 
 
 def run_all(c):
-    """The three methods through the split: planar and pose share one mono tracking (their
-    default tracking is the same), stereo tracks with its own (60 px sampling, 3D points)."""
-    assert tracking_params("planar") == tracking_params("pose")
-    iv, tr = track_run(c.frames, c.t_s, c.camera, *tracking_params("planar"))
-    out = {m: estimate_from_tracks(m, iv, tr, c.camera, c.mount) for m in ("planar", "pose")}
-    if c.right is not None:
-        iv, tr = track_run(c.frames, c.t_s, c.rig.left, *tracking_params("stereo"), right=c.right, rig=c.rig,
-                           mount=c.mount)
-        out["stereo"] = estimate_from_tracks("stereo", iv, tr, c.rig.left, c.mount)
+    """The three methods through the split, each on the tracking it is meant for (planar samples
+    at 10 px, pose and stereo at 60 px; stereo with 3D points); one tracking per distinct setting."""
+    out, cache = {}, {}
+    for m in ("planar", "pose", "stereo"):
+        if m == "stereo" and c.right is None:
+            continue
+        tp, sp = tracking_params(m)
+        key = (tp, sp, m == "stereo")
+        if key not in cache:
+            stereo = dict(right=c.right, rig=c.rig, mount=c.mount) if m == "stereo" else {}
+            cache[key] = track_run(c.frames, c.t_s, c.camera, tp, sp, **stereo)
+        out[m] = estimate_from_tracks(m, *cache[key], c.camera, c.mount)
     return out
 
 
@@ -98,7 +101,9 @@ def test_offset_calibration_removes_mount_yaw_error():
 
 @pytest.fixture(scope="module")
 def rough_clip():
-    return scenes.clip(20, 5.0, 40, fps=500.0, rough=True, stereo=True, size=(320, 240))
+    # Belgian paving with the ride scaled to ~3.5 deg/s roll/pitch rates and ~27 mm of heave
+    # (scenes.clip: the simulator's modal ride alone gives ~0.7 deg/s, milder than a real pave ride).
+    return scenes.clip(20, 5.0, 40, fps=500.0, rough=True, stereo=True, ride_gain=5.0)
 
 
 def test_rough_ground(rough_clip):
@@ -106,25 +111,38 @@ def test_rough_ground(rough_clip):
     res = {k: scenes.errors(c, df) for k, df in run_all(c).items()}
     for name in ("pose", "stereo"):
         assert res[name]["slip_rms_deg"] <= 0.2, res
-    assert res["stereo"]["slip_rms_deg"] < res["planar"]["slip_rms_deg"], res
+        assert res[name]["slip_rms_deg"] < res["planar"]["slip_rms_deg"], res
+    # heave: the mono methods scale with the nominal height, the stereo method measures it
+    assert abs(res["stereo"]["speed_err_pct"]) < 0.5 < abs(res["planar"]["speed_err_pct"]), res
 
 
-@pytest.mark.xfail(reason="not met: on this ride (roll/pitch rates ~0.5-1.5 deg/s) the planar method is already "
-                          "within ~0.05 deg and the pose method's E estimate is noisier (0.06 deg)", strict=False)
-def test_rough_pose_better_than_planar(rough_clip):
+def test_rough_planar_and_pose_at_equal_sampling(rough_clip):
+    # Why pose beats planar above only through its longer baseline (60 px vs 10 px): the image
+    # centre sees the ground point under the camera move with the body point there, v_o + w x r
+    # with r on the ground, so roll and pitch rates never enter the planar flow's direction in
+    # this geometry (vehicle origin on the ground); heave and pitch only scale it. At equal
+    # sampling both are within noise of each other (measured 0.020 vs 0.021 deg).
     c = rough_clip
-    e_planar = scenes.errors(c, estimate_planar(c.frames, c.t_s, c.camera, c.mount))
-    e_pose = scenes.errors(c, estimate_pose(c.frames, c.t_s, c.camera, c.mount))
-    assert e_pose["slip_rms_deg"] < e_planar["slip_rms_deg"]
+    iv, tr = track_run(c.frames, c.t_s, c.camera, *tracking_params("pose"))
+    e = {m: scenes.errors(c, estimate_from_tracks(m, iv, tr, c.camera, c.mount)) for m in ("planar", "pose")}
+    assert e["planar"]["slip_rms_deg"] <= 0.05 and e["pose"]["slip_rms_deg"] <= 0.05, e
 
 
-@pytest.mark.xfail(reason="not met: stereo rate RMS on Belgian paving is 1.5-3 deg/s (3D points on the setts carry "
-                          "~0.3 mm errors from LK windows over sloped crowns and joints)", strict=False)
+@pytest.mark.xfail(reason="not met: stereo rate RMS on Belgian paving is 1-2.7 deg/s per axis (3D inlier residual "
+                          "0.35-0.45 mm: LK windows over sloped crowns and joints), see bench/test figures",
+                   strict=False)
 def test_rough_stereo_rates(rough_clip):
     c = rough_clip
     e = scenes.errors(c, estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount))
     for k in ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"):
         assert e[k] <= 0.3, e
+
+
+def test_pose_5_km_h_500_fps():
+    # ~5 px per frame: the pose method waits for 60 px of flow (it was 0.14 deg at 10 px)
+    c = scenes.clip(5, 5.0, 40, fps=500.0)
+    e = scenes.errors(c, estimate_pose(c.frames, c.t_s, c.camera, c.mount))
+    assert e["n"] >= 3 and e["slip_rms_deg"] <= 0.1 and abs(e["slip_bias_deg"]) <= 0.05, e
 
 
 def test_stereo_rates_flat():

@@ -274,7 +274,11 @@ def _check_pose(pose: Pose, surface: HeightField, dz: np.ndarray) -> None:
 
 
 #: intersection methods of :func:`intersect_surface`
-METHODS = ("fixed_point", "march")
+METHODS = ("fixed_point", "march", "numba")
+#: blocks of the numba kernel's empty-space skipping, in raster cells per side
+_KERNEL_BLOCK = 4
+#: most steps per ray in the numba kernel before the ray is left to the march
+_KERNEL_MAX_STEPS = 4000
 #: depth residual (mm) under which a fixed-point solution counts as converged
 _FP_TOL_MM = 1e-3
 #: most fixed-point (secant) iterations before the rays left over go to the march
@@ -296,6 +300,15 @@ class _Region:
         self.lo, self.hi = float(grid.min()), float(grid.max())
         self.mean = float(grid.mean())
         self._blocks: dict = {}
+        self._maxima = None
+
+    def maxima(self):
+        """(cell max, block max) height rasters of the numba kernel's empty-space skipping."""
+        if self._maxima is None:
+            from dicvd.sim import _kernels
+
+            self._maxima = _kernels.raster_bounds(self.grid, _KERNEL_BLOCK)
+        return self._maxima
 
     def slope_blocks(self, dilate: int) -> np.ndarray:
         """(nby, nbx, 4) float32 bounds per block of ``_SLOPE_BLOCK`` cells, grown by ``dilate`` blocks.
@@ -553,6 +566,28 @@ def _march_rays(s: _Setup, t: np.ndarray, flat_idx: np.ndarray) -> None:
     t.reshape(-1)[flat_idx] = tm.reshape(-1)[:n]
 
 
+def _kernel_rays(s: _Setup, stats: dict | None = None) -> np.ndarray:
+    """Every ray through the numba kernel (:mod:`dicvd.sim._kernels`); the few it reports
+    (ray leaving the raster, step budget spent) are redone by the march."""
+    from dicvd.sim import _kernels
+
+    reg = s.region
+    cmax, bmax = reg.maxima()
+    shape = s.dz.shape
+    t = np.empty(shape, np.float32)
+    status = np.empty(shape, np.uint8)
+    c = np.ascontiguousarray
+    n_bad, n_steps = _kernels.intersect_raster(reg.grid, _kernels.WTAB, cmax, bmax, _KERNEL_BLOCK, c(s.dxs),
+                                               c(s.dys), c(s.inv), c(s.t_a), c(s.t_b), s.lookup.ou, s.lookup.ov,
+                                               s.cz, _FP_TOL_MM, _KERNEL_MAX_STEPS, t, status)
+    if n_bad:
+        _march_rays(s, t, np.flatnonzero(status))
+    if stats is not None:
+        stats["marched"] = n_bad / t.size
+        stats["steps_per_ray"] = n_steps / t.size
+    return t
+
+
 def intersect_surface(camera: Camera, pose: Pose, surface: HeightField, supersample: int = 1,
                       seed_depth_mm: np.ndarray | None = None, *, method: str = "fixed_point",
                       stats: dict | None = None):
@@ -562,9 +597,15 @@ def intersect_surface(camera: Camera, pose: Pose, surface: HeightField, supersam
     point is ``pose.t_world_mm + depth * world_ray``. ``seed_depth_mm`` (a coarser solution,
     e.g. at s = 1) is a starting point (``"fixed_point"``) or narrows the search (``"march"``).
 
-    ``method="fixed_point"`` (default) starts from the seed or the plane at the raster's mean
-    height and iterates t <- (c_z - h(c + t d)) / (-d_z) with secant steps, h read from the
-    height raster by ``cv2.remap``; rays that do not converge to 1e-3 mm, and rays for which a
+    ``method="numba"`` runs each ray through one compiled pass
+    (:func:`dicvd.sim._kernels.intersect_raster`, compiled on first use): empty-space skipping
+    over blocks and cells of the raster below the ray, steps bounded by each cell's slope, a
+    bracket of the first crossing refined to 1e-3 mm, on the very surface ``cv2.remap``
+    interpolates for the other methods; the seed is not needed. It finds the first crossing
+    where the others may not (paving joints, the 1/32-cell steps of the interpolated surface),
+    but is not yet faster than the default. ``method="fixed_point"`` (default) starts from the
+    seed or the plane at the raster's mean height and iterates t <- (c_z - h(c + t d)) / (-d_z)
+    with secant steps, h read from the height raster by ``cv2.remap``; rays that do not converge to 1e-3 mm, and rays for which a
     slope bound along the ray cannot prove the root is the *first* crossing (oblique views of
     steep paving joint walls, occlusions), are redone by the march. ``method="march"`` marches
     every ray (the original, slower path). ``stats``, if given, receives the share of marched
@@ -581,6 +622,8 @@ def intersect_surface(camera: Camera, pose: Pose, surface: HeightField, supersam
         t = (np.float32(surface.z_mm - float(pose.t_world_mm[2])) / dz).astype(np.float32)
         return t, d, None
     s = _Setup(camera, pose, surface, supersample, d)
+    if method == "numba":
+        return _kernel_rays(s, stats), d, s.lookup
     if seed_depth_mm is not None:
         t0 = cv2.resize(seed_depth_mm.astype(np.float32), (dz.shape[1], dz.shape[0]), interpolation=cv2.INTER_LINEAR)
     else:
@@ -727,7 +770,8 @@ def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightFi
         Seed of the noise; the same inputs and seed give the same image bit for bit.
     method : str
         Ray-surface intersection of height fields (see :func:`intersect_surface`):
-        ``"fixed_point"`` (default) or ``"march"`` (the original, slower reference).
+        ``"fixed_point"`` (default, numpy), ``"march"`` (the original, slowest reference) or
+        ``"numba"`` (compiled on first use; first crossing certified).
 
     Returns
     -------

@@ -191,3 +191,70 @@ def test_height_field_hits_lie_on_the_surface():
 def test_impossible_parameters_are_refused(make, word):
     with pytest.raises(DicvdError, match=word):
         make()
+
+
+def _dense_g(lookup, cz, dxs, dys, inv, ts):
+    """g(t) = (c_z - h(t)) / -d_z - t at the float32 depths ts, heights by cv2.remap (the numpy paths)."""
+    ts = np.asarray(ts, np.float32)
+    m = ts.size
+    w = 1024
+    rows = -(-m // w)
+    tt = np.full(rows * w, ts[-1], np.float32)
+    tt[:m] = ts
+    tt = tt.reshape(rows, w)
+    h = lookup.at(tt, np.full_like(tt, dxs), np.full_like(tt, dys)).ravel()[:m]
+    return (np.float64(cz) - h.astype(np.float64)) * np.float64(inv) - ts.astype(np.float64)
+
+
+@pytest.mark.parametrize("name", ["iso_c", "sinusoid", "paving"])
+def test_numba_kernel_agrees_with_the_march(name):
+    """numba and march depths agree to 1e-2 mm; where they do not, a dense march finds the numba one."""
+    from dicvd.sim import ground
+
+    road = {"iso_c": lambda: heightfield.iso8608_road("C", seed=1), "sinusoid": heightfield.sinusoid,
+            "paving": lambda: heightfield.belgian_paving(0)}[name]()
+    cam = Camera(F_PX / 4, F_PX / 4, 79.5, 59.5, 160, 120, k1=-0.2, k2=0.05)
+    pose = Pose.looking_down(300.0, x_mm=250.0, roll_deg=3.0)
+    st = {}
+    tn, d, lookup = ground.intersect_surface(cam, pose, road, 1, method="numba", stats=st)
+    tm, _, _ = ground.intersect_surface(cam, pose, road, 1, method="march")
+    assert st["marched"] == 0.0
+    err = np.abs(tn.astype(float) - tm)
+    off = np.flatnonzero(err > 1e-2)
+    # off the march: the quantised (1/32-cell) surface crossed more than once, or a joint wall
+    # the march stepped over; those must be few, and the numba depth must be the first crossing
+    assert off.size <= (0.08 if name == "paving" else 0.02) * err.size, f"{off.size} rays off the march"
+    s = ground._Setup(cam, pose, road, 1, d)
+    pick = off[:: max(1, off.size // 12)][:12]
+    for k in pick:
+        r, c = np.unravel_index(k, tn.shape)
+        args = (lookup, s.cz, s.dxs[r, c], s.dys[r, c], s.inv[r, c])
+        t_num = float(tn[r, c])
+        # dense reference march (1e-3 mm steps): the ray is above the surface all the way to the
+        # numba depth, and crosses it there (the crossing may be a sliver narrower than the
+        # steps, where the interpolated surface jumps at a 1/32-cell boundary: probe finely)
+        before = _dense_g(*args, np.arange(float(s.t_a[r, c]), t_num - 2e-3, 1e-3))
+        assert before.min() > 0, (r, c, t_num, float(tm[r, c]))
+        at = _dense_g(*args, t_num + np.arange(-2e-3, 2e-3, 2e-5))
+        assert at.min() <= 0, (r, c, t_num)
+    if name != "paving":
+        assert np.median(err) < 1e-3
+
+
+def test_importing_the_renderer_compiles_nothing():
+    import subprocess
+    import sys
+
+    code = "import sys, dicvd.sim.ground; print('dicvd.sim._kernels' in sys.modules, 'numba' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False"]
+
+
+def test_numba_renders_are_bit_reproducible():
+    cam = Camera.from_fov(160, 120, 62.0, k1=-0.1)
+    pose = Pose.looking_down(300.0, x_mm=1234.5, roll_deg=1.0)
+    a = render_ground(cam, pose, heightfield.belgian_paving(seed=1), textures.belgian_paving(seed=1), seed=11,
+                      method="numba")
+    b = render_ground(cam, pose, heightfield.belgian_paving(seed=1), textures.belgian_paving(seed=1), seed=11,
+                      method="numba")
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.depth_mm, b.depth_mm)

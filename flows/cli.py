@@ -28,7 +28,26 @@ def _store(ctx_obj, spec: dict | None = None):
     return store
 
 
+class _QuietUserErrors:
+    """Logging filter: user errors (DicvdError) reach the console once, as the CLI's one line,
+    not also as Prefect's task and flow failure tracebacks. The Prefect API still gets them."""
+
+    def filter(self, record) -> bool:
+        exc = record.exc_info[1] if record.exc_info else None
+        return not (isinstance(exc, DicvdError) or "DicvdError" in str(record.getMessage()))
+
+
+def _quiet_prefect_console() -> None:
+    import logging
+    from prefect.logging.handlers import PrefectConsoleHandler
+    for logger in [logging.getLogger()] + [logging.getLogger(n) for n in logging.root.manager.loggerDict]:
+        for h in getattr(logger, "handlers", []):
+            if isinstance(h, PrefectConsoleHandler) and not any(isinstance(f, _QuietUserErrors) for f in h.filters):
+                h.addFilter(_QuietUserErrors())
+
+
 def _announce_prefect() -> None:
+    _quiet_prefect_console()
     if not os.environ.get("PREFECT_API_URL"):
         click.echo("starting Prefect in local mode (a temporary server: 8-25 s; export PREFECT_API_URL "
                    "to use a running one)", err=True)

@@ -18,7 +18,7 @@ from prefect import flow
 
 from tasks import register_all
 from storage.store import RIG_RUN, Store
-from tasks.stage import REGISTRY, StageRunner, merged_params
+from tasks.stage import StageRunner, merged_params
 
 register_all()
 
@@ -53,7 +53,7 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
     frames = [runner("acquire")] if live else []   # live runs: recorded by `dicvd acquire`
     ingest = runner("ingest", *frames)
     measured = []
-    if "sideslip" in run_spec.get("measurements", {}) and "track" in REGISTRY:
+    if "sideslip" in run_spec.get("measurements", {}):
         tracks = runner("track", ingest, calibration)
         samples = runner("estimate", tracks, calibration)
         measured.append(runner("compare", samples, ingest))

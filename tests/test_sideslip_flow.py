@@ -1,0 +1,63 @@
+"""The side-slip flow on a simulated run: ingest -> calibrate -> track -> estimate -> compare -> report,
+measured against the simulator's exact motion."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from storage.store import Store
+from storage.tables import read_table
+from tests.helpers import run_cli
+
+
+@pytest.fixture(scope="module")
+def flat_run(tmp_path_factory):
+    from dicvd.sim.scenarios import write_scenario
+    out = tmp_path_factory.mktemp("ss")
+    # set points 0/2/5/10 deg at a steady 20 km/h; 160 frames at 200 fps, lens distortion on
+    spec = write_scenario("sideslip_flat", out / "sim", seed=4,
+                          overrides={"n_frames": 160, "speed_start_km_h": 20.0, "speed_end_km_h": 20.0})
+    return spec
+
+
+def test_sideslip_flow_against_truth(prefect, flat_run, tmp_path):
+    store = tmp_path / "store"
+    r = run_cli("campaign", "run", flat_run, store=store)
+    assert r.exit_code == 0, r.output
+    for stage in ("track", "estimate", "compare", "report"):
+        assert f"{stage:<12} Completed" in r.output
+    st = Store(store)
+    camp = st.campaigns()[0]
+    d = st.stage_dir(camp, "run01", "compare")
+    errors = read_table(d / "truth_errors.parquet")
+    held = errors[errors["part"] == "held set points"].set_index("source")
+    assert set(held.index) == {"planar", "pose"}
+    # issue 6: slip-angle RMS error <= 0.1 deg and bias <= 0.05 deg while a set point is held
+    assert (held["slip_rms_error_deg"] <= 0.1).all(), held
+    assert (held["slip_bias_deg"].abs() <= 0.05).all(), held
+    table = read_table(d / "table_5_1.parquet")
+    assert {"correvit RMS", "planar RMS", "pose RMS"} <= set(table.columns)
+    assert sorted(table["setpoint_deg"]) == [0.0, 2.0, 5.0, 10.0]
+    html = (st.stage_dir(camp, "run01", "report") / "report.html").read_text()
+    assert "Side-slip: error against ground truth" in html and "thesis table 5.1" in html
+    # a new estimator parameter reruns estimate and downstream, not tracking
+    r = run_cli("run", camp, "run01", "--set", "estimate.pose={threshold_px: 0.8}", store=store)
+    assert r.exit_code == 0, r.output
+    assert "track        Cached" in r.output and "estimate     Completed" in r.output
+    m = st.manifest(camp, "run01", "estimate")
+    assert m["params"]["pose"] == {"threshold_px": 0.8}
+    # tracking settings on the estimate stage are refused with the fix named
+    r = run_cli("run", camp, "run01", "--set", "estimate.pose={sampling: {min_motion_px: 30}}", store=store)
+    assert r.exit_code == 2 and "tracking settings belong to the track stage" in r.output
+
+
+def test_sideslip_without_calibration_says_why(prefect, flat_run, tmp_path):
+    import yaml
+    spec = yaml.safe_load(flat_run.read_text())
+    spec["rig"].pop("file")
+    path = flat_run.with_name("nocal.yaml")
+    path.write_text(yaml.safe_dump(spec))
+    r = run_cli("campaign", "run", path, store=tmp_path / "store")
+    assert r.exit_code == 2
+    assert "side-slip needs camera intrinsics" in r.output

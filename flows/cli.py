@@ -355,6 +355,90 @@ def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, p
     click.echo(f"next: dicvd run {campaign} {run}")
 
 
+@main.command("live")
+@click.argument("campaign")
+@click.argument("run")
+@click.option("--camera", "camera_id", required=True, metavar="ID", help="GenICam device id.")
+@click.option("--rig", "rig_file", type=click.Path(), default=None,
+              help="Rig file for K and the mount when the campaign has no calibration in the store.")
+@click.option("--frames", "n_frames", type=int, default=None, help="Stop after this many frames.")
+@click.option("--seconds", type=float, default=None, help="Stop after this long (else: Ctrl-C).")
+@click.option("--width", type=int, default=None)
+@click.option("--height", type=int, default=None)
+@click.option("--exposure-us", type=float, default=None)
+@click.option("--fps", type=float, default=None)
+@click.option("--trigger", default="free", show_default=True, type=click.Choice(["free", "software", "hardware"]))
+@click.option("--method", "methods", multiple=True, type=click.Choice(["planar", "pose"]),
+              help="Estimators to run live (default: planar and pose).")
+@click.pass_obj
+def live_cmd(obj, campaign, run, camera_id, rig_file, n_frames, seconds, width, height, exposure_us, fps,
+             trigger, methods):
+    """Record RUN from a live camera and print slip angle and speed as the frames arrive."""
+    import threading
+    import numpy as np
+    from dicvd.ingest.aravis import CameraConfig
+    from dicvd.sideslip.live import LiveSideslip, format_sample
+    from storage.store import RIG_RUN, check_name
+    check_name("campaign", campaign)
+    check_name("run", run)
+    if n_frames is None and seconds is None and not sys.stdin.isatty():
+        raise DicvdError("live: give --frames N or --seconds S (Ctrl-C needs a terminal)")
+    store = _store(obj)
+    K, dist, mount = _live_intrinsics(store, campaign, rig_file)
+    from tasks import register_all
+    register_all()
+    from tasks.acquire import record
+    spec = _live_spec(store, campaign, run, (camera_id,), fps)
+    live = LiveSideslip(K, dist, mount, methods or ("planar", "pose"))
+    t0 = []
+
+    def on_frame(cam, image, frame_id, t_dev_ns):
+        if not t0:
+            t0.append(t_dev_ns)
+        live.offer(image, (t_dev_ns - t0[0]) * 1e-9)
+
+    stop = threading.Event()
+    worker = threading.Thread(target=live.run, args=(stop, lambda m, row: click.echo(format_sample(m, row))),
+                              name="dicvd-live", daemon=True)
+    worker.start()
+    config = CameraConfig(width_px=width, height_px=height, exposure_us=exposure_us, frame_rate_hz=fps,
+                          trigger=trigger)
+    try:
+        summary = record(store, campaign, run, {"left": camera_id}, config, n_frames=n_frames, seconds=seconds,
+                         progress=False, on_frame=on_frame)
+    finally:
+        stop.set()
+        worker.join(timeout=30)
+    store.save_spec(spec)
+    click.echo(summary.report())
+    click.echo(f"live estimates on {live.n_offered - live.n_skipped} of {live.n_offered} frames "
+               f"({live.n_skipped} skipped while the estimators were busy; all frames recorded)")
+    click.echo(f"next: dicvd run {campaign} {run}")
+
+
+def _live_intrinsics(store, campaign, rig_file):
+    """K, dist and mount for live estimates: the campaign's calibration, else the rig file."""
+    import json
+    import numpy as np
+    from storage.store import RIG_RUN
+    cal_dir = store.stage_dir(campaign, RIG_RUN, "calibrate") if campaign in store.campaigns() else None
+    if cal_dir is not None and (cal_dir / "calibration.json").exists() and not rig_file:
+        from dicvd.calib.io import load_calibration
+        cal = load_calibration(cal_dir / "calibration.json")
+        cal = getattr(cal, "left", cal)
+        mount = json.loads((cal_dir / "rig.json").read_text())["mount"]
+        if mount:
+            return np.asarray(cal.K), np.asarray(cal.dist), mount
+    if not rig_file:
+        raise DicvdError(f"live: campaign {campaign!r} has no calibration and mount in the store; "
+                         "give --rig RIGFILE (camera K or lens + pixel size, and the mount)")
+    from dicvd.rig import load_rig
+    rig = load_rig(rig_file)
+    cam = rig.cameras["left"] if "left" in rig.cameras else next(iter(rig.cameras.values()))
+    return cam.K_array, np.asarray(cam.dist or [0.0] * 5, float), {
+        "height_mm": rig.mount.height_mm, "rpy_deg": list(rig.mount.rpy_deg)}
+
+
 def _live_spec(store, campaign, run, cameras, fps) -> dict:
     """The campaign's stored spec with RUN as a live run (created if new): what `dicvd run` reads."""
     try:

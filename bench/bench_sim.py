@@ -5,7 +5,9 @@ Prints figures only (no assertions on time). Baselines measured in the same run:
 * naive: a per-pixel-ray python loop (intersection + texture lookup one ray at a time) on a
   32x24 crop, scaled to the full frame.
 * old path: height fields rendered with ``method="march"`` (the original ray march for every
-  ray), timed in the same run, next to the default fixed-point intersection.
+  ray), timed in the same run, next to the default fixed-point intersection;
+* numba: height fields rendered with ``method="numba"`` (the compiled kernel); its compile time
+  is printed separately (cold, in a fresh process with an empty cache, and warm from the cache).
 Target: well under 0.1 s per frame on one core. Last, the cost of writing the default demo
 campaign (:func:`dicvd.sim.demo.write_demo_campaign` into a temporary folder; target under a
 minute; ``--no-demo`` skips it).
@@ -15,6 +17,8 @@ Run: .venv/bin/python bench/bench_sim.py
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -92,7 +96,7 @@ def main() -> None:
                                          method=method)
                 return f
 
-            cases.append((f"{name}, ss={ss}", make("fixed_point"), make("march")))
+            cases.append((f"{name}, ss={ss}", make("fixed_point"), make("march"), make("numba")))
     rig = StereoRig.canonical(cam, 120.0)
     cases.append(("stereo pair, plane, ss=2", lambda: render_stereo(rig, Pose.looking_down(300.0), heightfield.flat(),
                                                                    asphalt), None))
@@ -103,7 +107,8 @@ def main() -> None:
         return render_stereo(rig, Pose.looking_down(300.0, x_mm=state["x"]), road, asphalt,
                              imaging=Imaging(supersample=1), method=method)
 
-    cases.append(("stereo pair, ISO 8608 C, ss=1", lambda: stereo("fixed_point"), lambda: stereo("march")))
+    cases.append(("stereo pair, ISO 8608 C, ss=1", lambda: stereo("fixed_point"), lambda: stereo("march"),
+                  lambda: stereo("numba")))
     tyre = Tyre()
     ccam, cpose = default_contact_camera(tyre)
     for ss in (1, 2):
@@ -111,21 +116,39 @@ def main() -> None:
                       lambda ss=ss: render_contact_patch(ccam, cpose, ContactState(3.0, 1.0), tyre,
                                                          imaging=Imaging(supersample=ss)), None))
 
+    compile_report()
     print("dicvd.sim: one 640x480 frame, CPU time on one core (cv2.setNumThreads(1)), median of 5")
     print(f"  floor: plain cv2.remap of a frame           {1000 * floor:8.2f} ms")
     print(f"  naive per-ray python loop, full frame       {1000 * naive_full:8.0f} ms  (from a 32x24 crop)")
     print("  target: well under 100 ms per frame (a stereo pair is two frames)")
-    print(f"  {'frame':<42s}{'new':>8s}     {'old (march)':>11s}  {'speed-up':>8s}   {'x floor':>7s}  {'x naive':>7s}")
-    for name, fn, old in cases:
+    print(f"  {'frame':<42s}{'new':>8s}     {'old (march)':>11s}  {'speed-up':>8s}   {'x floor':>7s}  {'x naive':>7s}"
+          f"  {'numba':>8s}")
+    for case in cases:
+        name, fn, old = case[:3]
         t = _cpu(fn)
         if old is not None:
             t_old = _cpu(old)
             o = f"{1000 * t_old:8.1f} ms  {t_old / t:7.1f}x"
         else:
             o = f"{'-':>11s}  {'':>8s}"
-        print(f"  {name:<42s}{1000 * t:8.1f} ms  {o}  {t / floor:7.0f}   {naive_full / t:7.0f}")
+        nb = f"{1000 * _cpu(case[3]):8.1f} ms" if len(case) > 3 else f"{'-':>8s}"
+        print(f"  {name:<42s}{1000 * t:8.1f} ms  {o}  {t / floor:7.0f}   {naive_full / t:7.0f}  {nb}")
     if "--no-demo" not in sys.argv:
         demo_campaign()
+
+
+def compile_report() -> None:
+    """First-run cost of the numba kernels: cold (fresh process, empty cache) and from the cache."""
+    code = "from dicvd.sim._kernels import compile_kernels; print(compile_kernels())"
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ, NUMBA_CACHE_DIR=tmp)
+        cold = float(subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                                    check=True).stdout.split()[-1])
+    from dicvd.sim._kernels import compile_kernels
+
+    warm = compile_kernels()
+    print(f"numba kernels (method='numba'): compile {cold:.2f} s cold (empty cache), {warm:.2f} s in this process "
+          "(loaded from the on-disk cache when present)")
 
 
 def demo_campaign() -> None:

@@ -33,6 +33,8 @@ import numpy as np
 import yaml
 
 from dicvd.errors import DicvdError
+from dicvd.mount import Mount
+from dicvd.mount import rotation_rpy_deg as _rotation_rpy
 
 __all__ = [
     "DepthOfField", "depth_of_field", "hyperfocal_distance_mm",
@@ -160,12 +162,7 @@ def max_speed_m_s(sensor_length_mm: float, distance_mm: float, focal_length_mm: 
 
 def rotation_rpy_deg(rpy_deg) -> np.ndarray:
     """R = Rz(yaw) Ry(pitch) Rx(roll) (extrinsic x-y-z), the campaign spec's camera->vehicle mounting."""
-    r, p, y = np.radians(np.asarray(rpy_deg, float))
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
-    ry = np.array([[cp, 0.0, sp], [0.0, 1.0, 0.0], [-sp, 0.0, cp]])
-    rx = np.array([[1.0, 0.0, 0.0], [0.0, cr, -sr], [0.0, sr, cr]])
-    return rz @ ry @ rx
+    return _rotation_rpy(*rpy_deg)
 
 
 # --------------------------------------------------------------------------------------------
@@ -206,19 +203,6 @@ class CameraSpec:
 class StereoSpec:
     baseline_mm: float
     toe_in_deg: float = 0.0
-
-
-@dataclass(frozen=True)
-class Mount:
-    """Camera -> vehicle mounting: height of the optical centre above the ground, roll-pitch-yaw (deg)."""
-
-    height_mm: float
-    rpy_deg: tuple[float, float, float] = (180.0, 0.0, -90.0)
-
-    @property
-    def R_vehicle_cam(self) -> np.ndarray:
-        """Columns: camera x, y, z axes in the vehicle frame (x fwd, y left, z up)."""
-        return rotation_rpy_deg(self.rpy_deg)
 
 
 @dataclass(frozen=True)

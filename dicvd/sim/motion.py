@@ -42,6 +42,7 @@ from scipy import signal
 from scipy.interpolate import CubicSpline
 
 from dicvd.errors import DicvdError
+from dicvd.mount import Mount
 from dicvd.sim.camera import Pose, rotation_from_euler_deg
 
 __all__ = [
@@ -878,50 +879,6 @@ def body_response(motion: Motion, height_fn: Callable[[np.ndarray, np.ndarray], 
 # ---------------------------------------------------------------------------------------------
 # Cameras on the vehicle
 # ---------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Mount:
-    """Camera-to-vehicle mounting: optical centre at (x_mm, y_mm, height_mm) in the vehicle frame.
-
-    ``rpy_deg`` rotates camera axes into vehicle axes, roll-pitch-yaw xyz extrinsic
-    (``R_body_cam = Rz(y) Ry(p) Rx(r)``), as in rig.yaml / the campaign spec. The default
-    (180, 0, -90) looks straight down with the top of the image forward.
-
-    Examples
-    --------
-    >>> Mount().R_body_cam @ [0.0, 0.0, 1.0]
-    array([ 0.,  0., -1.])
-    """
-
-    height_mm: float = 300.0
-    rpy_deg: tuple = (180.0, 0.0, -90.0)
-    x_mm: float = 0.0
-    y_mm: float = 0.0
-
-    def __post_init__(self) -> None:
-        if not np.isfinite(self.height_mm) or self.height_mm <= 0:
-            raise DicvdError(f"Mount: height_mm must be > 0 (camera above the ground), got {self.height_mm!r}")
-        rpy = tuple(float(v) for v in self.rpy_deg)
-        if len(rpy) != 3 or not all(np.isfinite(rpy)):
-            raise DicvdError(f"Mount: rpy_deg must be three finite angles, got {self.rpy_deg!r}")
-        object.__setattr__(self, "rpy_deg", rpy)
-
-    @property
-    def R_body_cam(self) -> np.ndarray:
-        R = rotation_from_euler_deg(*self.rpy_deg)
-        return np.where(np.abs(R) < 1e-15, 0.0, R)
-
-    @property
-    def t_body_cam_mm(self) -> np.ndarray:
-        return np.array([self.x_mm, self.y_mm, self.height_mm])
-
-    def to_dict(self) -> dict:
-        """``{height_mm, rpy_deg}`` for rig.yaml / campaign.yaml (plus ``xyz_mm`` when off the origin)."""
-        d = {"height_mm": float(self.height_mm), "rpy_deg": [float(v) for v in self.rpy_deg]}
-        if self.x_mm or self.y_mm:
-            d["xyz_mm"] = [float(self.x_mm), float(self.y_mm), float(self.height_mm)]
-        return d
-
-
 def camera_poses(traj: Trajectory, mount: Mount = Mount()) -> list[Pose]:
     """Camera-to-world :class:`~dicvd.sim.camera.Pose` of a body-mounted camera at every sample.
 

@@ -36,5 +36,7 @@ runs:
         channels:
           speed: {channel: v, unit: km/h}
           slip_angle: {channel: angle, unit: deg}
+    measurements:                  # what to measure on this run
+      sideslip: {methods: [planar, pose]}   # + stereo on a stereo rig; optional segments: [{setpoint_deg, t_start_s, t_end_s}]
     params:                        # stage parameters for this run only
       ingest: {workers: 2}

@@ -18,8 +18,10 @@ registration works on feature-matched point clouds and is far slower).
 
 Why a larger default sampling threshold (60 px): the rotation comes from ~0.1 mm point noise
 over a ~0.3 m footprint, so its error per sample is fixed; the rate error is that divided by
-the sample interval. 60 px (~35 mm of travel) keeps it well under 0.3 deg/s while samples
-still come at 35-110 Hz at 10-40 km/h, far above the 1-2 Hz body modes.
+the sample interval. 60 px (~35 mm of travel) keeps samples at 35-110 Hz at 10-40 km/h, far
+above the 1-2 Hz body modes, and :func:`windowed_rates` divides the chained rotation by a 50 ms
+window. On Belgian paving the 3D point errors (LK on sloped setts, left -> right and frame to
+frame) still leave ~0.5-1 deg/s per axis; the 0.3 deg/s target is met on exact 3D points only.
 
 Example
 -------
@@ -59,7 +61,10 @@ class StereoParams:
     Parameters
     ----------
     threshold_mm : float
-        RANSAC inlier distance ``||P1 - (R P0 + t)||``.
+        RANSAC inlier distance ``||P1 - (R P0 + t)||``. 0.5 mm: on Belgian paving the 3D errors
+        have heavy tails (stereo depth error 0.47 mm median, 4 mm at the 90th percentile) and a
+        1 mm threshold let them into the rotation (rough-ground rate RMS roll/pitch/yaw
+        1.88/1.55/1.31 -> 0.47/1.03/1.03 deg/s); flat ground residuals are ~0.06 mm.
     n_hypotheses : int
         Kabsch RANSAC hypotheses (3-point samples), all evaluated at once.
     refine_iters : int
@@ -67,7 +72,8 @@ class StereoParams:
     min_inliers : int
     rate_window_s : float
         Rates are the rotation over a window of this length around each sample
-        (:func:`windowed_rates`); 0 gives each sample's own rotation / interval.
+        (:func:`windowed_rates`, which records the window in ``rate_t0_s``/``rate_t1_s``); 0 gives
+        each sample's own rotation / interval.
     seed : int
     track, sampling : TrackParams, SamplingParams
         The tracking this method is meant for (:func:`estimate_stereo` tracks with them, left ->
@@ -76,7 +82,7 @@ class StereoParams:
         slip RMS went from 0.055-0.08 deg (100 features) to 0.034 deg (measured, ride_gain 5).
     """
 
-    threshold_mm: float = 1.0
+    threshold_mm: float = 0.5
     n_hypotheses: int = 128
     refine_iters: int = 2
     min_inliers: int = 12
@@ -182,7 +188,8 @@ def estimate_stereo(left, right, t_s, rig, mount, params: StereoParams = StereoP
         As :func:`dicvd.sideslip.planar.estimate_planar` plus ``roll_deg``, ``pitch_deg``
         (vehicle attitude relative to the ground plane under the camera) and ``height_mm``
         (distance of the left optical centre from that plane); ``residual`` is the RMS 3D
-        inlier distance (mm).
+        inlier distance (mm); ``rate_t0_s``, ``rate_t1_s`` the window the rates cover
+        (:func:`windowed_rates`; absent with ``rate_window_s=0``).
     """
     from dicvd.sideslip.estimate import estimate_from_tracks
 
@@ -202,6 +209,13 @@ def windowed_rates(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
     by a few ms; chained rotations telescope (one frame's error enters two consecutive samples
     with opposite signs), so over a 50 ms window the error is divided by 50 ms instead. The
     window low-passes the rates at ~1 / window_s (20 Hz at 50 ms; body modes are 1-2 Hz).
+
+    The window each rate covers is stored in ``rate_t0_s``/``rate_t1_s`` (cut to the run of
+    good samples around it; NaN for flagged samples): a rate is the
+    mean body angular velocity over that window, not over ``[t0_s, t1_s]``, and must be compared
+    with a reference (gyro, INS, simulator truth) over the same window. On the simulated pave ride
+    the body rate changes within a 50 ms window (the ride spline has broadband content), so the
+    interval mean differs from the window mean by ~0.3-0.7 deg/s RMS even for exact 3D points.
     """
     if "_rotvec" not in df or not len(df):
         return df
@@ -209,6 +223,8 @@ def windowed_rates(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
     t0, t1 = df["t0_s"].to_numpy(), df["t1_s"].to_numpy()
     rv = np.array([np.asarray(v, float) if isinstance(v, tuple) else np.full(3, np.nan) for v in df["_rotvec"]])
     rates = df[["roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"]].to_numpy().copy()
+    win = np.column_stack([t0, t1]).astype(float)
+    win[~ok] = np.nan
     i = 0
     n = len(df)
     while i < n:
@@ -234,6 +250,8 @@ def windowed_rates(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
             # rotation vector in the frame at a; at 0.1 deg over a window the frame change is negligible
             w = cv2.Rodrigues(R_ab)[0].ravel() / (tb[b] - tb[a])
             rates[k] = np.degrees(w)
+            win[k] = tb[a], tb[b]
         i = j + 1
     df[["roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"]] = rates
+    df["rate_t0_s"], df["rate_t1_s"] = win[:, 0], win[:, 1]
     return df

@@ -125,6 +125,26 @@ def interval_truth(c: Clip, t0_s, t1_s, n: int = 9) -> dict:
     return out
 
 
+def rate_truth(c: Clip, ta_s, tb_s) -> np.ndarray:
+    """(N, 3) body roll/pitch/yaw rates (deg/s) over the windows [ta, tb]: the rotation vector of
+    ``R_world_body(ta)^T R_world_body(tb)`` over ``tb - ta``.
+
+    This is what a camera's relative rotation between two frames measures (sim.motion: the rates
+    are the body angular velocity, not Euler-angle derivatives), and it is the window mean of the
+    body angular velocity to second order in the rotation (~0.2 deg over a window). Exact for
+    any ride content, which a quadrature of the 1 kHz ride spline over a 50 ms window is not.
+    """
+    ta = np.asarray(ta_s, dtype=float)
+    tb = np.asarray(tb_s, dtype=float)
+    Ra = c.motion.sample(ta).rotations()
+    Rb = c.motion.sample(tb).rotations()
+    R = np.einsum("nji,njk->nik", Ra, Rb)  # Ra^T Rb: body b in body a
+    ang = np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0))
+    axis = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], axis=1)
+    s = np.where(ang > 1e-12, ang / np.maximum(2.0 * np.sin(ang), 1e-300), 0.5)
+    return np.degrees(axis * s[:, None]) / (tb - ta)[:, None]
+
+
 def angle_error_deg(measured_deg, truth_deg) -> np.ndarray:
     d = np.asarray(measured_deg, dtype=float) - np.asarray(truth_deg, dtype=float)
     return (d + 180.0) % 360.0 - 180.0
@@ -137,7 +157,14 @@ def errors(c: Clip, df) -> dict:
     e = angle_error_deg(g["slip_angle_deg"].to_numpy(), tru["slip_angle_deg"])
     out = {"n": int(len(g)), "slip_rms_deg": float(np.sqrt(np.mean(e ** 2))), "slip_bias_deg": float(np.mean(e)),
            "speed_err_pct": float(100 * np.mean(g["speed_m_s"].to_numpy() / tru["speed_m_s"] - 1))}
-    for k in ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"):
-        d = g[k].to_numpy() - tru[k]
+    # rates against the body angular velocity over the window each rate covers (the stereo method's
+    # rate_t0_s/rate_t1_s, e.g. 50 ms; else the sample interval)
+    if "rate_t0_s" in g:
+        ta, tb = g["rate_t0_s"].to_numpy(float), g["rate_t1_s"].to_numpy(float)
+    else:
+        ta, tb = g["t0_s"].to_numpy(float), g["t1_s"].to_numpy(float)
+    w = rate_truth(c, ta, tb)
+    for j, k in enumerate(("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s")):
+        d = g[k].to_numpy() - w[:, j]
         out[k] = float(np.sqrt(np.nanmean(d ** 2))) if np.isfinite(d).any() else float("nan")
     return out

@@ -128,9 +128,12 @@ def test_rough_planar_and_pose_at_equal_sampling(rough_clip):
     assert e["planar"]["slip_rms_deg"] <= 0.05 and e["pose"]["slip_rms_deg"] <= 0.05, e
 
 
-@pytest.mark.xfail(reason="not met: stereo rate RMS on Belgian paving is 1-2.7 deg/s per axis (3D inlier residual "
-                          "0.35-0.45 mm: LK windows over sloped crowns and joints), see bench/test figures",
-                   strict=False)
+@pytest.mark.xfail(reason="not met: stereo rate RMS on Belgian paving is roll 0.47, pitch 1.03, yaw 1.03 deg/s "
+                          "against the body rate over each 50 ms rate window (was 1.88/1.55/1.31 at a 1 mm RANSAC "
+                          "threshold). Oracle runs: true 3D points give 0; true stereo depth with the real LK tracks "
+                          "still gives 0.45/1.26/0.74 (tracking drift on the 3D setts, 0.07 mm median, 0.6 mm 90th "
+                          "pct along travel); the stereo depth error is 0.47 mm median (0.28 px disparity) vs 0.03 mm "
+                          "on flat ground", strict=False)
 def test_rough_stereo_rates(rough_clip):
     c = rough_clip
     e = scenes.errors(c, estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount))
@@ -147,7 +150,8 @@ def test_pose_5_km_h_500_fps():
 
 def test_stereo_rates_flat():
     # Flat ground, 40 frames (80 ms) at 20 km/h: a regression guard at what is reached now
-    # (0.1-1.2 deg/s per axis against the zero truth); the 0.3 deg/s target is not met yet.
+    # (per axis against the body rate over each rate window, scenes.errors); the 0.3 deg/s target
+    # is not met yet.
     c = scenes.clip(20, 5.0, 40, fps=FPS[20], stereo=True)
     e = scenes.errors(c, estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount))
     for k in ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"):

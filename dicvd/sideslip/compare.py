@@ -263,7 +263,9 @@ def compare(methods: dict, correvit: pd.DataFrame | None = None, ins: pd.DataFra
         if ins is not None:
             _check_time(ins, "ins")
             lag = params.ins_lag_s
-            if params.estimate_lag and "yaw_rate_deg_s" in ins and np.nanstd(g["yaw_rate_deg_s"]) > 0:
+            yaw = g["yaw_rate_deg_s"].to_numpy(float)
+            yaw = yaw[np.isfinite(yaw)]   # the planar method measures no rates: nothing to correlate
+            if params.estimate_lag and "yaw_rate_deg_s" in ins and len(yaw) > 1 and np.std(yaw) > 0:
                 try:
                     lag = estimate_lag(g["t_s"], g["yaw_rate_deg_s"], ins["t_s"], ins["yaw_rate_deg_s"], params.max_lag_s)
                 except DicvdError:

@@ -27,9 +27,6 @@ def configure_prefect(store_root: Path) -> dict[str, str]:
     Must run before ``import prefect``: Prefect reads some settings (logging) at import.
     Settings the user already exported are kept.
     """
-    if "prefect" in __import__("sys").modules and "PREFECT_HOME" not in os.environ:
-        # Too late to move PREFECT_HOME for this process; keep whatever Prefect chose.
-        pass
     applied = {}
     wanted = dict(DEFAULTS)
     wanted["PREFECT_HOME"] = str(Path(store_root).resolve() / ".prefect")

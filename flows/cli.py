@@ -183,8 +183,10 @@ def ls_cmd(obj, campaign, run):
     """List campaigns, runs, or the stages of a run (status, cache state, timings, sizes)."""
     store = _store(obj)
     if campaign is None:
+        from storage.store import RIG_RUN
         for c in store.campaigns():
-            click.echo(f"{c:<24} {len(store.runs(c))} runs")
+            runs = [r for r in store.runs(c) if r != RIG_RUN]
+            click.echo(f"{c:<24} {len(runs)} runs")
         return
     runs = [run] if run else store.runs(campaign)
     click.echo(f"{'run':<14} {'stage':<11} {'status':<9} {'cache':<8} {'time_s':>8} {'size':>9}  finished")

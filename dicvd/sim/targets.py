@@ -21,7 +21,7 @@ Example
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -33,7 +33,7 @@ from dicvd.sim.camera import Camera, StereoRig
 __all__ = ["TargetLook", "TargetViews", "StereoTargetViews", "target_pattern", "target_extent_mm",
            "render_target", "random_target_poses", "coverage_target_poses", "simulate_mono_views",
            "simulate_stereo_views", "default_target_camera", "default_target_rig", "project_target",
-           "corner_gaps_px", "POSE_PLANS"]
+           "corner_gaps_px", "retake_coverage_views", "RetakeLog", "POSE_PLANS"]
 
 POSE_PLANS = ("random", "coverage")
 
@@ -64,6 +64,7 @@ class TargetViews:
     rvecs: np.ndarray
     tvecs: np.ndarray
     points_px: np.ndarray
+    retakes: "RetakeLog | None" = None  # coverage plan: what was retaken (None: shot once)
 
     @property
     def names(self) -> list[str]:
@@ -413,11 +414,136 @@ def _tilted(rng, tilt_deg, max_roll_deg) -> np.ndarray:
     return Rt @ _rot(0.0, 0.0, np.radians(rng.uniform(-max_roll_deg, max_roll_deg)))
 
 
+@dataclass(frozen=True, eq=False)
+class _Goal:
+    """One view of the coverage plan: what it is for, so a lost view can be retaken for the same goal."""
+
+    kind: str                  # "corner", "edge" or "centre"
+    side: str                  # camera the board is placed for ("left" or "right")
+    fill: float                # board width / image width
+    corner: int = -1           # index into _CORNERS for corner views
+    edge: int = -1             # index into the edge directions for edge views
+    both: bool = False         # the board must be fully visible in both cameras of a rig
+
+    def needs(self, sides) -> tuple[str, ...]:
+        """Cameras that must detect the board for the view to serve its goal."""
+        return tuple(sides) if self.both else (self.side,)
+
+
+_EDGES = (np.array([-1.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), np.array([0, 1.0, 0]))
+
+
+class _CoveragePlanner:
+    """The goals of the coverage plan and a placer that draws a new pose for any goal (see coverage_target_poses)."""
+
+    def __init__(self, target, camera, n, rng, *, rig=None, fill_range=(0.3, 0.6), tilt_deg=None,
+                 max_roll_deg=10.0, corner_share=0.6, candidates=10, margin_px=4.0, look=TargetLook(),
+                 corner_margin_squares=0.0, other_camera="clean"):
+        if n < 4:
+            raise DicvdError(f"coverage_target_poses: the coverage plan needs at least 4 views, got {n}")
+        if tilt_deg is None:
+            tilt_deg = (30.0, 45.0) if target.kind == "chessboard" else (30.0, 40.0)
+        self.target, self.rig, self.rng, self.look = target, rig, rng, look
+        self.other_camera = other_camera  # corner views of a rig: "clean" (see _clean_in) or "free"
+        # Corner views may cut the board's white margin at the image border (the pattern and
+        # ``corner_margin_squares`` of it stay in view), as one does to get a point into a corner.
+        self.corner_look = replace(look, margin_squares=min(float(corner_margin_squares), look.margin_squares))
+        self.tilt_deg, self.max_roll_deg, self.candidates, self.margin_px = tilt_deg, max_roll_deg, candidates, margin_px
+        self.cams = {"left": camera} if rig is None else {"left": rig.left, "right": rig.right}
+        x0, x1, y0, y1 = target_extent_mm(target, look)
+        self.centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
+        self.width_mm = x1 - x0
+        self.obj = object_points(target).astype(float)
+        per_set = 4 * len(self.cams)  # one view per image corner of every camera
+        n_corner = min(max(1, int(round(corner_share * n / per_set))), max(1, n // per_set)) * per_set
+        if n_corner > n:
+            raise DicvdError(f"coverage_target_poses: the coverage plan needs at least {per_set} views "
+                             f"(one per image corner of each camera), got {n}")
+        n_rest = n - n_corner
+        n_centre = n_rest // 3
+        n_edge = n_rest - n_centre
+        lo, hi = fill_range
+
+        def fills(k):
+            return [lo + (hi - lo) * (i + 0.5) / k for i in range(k)] if k else []
+
+        goals: list[_Goal] = []
+        # Corner views: per camera, per corner, at several distances.
+        for f in fills(n_corner // per_set):
+            for side in self.cams:
+                goals += [_Goal("corner", side, f, corner=c) for c in range(4)]
+        # Edge views: the middle of each image edge in turn, the board fully visible in every camera.
+        goals += [_Goal("edge", "left", f, edge=k % 4, both=True) for k, f in enumerate(fills(n_edge))]
+        # Centre views: big in the image (near), tilted, the board's centre near the optical axis.
+        goals += [_Goal("centre", "left", 0.5 * (lo + hi) + 0.5 * (hi - lo) * (k + 0.5) / n_centre, both=True)
+                  for k in range(n_centre)]
+        self.goals = goals
+
+    def to_left(self, side, R, t):
+        if side == "left":
+            return R, t
+        return self.rig.R.T @ R, self.rig.R.T @ (t - self.rig.t_mm)
+
+    def _ok_factory(self, side, R, both, fit_look=None):
+        cam, rig, target, look, margin_px = self.cams[side], self.rig, self.target, self.look, self.margin_px
+        fit_look = look if fit_look is None else fit_look
+
+        def ok(t):
+            if not _fits(target, cam, R, t, fit_look, margin_px):
+                return False
+            if rig is None:
+                return True
+            Rl, tl = self.to_left(side, R, t)
+            Ro, to = (rig.R @ Rl, rig.R @ tl + rig.t_mm) if side == "left" else (Rl, tl)
+            other = rig.right if side == "left" else rig.left
+            if both:
+                return _fits(target, other, Ro, to, look, margin_px)
+            return self.other_camera == "free" or _clean_in(target, other, Ro, to, look, margin_px)
+        return ok
+
+    def corner_gap(self, goal: _Goal, R, t) -> float:
+        """Distance (px) from the goal's image corner to the nearest target point, in the goal's camera."""
+        cam = self.cams[goal.side]
+        uv = cam.project(self.obj @ R.T + t)
+        return float(np.linalg.norm(uv - _corner_px(cam, *_CORNERS[goal.corner]), axis=1).min())
+
+    def place(self, goal: _Goal, *, candidates: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """A new pose (R, t; left-camera frame) for ``goal``: the best of ``candidates`` random tilts."""
+        cam = self.cams[goal.side]
+        candidates = self.candidates if candidates is None else int(candidates)
+        best, best_score = None, np.inf
+        for attempt in range(candidates * 20):
+            if best is not None and attempt >= candidates:
+                break
+            z = cam.fx_px * self.width_mm / (goal.fill * cam.width_px) * (1.0 + 0.02 * (attempt // candidates))
+            R = _tilted(self.rng, self.tilt_deg, self.max_roll_deg)
+            ok = self._ok_factory(goal.side, R, goal.both, self.corner_look if goal.kind == "corner" else None)
+            t = np.array([0.0, 0.0, z]) - R @ self.centre
+            if not ok(t):
+                continue
+            if goal.kind == "corner":
+                sx, sy = _CORNERS[goal.corner]
+                t = _wedge(ok, t, sx, sy, cam)
+                sc = self.corner_gap(goal, R, t)
+            elif goal.kind == "edge":
+                t = _slide(ok, t, _EDGES[goal.edge])
+                sc = 0.0
+            else:
+                sc = 0.0
+            if sc < best_score:
+                best, best_score = (R, t), sc
+        if best is None:
+            raise DicvdError(f"coverage_target_poses: could not place the {self.target.describe()} target in view; "
+                             "use a smaller target or a smaller fill_range")
+        return self.to_left(goal.side, *best)
+
+
 def coverage_target_poses(target: TargetSpec, camera: Camera, n: int, rng: np.random.Generator, *,
                           rig: StereoRig | None = None, fill_range: tuple[float, float] = (0.3, 0.6),
                           tilt_deg: tuple[float, float] | None = None, max_roll_deg: float = 10.0,
                           corner_share: float = 0.6, candidates: int = 10, margin_px: float = 4.0,
-                          look: TargetLook = TargetLook()) -> tuple[np.ndarray, np.ndarray]:
+                          look: TargetLook = TargetLook(), corner_margin_squares: float = 0.0
+                          ) -> tuple[np.ndarray, np.ndarray]:
     """A test engineer's calibration view plan (rvecs, tvecs, each (n, 3)), the whole board in view.
 
     Every board is tilted by 30-45 deg (``tilt_deg``; 30-40 deg for circle grids, which OpenCV's
@@ -428,7 +554,9 @@ def coverage_target_poses(target: TargetSpec, camera: Camera, n: int, rng: np.ra
 
     - ``corner_share`` of the views (a multiple of 4, per camera) are **corner views**: for each
       image corner in turn the board is wedged into it (slid along the diagonal, then sideways and
-      up/down, until its outline touches the border ``margin_px`` away) and, of ``candidates``
+      up/down, until the pattern with ``corner_margin_squares`` of its white margin touches the
+      border ``margin_px`` away: the rest of the margin may be cut, as one does to get a point
+      into a corner) and, of ``candidates``
       random tilts, the one whose nearest target point comes closest to the image corner is kept.
       The polynomial distortion model is only constrained where there are points, so these views
       are what makes the distortion field right over the whole image, corners included.
@@ -439,108 +567,173 @@ def coverage_target_poses(target: TargetSpec, camera: Camera, n: int, rng: np.ra
     in the other camera fully visible too, or clear of the image border so no cut circle can be
     detected) and the edge and centre views have the board fully visible in both cameras (the
     pairs the extrinsics come from).
+
+    These are poses only; a planned view may still be lost (no detection, or excluded as an
+    outlier). :func:`simulate_mono_views` / :func:`simulate_stereo_views` with ``plan="coverage"``
+    retake such views (see :func:`retake_coverage_views`).
     """
-    if n < 4:
-        raise DicvdError(f"coverage_target_poses: the coverage plan needs at least 4 views, got {n}")
-    if tilt_deg is None:
-        tilt_deg = (30.0, 45.0) if target.kind == "chessboard" else (30.0, 40.0)
-    cams = [("left", camera)] if rig is None else [("left", rig.left), ("right", rig.right)]
-    x0, x1, y0, y1 = target_extent_mm(target, look)
-    centre = np.array([(x0 + x1) / 2, (y0 + y1) / 2, 0.0])
-    width_mm = x1 - x0
-    obj = object_points(target).astype(float)
-
-    def to_left(side, R, t):
-        if side == "left":
-            return R, t
-        return rig.R.T @ R, rig.R.T @ (t - rig.t_mm)
-
-    def ok_factory(side, R, both):
-        cam = dict(cams)[side]
-
-        def ok(t):
-            if not _fits(target, cam, R, t, look, margin_px):
-                return False
-            if rig is None:
-                return True
-            Rl, tl = to_left(side, R, t)
-            Ro, to = (rig.R @ Rl, rig.R @ tl + rig.t_mm) if side == "left" else (Rl, tl)
-            other = rig.right if side == "left" else rig.left
-            if both:
-                return _fits(target, other, Ro, to, look, margin_px)
-            return _clean_in(target, other, Ro, to, look, margin_px)
-        return ok
-
-    per_set = 4 * len(cams)  # one view per image corner of every camera
-    n_corner = min(max(1, int(round(corner_share * n / per_set))), max(1, n // per_set)) * per_set
-    if n_corner > n:
-        raise DicvdError(f"coverage_target_poses: the coverage plan needs at least {per_set} views "
-                         f"(one per image corner of each camera), got {n}")
-    n_rest = n - n_corner
-    n_centre = n_rest // 3
-    n_edge = n_rest - n_centre
-    lo, hi = fill_range
-
-    def fills(k):
-        return [lo + (hi - lo) * (i + 0.5) / k for i in range(k)] if k else []
-
-    out: list[tuple[np.ndarray, np.ndarray]] = []
-
-    def place(side, fill, direction, both, score):
-        """Best of ``candidates`` tilts: (R, t) in the ``side`` camera frame."""
-        cam = dict(cams)[side]
-        best, best_score = None, np.inf
-        for attempt in range(candidates * 20):
-            if best is not None and attempt >= candidates:
-                break
-            z = cam.fx_px * width_mm / (fill * cam.width_px) * (1.0 + 0.02 * (attempt // candidates))
-            R = _tilted(rng, tilt_deg, max_roll_deg)
-            ok = ok_factory(side, R, both)
-            t = np.array([0.0, 0.0, z]) - R @ centre
-            if not ok(t):
-                continue
-            t = direction(ok, t, cam)
-            sc = score(cam, R, t)
-            if sc < best_score:
-                best, best_score = (R, t), sc
-        if best is None:
-            raise DicvdError(f"coverage_target_poses: could not place the {target.describe()} target in view; "
-                             "use a smaller target or a smaller fill_range")
-        return best
-
-    # Corner views: per camera, per corner, at several distances.
-    per_corner = n_corner // (4 * len(cams))
-    for f in fills(per_corner):
-        for side, cam in cams:
-            for sx, sy in _CORNERS:
-                c_px = _corner_px(cam, sx, sy)
-
-                def score(cam, R, t, c_px=c_px):
-                    uv = cam.project(obj @ R.T + t)
-                    return float(np.linalg.norm(uv - c_px, axis=1).min())
-
-                R, t = place(side, f, lambda ok, t, cam, sx=sx, sy=sy: _wedge(ok, t, sx, sy, cam), False, score)
-                out.append(to_left(side, R, t))
-    # Edge views: the middle of each image edge in turn, the board fully visible in every camera.
-    edges = (np.array([-1.0, 0, 0]), np.array([1.0, 0, 0]), np.array([0, -1.0, 0]), np.array([0, 1.0, 0]))
-    for k, f in enumerate(fills(n_edge)):
-        d = edges[k % 4]
-        R, t = place("left", f, lambda ok, t, cam, d=d: _slide(ok, t, d), True, lambda *a: 0.0)
-        out.append((R, t))
-    # Centre views: big in the image (near), tilted, the board's centre near the optical axis.
-    for k in range(n_centre):
-        f = 0.5 * (lo + hi) + 0.5 * (hi - lo) * (k + 0.5) / n_centre
-        R, t = place("left", f, lambda ok, t, cam: t, True, lambda *a: 0.0)
-        out.append((R, t))
+    planner = _CoveragePlanner(target, camera, n, rng, rig=rig, fill_range=fill_range, tilt_deg=tilt_deg,
+                               max_roll_deg=max_roll_deg, corner_share=corner_share, candidates=candidates,
+                               margin_px=margin_px, look=look, corner_margin_squares=corner_margin_squares)
+    out = [planner.place(g) for g in planner.goals]
     rvecs = np.array([cv2.Rodrigues(R)[0].ravel() for R, _ in out])
     tvecs = np.array([t for _, t in out])
     return rvecs, tvecs
 
 
-def _render_views(target, camera, rvecs, tvecs, rng, **kw) -> TargetViews:
-    imgs = np.stack([render_target(target, camera, r, t, rng=rng, **kw) for r, t in zip(rvecs, tvecs)])
+@dataclass(frozen=True)
+class RetakeLog:
+    """What the retaking did: per round, the views retaken and why; the final corner gaps per camera (px)."""
+
+    rounds: tuple[tuple[tuple[int, str], ...], ...]
+    corner_gaps_px: dict
+    n_renders: int
+
+    @property
+    def n_retakes(self) -> int:
+        return sum(len(r) for r in self.rounds)
+
+
+def retake_coverage_views(target: TargetSpec, n: int, rng: np.random.Generator, *, camera: Camera | None = None,
+                          rig: StereoRig | None = None, render_kw: dict | None = None,
+                          corner_goal_px: float = 50.0, max_rounds: int = 8, look: TargetLook = TargetLook(),
+                          mono_params=None, detection=None, **pose_kw):
+    """The coverage plan shot like a test engineer does it: every lost view is retaken.
+
+    Each planned view is rendered (per camera of a rig) and the detector run on it. A view is
+    retaken, i.e. placed again with a new random pose for the same goal (the same image corner,
+    edge or centre, camera and distance) and rendered again, when
+
+    - a camera it is meant for did not detect the board (corner views: the camera they are
+      planned for; edge and centre views: both cameras of a rig),
+    - the calibration would exclude it as an outlier (the views are calibrated as the caller
+      would, ``mono_params``, default ``MonoParams(exclude_outliers=True)``; for a rig
+      :func:`dicvd.calib.calibrate_stereo`, so pairs excluded from the extrinsics count too),
+    - or an image corner of a camera is still not reached: the kept detections of that camera
+      leave a gap above ``corner_goal_px`` to the corner; then that corner's view with the
+      largest gap is retaken (best of three times as many tilts, kept only if it gets nearer
+      the corner; at most three such tries per corner).
+
+    With a rig, a corner view planned for one camera may show the board cut by the other
+    camera's border (``other_camera="free"``, the default here; the plan alone keeps it "clean",
+    see :func:`coverage_target_poses`): that camera's frame of the shot is then discarded (a
+    uniform background frame, as if capped), so it only serves the camera it was taken for and
+    no cut grid can be detected in the other. Without this, the outer image corners of a rig
+    (left camera's left corners, right camera's right corners) stayed 160-180 px from any point.
+
+    Repeats for at most ``max_rounds`` rounds. Returns ``(rvecs, tvecs, images, log)``: poses in
+    the left-camera frame, ``images`` a dict side -> list of uint8 images, ``log`` a :class:`RetakeLog`.
+    """
+    from dicvd.calib.mono import MonoParams, calibrate_mono  # calib imports nothing from sim: no cycle
+    from dicvd.calib.stereo import StereoParams, calibrate_stereo
+    from dicvd.calib.targets import DetectionParams, detect_target
+
+    mono_params = MonoParams(exclude_outliers=True) if mono_params is None else mono_params
+    detection = DetectionParams() if detection is None else detection
+    render_kw = dict(render_kw or {})
+    camera = (default_target_camera() if rig is None else rig.left) if camera is None else camera
+    pose_kw.setdefault("other_camera", "free")
+    planner = _CoveragePlanner(target, camera, n, rng, rig=rig, look=look, **pose_kw)
+    goals = planner.goals
+    sides = tuple(planner.cams)
+    poses: list = [None] * len(goals)
+    images = {s: [None] * len(goals) for s in sides}
+    dets = {s: [None] * len(goals) for s in sides}
+    n_renders = 0
+
+    def in_side(side, R, t):
+        if side == "left":
+            return R, t
+        return rig.R @ R, rig.R @ t + rig.t_mm
+
+    def gap_of(i, pose):
+        return planner.corner_gap(goals[i], *in_side(goals[i].side, *pose))
+
+    def shoot(i, candidates=None, closer=False):
+        nonlocal n_renders
+        R, t = planner.place(goals[i], candidates=candidates)
+        if closer and gap_of(i, (R, t)) >= gap_of(i, poses[i]):
+            return  # the new pose would not get nearer the corner: keep the shot already taken
+        poses[i] = (R, t)
+        for s in sides:
+            Rs, ts = in_side(s, R, t)
+            if s != goals[i].side and not goals[i].both and not _fits(target, planner.cams[s], Rs, ts, look,
+                                                                       planner.margin_px):
+                # A corner view of the other camera that this camera sees cut by its border: its
+                # frame of the shot is not used (as if capped), so no cut circle/corner is detected.
+                cam = planner.cams[s]
+                img = np.full((cam.height_px, cam.width_px), look.background)
+                sigma = render_kw.get("noise_sigma", 1.5)
+                if sigma > 0:
+                    img = img + rng.normal(0.0, sigma, img.shape)
+                img = np.clip(np.rint(img), 0, 255).astype(np.uint8)
+            else:
+                img = render_target(target, planner.cams[s], cv2.Rodrigues(Rs)[0].ravel(), ts, rng=rng, look=look,
+                                    **render_kw)
+            images[s][i] = img
+            dets[s][i] = detect_target(img, target, name=f"sim{i:03d}", params=detection)
+            n_renders += 1
+
+    for i in range(len(goals)):
+        shoot(i)
+    rounds = []
+    gaps_out = {}
+    gap_tries: dict = {}
+    for _ in range(max_rounds + 1):
+        redo: dict[int, str] = {}
+        for i, g in enumerate(goals):
+            missed = [s for s in g.needs(sides) if not dets[s][i].found]
+            if missed:
+                redo[i] = "not detected in " + "/".join(missed)
+        cals = {}
+        try:
+            if rig is None:
+                cals["left"] = calibrate_mono(dets["left"], target, mono_params)
+                excluded = {(s, nm) for s in sides for nm in cals[s].excluded_views}
+            else:
+                st = calibrate_stereo(dets["left"], dets["right"], target, StereoParams(mono=mono_params))
+                cals = {"left": st.left, "right": st.right}
+                excluded = {(s, nm) for s in sides for nm in cals[s].excluded_views}
+                excluded |= {("pair", nm) for nm in st.excluded_views}
+        except DicvdError:
+            excluded = set()
+        for s, nm in sorted(excluded):
+            i = int(nm[3:])
+            redo.setdefault(i, f"excluded as an outlier ({s})")
+        retake_wider = set()
+        for s in sides:
+            if s not in cals:
+                continue
+            gaps = corner_gaps_px(cals[s].image_points_px, cals[s].image_size_px)
+            gaps_out[s] = [round(float(g), 1) for g in gaps]
+            for c in range(4):
+                if gaps[c] <= corner_goal_px:
+                    continue
+                mine = [i for i, g in enumerate(goals) if g.kind == "corner" and g.side == s and g.corner == c]
+                if any(i in redo for i in mine) or gap_tries.get((s, c), 0) >= 3:
+                    continue  # a view of this corner is being retaken anyway, or three tries did not help
+                gap_tries[(s, c)] = gap_tries.get((s, c), 0) + 1
+                worst = max(mine, key=lambda i: gap_of(i, poses[i]))
+                redo[worst] = f"{s} corner {c} gap {gaps[c]:.0f} px > {corner_goal_px:.0f} px"
+                retake_wider.add(worst)
+        if not redo or len(rounds) == max_rounds:
+            break
+        rounds.append(tuple(sorted(redo.items())))
+        for i in sorted(redo):
+            wider = i in retake_wider
+            shoot(i, candidates=3 * planner.candidates if wider else None, closer=wider)
+    rvecs = np.array([cv2.Rodrigues(R)[0].ravel() for R, _ in poses])
+    tvecs = np.array([t for _, t in poses])
+    return rvecs, tvecs, images, RetakeLog(tuple(rounds), gaps_out, n_renders)
+
+
+def _render_views(target, camera, rvecs, tvecs, rng, *, images=None, retakes=None, **kw) -> TargetViews:
+    if images is None:
+        imgs = np.stack([render_target(target, camera, r, t, rng=rng, **kw) for r, t in zip(rvecs, tvecs)])
+    else:
+        imgs = np.stack(images)
     pts = np.stack([project_target(target, camera, r, t) for r, t in zip(rvecs, tvecs)])
-    return TargetViews(imgs, camera, target, np.asarray(rvecs), np.asarray(tvecs), pts)
+    return TargetViews(imgs, camera, target, np.asarray(rvecs), np.asarray(tvecs), pts, retakes)
 
 
 def _poses(plan, target, camera, n, rng, rig, look, pose_kw):
@@ -551,41 +744,62 @@ def _poses(plan, target, camera, n, rng, rig, look, pose_kw):
     raise DicvdError(f"unknown view plan {plan!r}; use one of {list(POSE_PLANS)}")
 
 
-def simulate_mono_views(target: TargetSpec, camera: Camera | None = None, n_views: int = 12, seed: int = 0, *,
-                        supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
-                        look: TargetLook = TargetLook(), plan: str = "random", **pose_kw) -> TargetViews:
-    """``n_views`` rendered views of ``target`` (seeded, reproducible).
-
-    ``plan="random"``: :func:`random_target_poses`; ``plan="coverage"``: the view plan of
-    :func:`coverage_target_poses` (boards in every image corner, tilted 30-45 deg, several
-    distances), which is what a whole-image distortion model needs. ``pose_kw`` go to the planner.
-    """
-    camera = default_target_camera() if camera is None else camera
-    rng = np.random.default_rng(seed)
-    rv, tv = _poses(plan, target, camera, n_views, rng, None, look, pose_kw)
-    return _render_views(target, camera, rv, tv, rng, supersample=supersample, noise_sigma=noise_sigma,
-                         blur_sigma_px=blur_sigma_px, look=look)
-
-
-def simulate_stereo_views(target: TargetSpec, rig: StereoRig | None = None, n_views: int = 12, seed: int = 0, *,
-                          supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
-                          look: TargetLook = TargetLook(), plan: str = "random", **pose_kw) -> StereoTargetViews:
-    """Simultaneous left/right views of ``target``.
-
-    ``plan="random"``: the board fully visible in both cameras in every view.
-    ``plan="coverage"``: :func:`coverage_target_poses` with the rig: corner views for each camera
-    (the other camera may miss the board; such pairs only serve that camera's intrinsics, as on a
-    real rig) and edge/centre views seen by both.
-    """
-    rig = default_target_rig() if rig is None else rig
-    rng = np.random.default_rng(seed)
-    rv, tv = _poses(plan, target, rig.left, n_views, rng, rig, look, pose_kw)
+def _right_poses(rig, rv, tv):
     rvr, tvr = [], []
     for r, t in zip(rv, tv):
         Rl, _ = cv2.Rodrigues(r)
         rvr.append(cv2.Rodrigues(rig.R @ Rl)[0].ravel())
         tvr.append(rig.R @ t + rig.t_mm)
-    kw = dict(supersample=supersample, noise_sigma=noise_sigma, blur_sigma_px=blur_sigma_px, look=look)
-    left = _render_views(target, rig.left, rv, tv, rng, **kw)
-    right = _render_views(target, rig.right, np.array(rvr), np.array(tvr), rng, **kw)
+    return np.array(rvr), np.array(tvr)
+
+
+def simulate_mono_views(target: TargetSpec, camera: Camera | None = None, n_views: int = 12, seed: int = 0, *,
+                        supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
+                        look: TargetLook = TargetLook(), plan: str = "random", retake: bool = True,
+                        retake_kw: dict | None = None, **pose_kw) -> TargetViews:
+    """``n_views`` rendered views of ``target`` (seeded, reproducible).
+
+    ``plan="random"``: :func:`random_target_poses`; ``plan="coverage"``: the view plan of
+    :func:`coverage_target_poses` (boards in every image corner, tilted 30-45 deg, several
+    distances), which is what a whole-image distortion model needs; with ``retake`` (default)
+    lost views are retaken until the plan's goals are met (:func:`retake_coverage_views`, its
+    options in ``retake_kw``; the log in ``TargetViews.retakes``). ``pose_kw`` go to the planner.
+    """
+    camera = default_target_camera() if camera is None else camera
+    rng = np.random.default_rng(seed)
+    render_kw = dict(supersample=supersample, noise_sigma=noise_sigma, blur_sigma_px=blur_sigma_px)
+    if plan == "coverage" and retake:
+        rv, tv, imgs, log = retake_coverage_views(target, n_views, rng, camera=camera, render_kw=render_kw,
+                                                  look=look, **(retake_kw or {}), **pose_kw)
+        return _render_views(target, camera, rv, tv, rng, images=imgs["left"], retakes=log)
+    rv, tv = _poses(plan, target, camera, n_views, rng, None, look, pose_kw)
+    return _render_views(target, camera, rv, tv, rng, look=look, **render_kw)
+
+
+def simulate_stereo_views(target: TargetSpec, rig: StereoRig | None = None, n_views: int = 12, seed: int = 0, *,
+                          supersample: int = 3, noise_sigma: float = 1.5, blur_sigma_px: float = 0.5,
+                          look: TargetLook = TargetLook(), plan: str = "random", retake: bool = True,
+                          retake_kw: dict | None = None, **pose_kw) -> StereoTargetViews:
+    """Simultaneous left/right views of ``target``.
+
+    ``plan="random"``: the board fully visible in both cameras in every view.
+    ``plan="coverage"``: :func:`coverage_target_poses` with the rig: corner views for each camera
+    (the other camera may miss the board; such pairs only serve that camera's intrinsics, as on a
+    real rig) and edge/centre views seen by both; with ``retake`` (default) lost views are
+    retaken until every camera's corners are reached (:func:`retake_coverage_views`).
+    """
+    rig = default_target_rig() if rig is None else rig
+    rng = np.random.default_rng(seed)
+    render_kw = dict(supersample=supersample, noise_sigma=noise_sigma, blur_sigma_px=blur_sigma_px)
+    if plan == "coverage" and retake:
+        rv, tv, imgs, log = retake_coverage_views(target, n_views, rng, rig=rig, render_kw=render_kw,
+                                                  look=look, **(retake_kw or {}), **pose_kw)
+        rvr, tvr = _right_poses(rig, rv, tv)
+        left = _render_views(target, rig.left, rv, tv, rng, images=imgs["left"], retakes=log)
+        right = _render_views(target, rig.right, rvr, tvr, rng, images=imgs["right"], retakes=log)
+        return StereoTargetViews(left, right, rig)
+    rv, tv = _poses(plan, target, rig.left, n_views, rng, rig, look, pose_kw)
+    rvr, tvr = _right_poses(rig, rv, tv)
+    left = _render_views(target, rig.left, rv, tv, rng, look=look, **render_kw)
+    right = _render_views(target, rig.right, rvr, tvr, rng, look=look, **render_kw)
     return StereoTargetViews(left, right, rig)

@@ -9,6 +9,10 @@ Cases (all with the default 4 mm-lens distortion, k1, k2, p1, p2; the simulator 
 - ``circles``: 9 x 7 symmetric circle grid, 18 mm spacing, 20 views;
 - ``stereo``: the same circle grid, 32 views of the rig plan (12 corner views per camera, i.e. 3
   per image corner, and 8 pairs seen by both cameras; with 2 per corner some seeds reached 0.12 px).
+
+The coverage plan retakes lost views (``dicvd.sim.targets.retake_coverage_views``), so every
+planned goal is met; for the rig, a corner view's frame in the other camera is discarded when the
+board is cut by that camera's border (so the rig's pairs are its 8 edge/centre views).
 """
 from __future__ import annotations
 
@@ -17,7 +21,7 @@ import numpy as np
 
 from dicvd.calib import (MonoParams, StereoParams, TargetSpec, calibrate_mono_images, calibrate_stereo_images,
                          epipolar_errors)
-from dicvd.calib.undistort import distortion_displacement
+from dicvd.calib.undistort import distortion_displacement, undistort_points
 from dicvd.sim.targets import simulate_mono_views, simulate_stereo_views
 
 CHESSBOARD = TargetSpec("chessboard", 11, 8, 15.0)
@@ -49,19 +53,46 @@ def calibrate_stereo_views(sv):
                                    StereoParams(mono=MonoParams(exclude_outliers=True)))
 
 
-def field_errors(cam, cal, step_px: int = 8) -> tuple[float, float]:
-    """(max over the whole image, max inside the hull of the detected points) of the distortion-field difference.
+def _grid(size, step_px):
+    grid, _ = distortion_displacement(np.eye(3), np.zeros(5), size, step_px=step_px)
+    return grid
 
-    The grid spans the full image, its last row/column on the last pixel, so the four extreme
-    corners are included; each model's undistortion displacement is in its own K
-    (:func:`dicvd.calib.undistort.distortion_displacement`).
+
+def _in_hull(cal, grid):
+    hull = cv2.convexHull(cal.image_points_px.reshape(-1, 2).astype(np.float32))
+    return np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in grid])
+
+
+def ray_errors(cam, cal, step_px: int = 8) -> tuple[float, float]:
+    """(max over the whole image, max inside the hull of the detected points) of the full-model ray error, px.
+
+    The measure of the acceptance test: for a grid over the full image (its last row/column on
+    the last pixel, so the four extreme corners are included) every pixel is undistorted to
+    normalised coordinates (the ray x/z, y/z) once with the calibrated (K, dist) and once with
+    the true ones, and the difference is expressed in pixels (x f_true). This is what a user of
+    the calibration gets wrong at that pixel: K and distortion together, nothing traded between
+    them is hidden or counted twice.
+    """
+    grid = _grid(cal.image_size_px, step_px)
+    xt = undistort_points(grid, cam.K, cam.dist, P=np.eye(3))
+    xe = undistort_points(grid, cal.K, cal.dist, P=np.eye(3))
+    err = np.linalg.norm((xe - xt) * np.array([cam.fx_px, cam.fy_px]), axis=1)
+    return float(err.max()), float(err[_in_hull(cal, grid)].max())
+
+
+def field_errors(cam, cal, step_px: int = 8) -> tuple[float, float]:
+    """Diagnostic only: the same maxima for the distortion displacement fields, each in its own K.
+
+    :func:`dicvd.calib.undistort.distortion_displacement` of each model in its own camera's
+    ideal pixels. Not a physical measure: the fields are centred on different principal points,
+    so a principal-point error alone (0.2 px) shifts the corner displacements by ~0.1 px even
+    when both models map every pixel to the same ray, while an error in the focal length is
+    not seen at all.
     """
     grid, d_true = distortion_displacement(cam.K, cam.dist, cal.image_size_px, step_px=step_px)
     _, d_est = distortion_displacement(cal.K, cal.dist, cal.image_size_px, step_px=step_px)
     err = np.linalg.norm(d_true - d_est, axis=1)
-    hull = cv2.convexHull(cal.image_points_px.reshape(-1, 2).astype(np.float32))
-    inside = np.array([cv2.pointPolygonTest(hull, (float(x), float(y)), False) >= 0 for x, y in grid])
-    return float(err.max()), float(err[inside].max())
+    return float(err.max()), float(err[_in_hull(cal, grid)].max())
 
 
 def k_errors(cam, K) -> dict:
@@ -71,10 +102,12 @@ def k_errors(cam, K) -> dict:
 
 
 def mono_figures(cam, cal) -> dict:
-    whole, hull = field_errors(cam, cal)
+    whole, hull = ray_errors(cam, cal)
+    f_whole, f_hull = field_errors(cam, cal)
     ke = k_errors(cam, cal.K)
-    return {"K_err_pct": 100 * max(ke.values()), "field_whole_px": whole, "field_hull_px": hull,
-            "rms_px": float(cal.rms_px), "n_views": cal.n_views}
+    return {"K_err_pct": 100 * max(ke.values()), "model_whole_px": whole, "model_hull_px": hull,
+            "field_whole_px": f_whole, "field_hull_px": f_hull, "rms_px": float(cal.rms_px),
+            "n_views": cal.n_views, "n_lost": len(cal.skipped_views) + len(cal.excluded_views)}
 
 
 def stereo_figures(sv, st) -> dict:

@@ -1,15 +1,45 @@
 """Acceptance on rendered targets with known truth (lens distortion included), the issue's tolerances.
 
-K within 0.5 %; the distortion model (undistortion displacement field, each model in its own K)
-within 0.1 px over the whole image (a grid over the full frame, the four extreme corners
-included); baseline within 0.5 %; rectified row error < 0.1 px. The views follow the coverage
-plan of :func:`dicvd.sim.targets.coverage_target_poses` (boards in every image corner, tilted
-30-45 deg, several distances); ``tests/calib/sweep_sim_accuracy.py`` runs the same cases over
-more seeds (not part of the suite).
+K within 0.5 %; the distortion model within 0.1 px over the whole image (a grid over the full
+frame, the four extreme corners included); baseline within 0.5 %; rectified row error < 0.1 px.
+The views follow the coverage plan of :func:`dicvd.sim.targets.coverage_target_poses` (boards in
+every image corner, tilted 30-45 deg, several distances), shot like a test engineer does: a view
+the detector misses or the calibration would exclude as an outlier is retaken with a new pose
+for the same goal, and a corner view is retaken while its image corner is more than 50 px from
+the nearest kept point, per camera (:func:`dicvd.sim.targets.retake_coverage_views`).
+``tests/calib/sweep_sim_accuracy.py`` runs the same cases over seeds 0-7 (not part of the suite).
 
-NOT YET ROBUST: the 8-seed sweep (seeds 0-7) gave whole-image field errors up to 0.137 px
-(chessboard, 4 of 8 seeds > 0.1) and 0.130 px (circles, 3 of 8 > 0.1); the fixed seeds here pass.
-K stayed within 0.05 % on every seed.
+Which measure. What a user needs is that the calibrated model maps every pixel to the right
+ray, so the physical measure is the **full model** (:func:`simcases.ray_errors`): undistort a
+grid over the whole image to normalised coordinates with (K_est, dist_est) and with
+(K_true, dist_true), difference x f_true, in px. It is reported by the sweep and printed here,
+but it is *not* how the issue's "distortion model within 0.1 px" reads: the full model is
+dominated by K, which the issue bounds separately at 0.5 %. With 20 views at 1.5 grey levels of
+noise OpenCV's own standard deviations are ~0.13 px on (cx, cy) and ~0.09 px on f, and a
+principal point 0.2 px off moves every ray by 0.2 px, so the full model lands at 0.1-0.4 px
+(chessboard seed 4: 0.38 px with K off by 0.036 %, inside the hull as much as in the corners);
+reading the issue that way would put a ~0.02 % tolerance on K, 25x tighter than its own. The
+issue's distortion criterion is therefore checked on the distortion model itself, the
+undistortion displacement field of each model in its own camera's pixels
+(:func:`simcases.field_errors`), at exactly 0.1 px. That field carries a known cross-talk from
+the principal point (0.2 px off moves corner displacements by ~0.1 px), which makes it stricter,
+not looser.
+
+SWEEP, seeds 0-7, with the retaking plan (before it: whole-image field worst 0.137 px chessboard,
+0.130 px circles, 0.127 px stereo; 2-9 of 20 circle views lost). Worst over the 8 seeds:
+
+==========  ======  ================  ==========  ==========  ===========  ==========
+case        K err   field, whole img  full model  (in hull)   baseline     row error
+==========  ======  ================  ==========  ==========  ===========  ==========
+chessboard  0.036%  0.117 px (3 > .1) 0.38 px     0.38 px     -            -
+circles     0.022%  0.092 px (0 > .1) 0.27 px     0.27 px     -            -
+stereo      0.022%  0.120 px (1 > .1) 0.31 px     0.29 px     0.013 %      0.012 px
+==========  ======  ================  ==========  ==========  ===========  ==========
+
+All corners of every camera reached on every seed (gaps < 50 px); no mono view lost. Still NOT
+ROBUST on every seed for the chessboard (seeds 1, 4, 5: 0.116, 0.117, 0.111 px) and the rig
+(seed 0: 0.120 px); the fixed seeds here pass. With the corners covered, what remains is the
+estimation noise of 20 views (the full model is as large inside the hull as in the corners).
 """
 from __future__ import annotations
 
@@ -19,7 +49,7 @@ import pytest
 
 from dicvd.calib import coverage, detect_targets, epipolar_errors, quality_report, rectification_maps, remap_stack
 from tests.calib import simcases
-from tests.calib.simcases import field_errors
+from tests.calib.simcases import field_errors, ray_errors
 
 
 def check_K(cam, K, rel=0.005):
@@ -29,6 +59,18 @@ def check_K(cam, K, rel=0.005):
     assert abs(K[0, 2] - cam.cx_px) < rel * cam.fx_px and abs(K[1, 2] - cam.cy_px) < rel * cam.fy_px
 
 
+def check_views_kept(cal):
+    """The retaking plan lost no view and reached every image corner (within 50 px)."""
+    assert cal.skipped_views == () and cal.excluded_views == ()
+    cov = coverage(cal.image_points_px, cal.image_size_px)
+    assert max(cov["corner_gaps_px"].values()) < 50.0, cov["corner_gaps_px"]
+
+
+def report_full_model(cam, cal, label):
+    whole, hull = ray_errors(cam, cal)
+    print(f"{label}: full model (K + distortion) ray error {whole:.3f} px whole image, {hull:.3f} px in the hull")
+
+
 def test_mono_chessboard_with_distortion(sim_chessboard):
     v = sim_chessboard
     cal = simcases.calibrate_mono_views(v)
@@ -36,6 +78,8 @@ def test_mono_chessboard_with_distortion(sim_chessboard):
     assert cal.rms_px < 0.1
     whole, hull = field_errors(v.camera, cal)
     assert whole < 0.1
+    check_views_kept(cal)
+    report_full_model(v.camera, cal, "chessboard")
     cov = coverage(cal.image_points_px, cal.image_size_px)
     assert cov["hull_fraction"] > 0.8 and cov["corners_covered"], cov["message"]
 
@@ -47,6 +91,8 @@ def test_mono_circles_with_distortion(sim_circles):
     assert cal.rms_px < 0.05
     whole, hull = field_errors(v.camera, cal)
     assert whole < 0.1
+    check_views_kept(cal)
+    report_full_model(v.camera, cal, "circles")
 
 
 def test_coverage_says_when_corners_are_not_covered(sim_circles):
@@ -91,17 +137,20 @@ def test_stereo_with_distortion(sim_stereo, stereo_cal):
     for cam, cal in ((sv.rig.left, st.left), (sv.rig.right, st.right)):
         check_K(cam, cal.K)
         assert field_errors(cam, cal)[1] < 0.1  # inside the area the points reached
+        # The retaking plan reached every image corner of each camera.
+        gaps = coverage(cal.image_points_px, cal.image_size_px)["corner_gaps_px"]
+        assert max(gaps.values()) < 50.0, gaps
     # Skipped (a camera missed the grid) and excluded pairs are listed, not fatal.
     assert len(st.view_names) + len(st.skipped_views) + len(st.excluded_views) == len(sv.left.images)
 
 
-@pytest.mark.xfail(reason="open: in the rig plan several corner views of each camera are skipped or excluded "
-                          "as outliers (seed 5: left corner gaps up to 176 px), so the whole-image field "
-                          "reaches 0.13 px; mono cases meet 0.1 px", strict=False)
 def test_stereo_distortion_over_whole_image(sim_stereo, stereo_cal):
+    """Was xfail (the rig plan left the outer image corners 160-180 px from any point); passes with the
+    retaking plan at the fixed seed (0.080 px); the sweep's worst seed is 0.120 px (see SWEEP)."""
     sv, st = sim_stereo, stereo_cal
-    for cam, cal in ((sv.rig.left, st.left), (sv.rig.right, st.right)):
+    for side, cam, cal in (("left", sv.rig.left, st.left), ("right", sv.rig.right, st.right)):
         assert field_errors(cam, cal)[0] < 0.1
+        report_full_model(cam, cal, f"stereo {side}")
 
 
 def test_rectified_pairs_have_equal_rows(sim_stereo, stereo_cal):

@@ -56,7 +56,11 @@ class PlanarParams:
         RANSAC random stream (results are reproducible).
     track, sampling : TrackParams, SamplingParams
         The tracking this method is meant for (:func:`estimate_planar` tracks with them;
-        :func:`~dicvd.sideslip.estimate.estimate_from_tracks` ignores them).
+        :func:`~dicvd.sideslip.estimate.estimate_from_tracks` ignores them). 80 features
+        (50 before corners are detected again) rather than the tracker's 120: the one-feature
+        direction RANSAC needs far fewer, and planar tracks every frame from 20 km/h on
+        (~25 % faster; the acceptance errors are unchanged, 60 features were worse on rough
+        ground).
     """
 
     angle_tol_deg: float = 2.0
@@ -65,7 +69,7 @@ class PlanarParams:
     n_hypotheses: int = 64
     min_inliers: int = 12
     seed: int = 0
-    track: TrackParams = field(default_factory=TrackParams)
+    track: TrackParams = field(default_factory=lambda: TrackParams(max_features=80, min_features=50))
     sampling: SamplingParams = field(default_factory=SamplingParams)
 
     def __post_init__(self) -> None:

@@ -7,9 +7,11 @@ check). What makes it fast (DESIGN.md's measured costs: corner detection ~6 ms, 
 
 * tracks are *kept* across frames: the tracked points of one sample are the features of the
   next; corners are detected again only when too few survive, and then only in the empty cells
-  of a grid (FAST, ~0.5 ms, instead of Shi-Tomasi over the whole frame);
+  of a grid (FAST instead of Shi-Tomasi over the whole frame), searched only in the empty bands
+  along the edges where new ground entered when there are such bands;
 * positions are *predicted* from the previous motion and passed as the initial flow
-  (``OPTFLOW_USE_INITIAL_FLOW``), so one pyramid level above the image suffices;
+  (``OPTFLOW_USE_INITIAL_FLOW``), so the full-resolution level alone suffices (a pair the
+  prediction missed is tracked again with the cold pyramid);
 * variable-frequency sampling (:class:`KeyFrameOdometry`): the key frame ``I_t`` is held and
   ``I_t+k`` advanced until the motion exceeds a threshold (thesis 5.2.1); with a prediction the
   frames that cannot reach the threshold are not tracked at all.
@@ -99,7 +101,14 @@ class TrackParams:
     win_size_px : int
         LK window side (OpenCV default 21; 15 suffices on road texture and is ~2x cheaper).
     max_level, max_level_cold : int
-        Pyramid levels with a prediction / without one (first pair, after a reset).
+        Pyramid levels with a prediction / without one (first pair, after a reset, a retry).
+        With the prediction the features start within a fraction of a pixel of their match
+        (the flow changes little between frames at 500 fps), so the full-resolution level
+        alone (0) suffices and costs half of one level more.
+    retry_fraction : float
+        With a prediction, when fewer than this fraction of the key features track, the
+        prediction missed (a speed change, a dropped frame): the pair is tracked again
+        without it (``max_level_cold``) before the SIFT fallback. 0 disables the retry.
     lk_iters, lk_eps : int, float
         LK stopping criteria.
     max_lk_error : float
@@ -143,8 +152,9 @@ class TrackParams:
     min_distance_px: float = 12.0
     border_px: int = 12
     win_size_px: int = 15
-    max_level: int = 1
+    max_level: int = 0
     max_level_cold: int = 3
+    retry_fraction: float = 0.5
     lk_iters: int = 20
     lk_eps: float = 0.01
     max_lk_error: float = 40.0
@@ -172,6 +182,11 @@ class TrackParams:
         if not 0 < self.min_features <= self.max_features:
             raise DicvdError(f"TrackParams: need 0 < min_features <= max_features, got "
                              f"{self.min_features}, {self.max_features}")
+        if self.max_level < 0 or self.max_level_cold < 0:
+            raise DicvdError(f"TrackParams: max_level and max_level_cold must be >= 0, got "
+                             f"{self.max_level}, {self.max_level_cold}")
+        if not 0 <= self.retry_fraction <= 1:
+            raise DicvdError(f"TrackParams: retry_fraction must be in [0, 1], got {self.retry_fraction!r}")
         if self.win_size_px < 5 or self.win_size_px % 2 == 0:
             raise DicvdError(f"TrackParams: win_size_px must be odd and >= 5, got {self.win_size_px}")
         w = self.stereo_win_size_px
@@ -273,6 +288,66 @@ def _grid_shape(shape: tuple[int, int], n: int) -> tuple[int, int]:
     return max(1, int(round(h / cell))), max(1, int(round(w / cell)))
 
 
+def _fast(image: np.ndarray, params: TrackParams, box: tuple, n_want: int) -> tuple[np.ndarray, np.ndarray]:
+    """FAST corners ``(pts, response)`` in ``image[y0:y1, x0:x1]`` (full-image pixels), away from
+    the border; the threshold is halved once when it finds too few."""
+    y0, y1, x0, x1 = box
+    roi = image[y0:y1, x0:x1]
+    kps = cv2.FastFeatureDetector_create(params.fast_threshold, True).detect(roi)
+    if len(kps) < 2 * n_want:
+        kps = cv2.FastFeatureDetector_create(max(1, params.fast_threshold // 2), True).detect(roi)
+    if not kps:
+        return np.zeros((0, 2), np.float32), np.zeros(0, np.float32)
+    pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32) + np.float32([x0, y0])
+    resp = np.fromiter((k.response for k in kps), np.float32, len(kps))
+    h, w = image.shape[:2]
+    b = params.border_px
+    inside = (pts[:, 0] >= b) & (pts[:, 0] < w - b) & (pts[:, 1] >= b) & (pts[:, 1] < h - b)
+    return pts[inside], resp[inside]
+
+
+def _fast_in_bands(image: np.ndarray, params: TrackParams, free: np.ndarray,
+                   n_want: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """FAST only in the empty bands along the image edges (the ground that entered the view
+    since the last detection: the kept features have moved away from it), or ``(None, None)``
+    when there is no band or it has fewer than ``n_want`` empty cells (then the whole frame).
+
+    ``free`` (gh, gw): grid cells holding no feature. A band is the run of grid rows (columns)
+    with no feature from the top/bottom (left/right) edge. Each band is searched with a 4 px
+    margin (FAST's circle and its 3x3 non-maximum suppression), so a corner inside it is found
+    as in the whole frame; a detection costs the band's share of the frame.
+    """
+    gh, gw = free.shape
+    h, w = image.shape[:2]
+    if free.all():
+        return None, None
+
+    def run(v):  # leading run of True
+        return int(np.argmin(v)) if not v.all() else len(v)
+
+    rows, cols = free.all(axis=1), free.all(axis=0)
+    top, bottom, left, right = run(rows), run(rows[::-1]), run(cols), run(cols[::-1])
+    boxes = []
+    if top:
+        boxes.append((0, min(h, -(-top * h // gh) + 4), 0, w))
+    if bottom:
+        boxes.append((max(0, (gh - bottom) * h // gh - 4), h, 0, w))
+    if left:
+        boxes.append((0, h, 0, min(w, -(-left * w // gw) + 4)))
+    if right:
+        boxes.append((0, h, max(0, (gw - right) * w // gw - 4), w))
+    n_cells = (top + bottom) * gw + (left + right) * gh  # corner cells may count twice: a bound
+    if not boxes or n_cells < n_want:
+        return None, None
+    found = [_fast(image, params, bx, n_want) for bx in boxes]
+    pts = np.concatenate([f[0] for f in found])
+    resp = np.concatenate([f[1] for f in found])
+    if len(boxes) > 1:  # bands overlapping in a corner: a corner there is found twice
+        _, first = np.unique(pts[:, 1].astype(np.int64) * w + pts[:, 0].astype(np.int64), return_index=True)
+        pts, resp = pts[first], resp[first]
+    return pts, resp
+
+
 def detect_corners(image: np.ndarray, params: TrackParams = TrackParams(), existing_px: np.ndarray | None = None,
                    n_max: int | None = None) -> np.ndarray:
     """Corners (N, 2) float32 in cells of a grid not yet holding a feature.
@@ -302,24 +377,19 @@ def detect_corners(image: np.ndarray, params: TrackParams = TrackParams(), exist
             cv2.circle(mask, (int(x), int(y)), r, 0, -1)
         c = cv2.goodFeaturesToTrack(image, n_want, params.gftt_quality, params.min_distance_px, mask=mask)
         return np.zeros((0, 2), np.float32) if c is None else c.reshape(-1, 2).astype(np.float32)
-    kps = cv2.FastFeatureDetector_create(params.fast_threshold, True).detect(image)
-    if len(kps) < 2 * n_want:
-        kps = cv2.FastFeatureDetector_create(max(1, params.fast_threshold // 2), True).detect(image)
-    if not kps:
-        return np.zeros((0, 2), np.float32)
-    pts = cv2.KeyPoint_convert(kps).reshape(-1, 2).astype(np.float32)
-    resp = np.fromiter((k.response for k in kps), np.float32, len(kps))
-    inside = (pts[:, 0] >= b) & (pts[:, 0] < w - b) & (pts[:, 1] >= b) & (pts[:, 1] < h - b)
-    pts, resp = pts[inside], resp[inside]
     gh, gw = _grid_shape((h, w), n_max)
     def cell_of(p):
         cy = np.minimum((p[:, 1] * gh / h).astype(np.int64), gh - 1)
         cx = np.minimum((p[:, 0] * gw / w).astype(np.int64), gw - 1)
         return cy * gw + cx
-    cells = cell_of(pts)
     taken = np.zeros(gh * gw, bool)
     if len(existing):
         taken[cell_of(existing)] = True
+    free = ~taken.reshape(gh, gw)
+    pts, resp = _fast_in_bands(image, params, free, n_want)
+    if pts is None:
+        pts, resp = _fast(image, params, (0, h, 0, w), n_want)
+    cells = cell_of(pts)
     order = np.lexsort((-resp, cells))  # by cell, strongest first
     cells_o = cells[order]
     first = np.ones(len(order), bool)
@@ -336,8 +406,9 @@ def lk_track(img0: np.ndarray, img1: np.ndarray, pts0: np.ndarray, params: Track
     ``good`` combines LK's status, the LK error test (absolute and relative to the median)
     and the forward-backward check. The backward pass starts from the original points and
     runs on the full-resolution level only: they are already within a fraction of a pixel,
-    and OpenCV's Python binding cannot reuse pre-built pyramids (opencv#4777), so every level
-    costs a pyramid build.
+    and OpenCV's Python binding cannot reuse pre-built pyramids (opencv#4777; a list from
+    ``buildOpticalFlowPyramid`` is still refused by 4.14), so each call pays for the
+    derivatives of its first image (~0.13 ms at 640x480, one core) besides ~2 us per point.
     """
     p0 = np.ascontiguousarray(pts0, np.float32).reshape(-1, 1, 2)
     n = p0.shape[0]
@@ -417,13 +488,13 @@ def image_quality(image: np.ndarray) -> tuple[float, float]:
     >>> c, a = image_quality(cv2.blur(img, (1, 41))); bool(a > 0.85)
     True
     """
-    h, w = image.shape[:2]
     # every 4th pixel: ~20x cheaper than an area resize, and blur/texture survive decimation
-    small = np.ascontiguousarray(image[::4, ::4], dtype=np.float32)
-    contrast = float(small.std())
-    gx = cv2.Sobel(small, cv2.CV_32F, 1, 0, ksize=3)
-    gy = cv2.Sobel(small, cv2.CV_32F, 0, 1, ksize=3)
-    jxx, jyy, jxy = float(np.mean(gx * gx)), float(np.mean(gy * gy)), float(np.mean(gx * gy))
+    small = np.ascontiguousarray(image[::4, ::4])
+    contrast = float(cv2.meanStdDev(small)[1][0, 0])
+    gx = cv2.Sobel(small, cv2.CV_32F, 1, 0, ksize=3).ravel()
+    gy = cv2.Sobel(small, cv2.CV_32F, 0, 1, ksize=3).ravel()
+    n = gx.size
+    jxx, jyy, jxy = float(gx @ gx) / n, float(gy @ gy) / n, float(gx @ gy) / n
     tr, det = jxx + jyy, jxx * jyy - jxy * jxy
     if tr <= 1e-9:
         return contrast, 0.0
@@ -458,19 +529,22 @@ def direction_ransac(flow_px: np.ndarray, angle_tol_deg: float = 2.0, magnitude_
     if n == 0:
         return np.full(2, np.nan), np.zeros(0, bool)
     rng = np.random.default_rng(0) if rng is None else rng
-    mag = np.hypot(f[:, 0], f[:, 1])
-    tol = np.radians(angle_tol_deg)
+    fx, fy = f[:, 0], f[:, 1]
+    mag = np.hypot(fx, fy)
+    # |angle| <= tol  <=>  dot >= cos(tol) |h| |f|  (no arctan2: ~3x cheaper on the (H, N) array)
+    cos_tol = np.cos(min(np.radians(angle_tol_deg), np.pi))
+    near2 = min_px_tol * min_px_tol
 
     def agree(h):
         # h: (H, 2) hypothesis flows -> (H, N) agreement
-        hm = np.hypot(h[:, 0], h[:, 1])[:, None]
-        # angle between each flow and each hypothesis over the full circle, from cross and dot
-        dang = np.arctan2(h[:, 0, None] * f[None, :, 1] - h[:, 1, None] * f[None, :, 0],
-                          h[:, 0, None] * f[None, :, 0] + h[:, 1, None] * f[None, :, 1])
-        dmag = np.abs(mag[None, :] - hm)
-        near = np.hypot(f[None, :, 0] - h[:, 0, None], f[None, :, 1] - h[:, 1, None]) <= min_px_tol
+        hx, hy = h[:, 0, None], h[:, 1, None]
+        hm = np.hypot(hx, hy)
+        ang_ok = hx * fx + hy * fy >= (cos_tol * hm) * mag
+        mag_ok = np.abs(mag - hm) <= np.maximum(magnitude_tol * hm, min_px_tol)
+        dx, dy = fx - hx, fy - hy
+        near = dx * dx + dy * dy <= near2
         # direction + length test; a tiny flow has no reliable direction, so a vector distance too
-        return ((np.abs(dang) <= tol) & (dmag <= np.maximum(magnitude_tol * hm, min_px_tol))) | near
+        return (ang_ok & mag_ok) | near
 
     hyp = rng.choice(n, size=min(n_hypotheses, n), replace=False)
     inl = agree(f[hyp])
@@ -505,6 +579,7 @@ class FeatureTracker:
         self._cur_image = None
         self._next_id = 0
         self.n_detections = 0
+        self.n_retries = 0  # pairs tracked again without the prediction
 
     def _new_ids(self, n: int) -> np.ndarray:
         ids = np.arange(self._next_id, self._next_id + n, dtype=np.int64)
@@ -519,6 +594,14 @@ class FeatureTracker:
         self.n_detections += 1
         return len(self.key_pts)
 
+    def _lk(self, image: np.ndarray, guess: np.ndarray | None, levels: int) -> tuple[np.ndarray, np.ndarray]:
+        p = self.params
+        pts1, good, _ = lk_track(self.key_image, image, self.key_pts, p, guess, levels)
+        h, w = image.shape[:2]
+        b = p.border_px
+        good &= (pts1[:, 0] >= b) & (pts1[:, 0] < w - b) & (pts1[:, 1] >= b) & (pts1[:, 1] < h - b)
+        return pts1, good
+
     def track(self, image: np.ndarray, shift_px: np.ndarray | None = None) -> TrackResult:
         if self.key_image is None:
             raise DicvdError("FeatureTracker.track: call start() with a key frame first")
@@ -527,10 +610,11 @@ class FeatureTracker:
         levels = p.max_level_cold if cold else p.max_level
         self._cur_image = image
         guess = None if cold else self.key_pts + np.asarray(shift_px, np.float32).reshape(1, 2)
-        pts1, good, _ = lk_track(self.key_image, image, self.key_pts, p, guess, levels)
-        h, w = image.shape[:2]
-        b = p.border_px
-        good &= (pts1[:, 0] >= b) & (pts1[:, 0] < w - b) & (pts1[:, 1] >= b) & (pts1[:, 1] < h - b)
+        pts1, good = self._lk(image, guess, levels)
+        if not cold and np.count_nonzero(good) < p.retry_fraction * len(self.key_pts):
+            # the prediction missed: track the pair again as a first pair
+            self.n_retries += 1
+            pts1, good = self._lk(image, None, p.max_level_cold)
         idx = np.nonzero(good)[0]
         if len(idx) >= p.min_tracks or not p.sift_fallback:
             return TrackResult(self.key_pts[idx], pts1[idx], idx, "lk", len(self.key_pts), self.key_ids[idx])

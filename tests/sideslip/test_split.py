@@ -56,7 +56,7 @@ def test_split_equals_frame_by_frame_route():
     c = scenes.clip(40, 5.0, 20, fps=500.0, stereo=True)
     K, d = as_intrinsics(c.camera)
     live = run_pipeline(PlanarOdometry(K, d, as_mount(c.mount)), c.frames, c.t_s)
-    iv, tr = ss.track_run(c.frames, c.t_s, c.camera, mount=MOUNT)
+    iv, tr = ss.track_run(c.frames, c.t_s, c.camera, *ss.tracking_params("planar"), mount=MOUNT)
     split = ss.estimate_from_tracks("planar", iv, tr, c.camera, MOUNT)
     pd.testing.assert_frame_equal(live, split)
     assert ss.estimate_planar(c.frames, c.t_s, c.camera, c.mount).equals(split)

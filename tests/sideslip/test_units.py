@@ -17,8 +17,8 @@ from dicvd.errors import DicvdError  # noqa: E402
 from dicvd.sideslip.planar import PlanarOdometry, PlanarParams, direction_ransac, estimate_planar  # noqa: E402
 from dicvd.sideslip.pose import estimate_pose  # noqa: E402
 from dicvd.sideslip.stereo import kabsch, kabsch_ransac  # noqa: E402
-from dicvd.sideslip.track import (FeatureTracker, TrackParams, TrackResult, iter_frames,  # noqa: E402
-                                  sift_match)
+from dicvd.sideslip.track import (FeatureTracker, TrackParams, TrackResult, detect_corners,  # noqa: E402
+                                  iter_frames, sift_match)
 from dicvd.sideslip.vehicle import Mount, camera_to_vehicle, slip_angle_deg, wrap_deg  # noqa: E402
 
 
@@ -84,6 +84,36 @@ def test_sift_fallback_on_a_jump():
     assert abs(flow[1] - 40 / 3.6 / 130.0 * 1000 / (300 / c.camera.fx_px)) < 1.0
     p0, p1 = sift_match(c.frames[0], c.frames[1])
     assert len(p0) == len(p1) > 20
+
+
+def test_new_corners_in_the_empty_edge_bands():
+    # Kept features away from the top and left edges (the ground that entered the view since the
+    # last detection): new corners come from those two bands only, once each, away from the border.
+    rng = np.random.default_rng(1)
+    img = cv2.GaussianBlur((rng.random((480, 640)) * 255).astype(np.uint8), (0, 0), 1.5)
+    p = TrackParams()
+    full = detect_corners(img, p)
+    kept = full[(full[:, 0] > 120) & (full[:, 1] > 120)]
+    new = detect_corners(img, p, kept)
+    assert len(new) == p.max_features - len(kept)
+    assert (np.minimum(new[:, 0], new[:, 1]) < 130).all() and len(np.unique(new, axis=0)) == len(new)
+    assert (new >= p.border_px).all()
+    # no band (features everywhere along the edges): the whole frame, as before
+    spread = detect_corners(img, p, full[::3])
+    assert len(spread) == p.max_features - len(full[::3]) and (np.minimum(spread[:, 0], spread[:, 1]) > 130).any()
+
+
+def test_wrong_prediction_is_retried_without_it():
+    # A prediction 25 px off (a hard stop the prediction missed): level 0 cannot reach the
+    # match, the pair is tracked again as a first pair, LK (not SIFT) takes it.
+    c = scenes.clip(20, 0.0, 2, fps=500.0)
+    tr = FeatureTracker(TrackParams())
+    tr.start(c.frames[0])
+    res = tr.track(c.frames[1], np.array([0.0, -5.0]))  # true flow ~ +20 px along y
+    assert tr.n_retries == 1 and res.tracker == "lk" and len(res) > 0.8 * res.n_key
+    assert abs(np.median(res.flow_px[:, 1]) - 20 / 3.6 / 500.0 * 1000 / (300 / c.camera.fx_px)) < 0.3
+    good = tr.track(c.frames[1], np.median(res.flow_px, axis=0))
+    assert tr.n_retries == 1 and len(good) >= len(res) - 2
 
 
 def test_textureless_frames_are_flagged():

@@ -44,7 +44,7 @@ class _Linked:
 
 
 @stage("ingest", version="1", params=IngestParams, sources=_sources,
-       spec_keys=("frames", "fps", "daq", "reference"))
+       spec_keys=("frames", "fps", "daq", "reference"), optional=("acquire",))
 def ingest(ctx) -> dict:
     from dicvd.ingest.daq import read_daq, sync_frames
     from dicvd.ingest.images import ingest_frames, probe_source

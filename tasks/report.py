@@ -27,7 +27,7 @@ def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
     return Section(f"Stage {name}", items=items)
 
 
-@stage("report", version="3", params=ReportParams, upstream=("ingest", "calibrate"))
+@stage("report", version="3", params=ReportParams, upstream=("ingest", "calibrate"), optional=("compare",))
 def report(ctx) -> dict:
     sections = []
     ingest_dir = ctx.input_dir("ingest")

@@ -67,6 +67,7 @@ class StageDef:
     campaign_level: bool = False
     external: bool = False          # produced outside flows (live acquisition): read, never run
     spec_keys: tuple[str, ...] = ()  # parts of the run's (or rig's) spec that shape the output
+    optional: tuple[str, ...] = ()   # inputs some runs have (acquire for live runs, compare for reports)
     task: Any = field(default=None, compare=False)
 
 
@@ -74,13 +75,13 @@ REGISTRY: dict[str, StageDef] = {}
 
 
 def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False,
-          external=False, spec_keys=()):
+          external=False, spec_keys=(), optional=()):
     """Register a stage function (decorator)."""
     def register(fn):
         t = task(name=name, cache_key_fn=_cache_key, persist_result=True, result_serializer="json",
                  task_run_name=f"{name}-{{run}}", retries=0)(_execute)
         REGISTRY[name] = StageDef(name, str(version), fn, params, tuple(upstream), sources,
-                                  campaign_level, external, tuple(spec_keys), t)
+                                  campaign_level, external, tuple(spec_keys), tuple(optional), t)
         return fn
     return register
 
@@ -196,7 +197,7 @@ def downstream_of(names) -> set[str]:
     while grew:
         grew = False
         for sdef in REGISTRY.values():
-            if sdef.name not in out and out.intersection(sdef.upstream):
+            if sdef.name not in out and out.intersection(sdef.upstream + sdef.optional):
                 out.add(sdef.name)
                 grew = True
     return out
@@ -258,8 +259,9 @@ class StageRunner:
         sdef = REGISTRY[name]
         inputs = {r["stage"]: r for r in upstream_refs}
         missing = set(sdef.upstream) - set(inputs)
-        if missing:
-            raise RuntimeError(f"flow wiring: stage {name!r} needs {sorted(missing)}")
+        unexpected = set(inputs) - set(sdef.upstream) - set(sdef.optional)
+        if missing or unexpected:
+            raise RuntimeError(f"flow wiring: stage {name!r} needs {sorted(missing)}, got unexpected {sorted(unexpected)}")
         if sdef.external or (self.active is not None and name not in self.active):
             return self.stored_ref(name)
         fp, source_fp, params = self.fingerprint(name, inputs)

@@ -61,3 +61,13 @@ def test_sideslip_without_calibration_says_why(prefect, flat_run, tmp_path):
     r = run_cli("campaign", "run", path, store=tmp_path / "store")
     assert r.exit_code == 2
     assert "side-slip needs camera intrinsics" in r.output
+
+
+def test_force_of_compare_reruns_the_report(prefect, flat_run, tmp_path):
+    store = tmp_path / "store"
+    assert run_cli("campaign", "run", flat_run, store=store).exit_code == 0
+    camp = Store(store).campaigns()[0]
+    r = run_cli("run", camp, "run01", "--stage", "compare", "--force", store=store)
+    assert r.exit_code == 0, r.output
+    assert "estimate     Stored" in r.output and "compare      Completed" in r.output
+    assert "report       Completed" in r.output

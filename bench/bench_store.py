@@ -12,7 +12,6 @@ Targets (issue 2): >= 300 MB/s sustained frame writes; fully cached rerun <= 3 s
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import sys
 import tempfile

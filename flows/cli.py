@@ -377,10 +377,9 @@ def live_cmd(obj, campaign, run, camera_id, rig_file, n_frames, seconds, width, 
              trigger, methods):
     """Record RUN from a live camera and print slip angle and speed as the frames arrive."""
     import threading
-    import numpy as np
     from dicvd.ingest.aravis import CameraConfig
     from dicvd.sideslip.live import LiveSideslip, format_sample
-    from storage.store import RIG_RUN, check_name
+    from storage.store import check_name
     check_name("campaign", campaign)
     check_name("run", run)
     if n_frames is None and seconds is None and not sys.stdin.isatty():

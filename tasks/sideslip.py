@@ -222,7 +222,6 @@ def compare(ctx) -> dict:
     ss = _sideslip()
     from dicvd.sideslip import plots
     from dicvd.sideslip.compare import slip_vz_psd, table_5_1
-    from dicvd.sideslip.vehicle import wrap_deg
     p = ctx.params
     est = ctx.input_dir("estimate")
     methods = {f.stem.removeprefix("samples_"): read_table(f) for f in sorted(est.glob("samples_*.parquet"))}

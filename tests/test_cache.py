@@ -1,14 +1,11 @@
 """Stage caching through Prefect: Cached on rerun, parameter changes and --force invalidate downstream."""
 from __future__ import annotations
 
-import json
 import os
 import signal
 import subprocess
 import sys
 import time
-
-import pytest
 
 from tests.helpers import REPO
 from storage.store import Store

@@ -5,7 +5,6 @@ import threading
 
 import cv2
 import numpy as np
-import pytest
 import yaml
 
 from dicvd.sideslip.live import LiveSideslip, format_sample

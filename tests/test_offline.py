@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-from tests.helpers import REPO
 from tests.recorded import make_run, write_spec
 
 

@@ -2,8 +2,6 @@
 measured against the simulator's exact motion."""
 from __future__ import annotations
 
-import json
-
 import pytest
 
 from storage.store import Store

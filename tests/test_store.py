@@ -1,7 +1,6 @@
 """The artifact store: layout, names, atomic publish, locks, manifests, tables and frames."""
 from __future__ import annotations
 
-import json
 import multiprocessing as mp
 import os
 import time

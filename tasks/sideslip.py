@@ -112,8 +112,17 @@ def _tracking(method: str, overrides: dict):
     return _sideslip().tracking_params(method, overrides or None)
 
 
+def _resolved_tracking(p, run: dict) -> dict:
+    return {m: [dataclasses.asdict(x) for x in _tracking(m, getattr(p, m))] for m in methods_for(run)}
+
+
+def _resolved_estimators(p, run: dict) -> dict:
+    ss = _sideslip()
+    return {m: dataclasses.asdict(ss.method_params(m, dict(getattr(p, m)) or None)) for m in methods_for(run)}
+
+
 @stage("track", version="2", params=TrackStageParams, upstream=("ingest", "calibrate"),
-       spec_keys=("frames", "measurements"))
+       spec_keys=("frames", "measurements"), resolved=_resolved_tracking)
 def track(ctx) -> dict:
     from storage.frames import FrameStore
     from storage.tables import write_table
@@ -144,7 +153,7 @@ def track(ctx) -> dict:
 
 
 @stage("estimate", version="2", params=EstimateStageParams, upstream=("track", "calibrate"),
-       spec_keys=("measurements", "frames"))
+       spec_keys=("measurements", "frames"), resolved=_resolved_estimators)
 def estimate(ctx) -> dict:
     from storage.tables import read_table, write_table
     ss = _sideslip()

@@ -68,6 +68,7 @@ class StageDef:
     external: bool = False          # produced outside flows (live acquisition): read, never run
     spec_keys: tuple[str, ...] = ()  # parts of the run's (or rig's) spec that shape the output
     optional: tuple[str, ...] = ()   # inputs some runs have (acquire for live runs, compare for reports)
+    resolved: Callable[[Any, dict], Any] | None = None  # the library settings the params resolve to
     task: Any = field(default=None, compare=False)
 
 
@@ -75,13 +76,13 @@ REGISTRY: dict[str, StageDef] = {}
 
 
 def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False,
-          external=False, spec_keys=(), optional=()):
+          external=False, spec_keys=(), optional=(), resolved=None):
     """Register a stage function (decorator)."""
     def register(fn):
         t = task(name=name, cache_key_fn=_cache_key, persist_result=True, result_serializer="json",
                  task_run_name=f"{name}-{{run}}", retries=0)(_execute)
         REGISTRY[name] = StageDef(name, str(version), fn, params, tuple(upstream), sources,
-                                  campaign_level, external, tuple(spec_keys), tuple(optional), t)
+                                  campaign_level, external, tuple(spec_keys), tuple(optional), resolved, t)
         return fn
     return register
 
@@ -235,10 +236,13 @@ class StageRunner:
         source_fp = stat_fingerprint(sdef.sources(self.spec)) if sdef.sources else None
         # the spec's say (channel maps, mount, methods...) counts like a parameter
         spec_fp = hash_json({k: self.spec.get(k) for k in sdef.spec_keys}) if sdef.spec_keys else None
+        # library defaults behind the stage's parameters: a new default recomputes, like a new parameter
+        lib_fp = hash_json(sdef.resolved(params, self.spec)) if sdef.resolved else None
         fp = stage_fingerprint(name, sdef.version, params,
                                {**{k: v["fingerprint"] for k, v in inputs.items()},
                                 **({"source": source_fp} if source_fp else {}),
-                                **({"spec": spec_fp} if spec_fp else {})})
+                                **({"spec": spec_fp} if spec_fp else {}),
+                                **({"library": lib_fp} if lib_fp else {})})
         return fp, source_fp, params
 
     def stored_ref(self, name: str) -> dict:

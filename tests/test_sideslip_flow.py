@@ -69,3 +69,22 @@ def test_force_of_compare_reruns_the_report(prefect, flat_run, tmp_path):
     assert r.exit_code == 0, r.output
     assert "estimate     Stored" in r.output and "compare      Completed" in r.output
     assert "report       Completed" in r.output
+
+
+def test_a_new_library_default_recomputes(prefect, flat_run, tmp_path, monkeypatch):
+    """Upgrading dicvd with another default tracking setting must not serve the old tracks."""
+    import dataclasses
+    import dicvd.sideslip as ss
+    store = tmp_path / "store"
+    assert run_cli("campaign", "run", flat_run, store=store).exit_code == 0
+    camp = Store(store).campaigns()[0]
+    real = ss.tracking_params
+
+    def newer(method, params=None):
+        tp, sp = real(method, params)
+        return tp, dataclasses.replace(sp, min_motion_px=sp.min_motion_px + 5)
+
+    monkeypatch.setattr(ss, "tracking_params", newer)
+    r = run_cli("run", camp, "run01", store=store)
+    assert r.exit_code == 0, r.output
+    assert "ingest       Cached" in r.output and "track        Completed" in r.output

@@ -304,20 +304,9 @@ def _configure(Aravis, cam, cfg: CameraConfig, what):
             raise DicvdError(f"{what}: region {w}x{h}+{cfg.offset_x_px}+{cfg.offset_y_px} outside the "
                              f"{sw}x{sh} sensor")
         cam.set_region(cfg.offset_x_px, cfg.offset_y_px, w, h)
-    if cfg.exposure_us is not None:
-        if not cam.is_exposure_time_available():
-            raise DicvdError(f"{what}: exposure cannot be set on this device; leave exposure_us unset")
-        lo, hi = cam.get_exposure_time_bounds()
-        if not lo <= cfg.exposure_us <= hi:
-            raise DicvdError(f"{what}: exposure_us={cfg.exposure_us} outside {lo}..{hi} us")
-        cam.set_exposure_time(float(cfg.exposure_us))
-    if cfg.gain_db is not None:
-        if not cam.is_gain_available():
-            raise DicvdError(f"{what}: gain cannot be set on this device; leave gain_db unset")
-        lo, hi = cam.get_gain_bounds()
-        if not lo <= cfg.gain_db <= hi:
-            raise DicvdError(f"{what}: gain_db={cfg.gain_db} outside {lo}..{hi}")
-        cam.set_gain(float(cfg.gain_db))
+    _set_bounded(what, "exposure_us", cfg.exposure_us, "us", cam.is_exposure_time_available,
+                 cam.get_exposure_time_bounds, cam.set_exposure_time)
+    _set_bounded(what, "gain_db", cfg.gain_db, "dB", cam.is_gain_available, cam.get_gain_bounds, cam.set_gain)
     _set_trigger(cam, cfg, what)
     if cfg.trigger == "free" and cfg.frame_rate_hz and cam.is_frame_rate_available():
         lo, hi = cam.get_frame_rate_bounds()
@@ -334,6 +323,18 @@ def _configure(Aravis, cam, cfg: CameraConfig, what):
                 pass
         if cfg.packet_delay_ns is not None:
             cam.gv_set_packet_delay(int(cfg.packet_delay_ns))
+
+
+def _set_bounded(what, name, value, unit, available, bounds, setter) -> None:
+    """Set a bounded camera feature (exposure, gain) or say why it cannot be."""
+    if value is None:
+        return
+    if not available():
+        raise DicvdError(f"{what}: {name.rsplit('_', 1)[0]} cannot be set on this device; leave {name} unset")
+    lo, hi = bounds()
+    if not lo <= value <= hi:
+        raise DicvdError(f"{what}: {name}={value} outside {lo}..{hi} {unit}")
+    setter(float(value))
 
 
 def _set_trigger(cam, cfg: CameraConfig, what):

@@ -28,9 +28,9 @@ import pandas as pd
 
 from dicvd.errors import DicvdError
 from dicvd.sideslip.params import coerce_fields
-from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, as_intrinsics,
-                                  _no_usable, direction_ransac, iter_frames, track_run, undistort_px)
-from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, as_mount, camera_to_vehicle, empty_row, motion_row,
+from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult,
+                                  _no_usable, direction_ransac, feed, track_run, undistort_px)
+from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, camera_to_vehicle, empty_row, motion_row,
                                     rows_to_frame)
 
 __all__ = ["PlanarParams", "direction_ransac", "planar_sample", "PlanarOdometry", "estimate_planar", "run_pipeline"]
@@ -128,20 +128,7 @@ class PlanarOdometry(KeyFrameOdometry):
 def run_pipeline(odo: KeyFrameOdometry, frames, t_s, right_frames=None) -> pd.DataFrame:
     """Feed frames (stack or chunks) through a frame-by-frame pipeline and collect its samples
     (the live route; :func:`estimate_planar` goes through the track table instead)."""
-    rows = []
-    if right_frames is None:
-        for img, t in iter_frames(frames, t_s):
-            r = odo.register_frame(img, t)
-            if r is not None:
-                rows.append(r)
-    else:
-        for (img, t), (rimg, _) in zip(iter_frames(frames, t_s), iter_frames(right_frames, t_s), strict=True):
-            if rimg.shape != img.shape:
-                raise DicvdError(f"stereo frames: left {img.shape} and right {rimg.shape} differ in size")
-            r = odo.register_frame(img, t, rimg)
-            if r is not None:
-                rows.append(r)
-    df = rows_to_frame(rows, odo.columns)
+    df = rows_to_frame(list(feed(odo, frames, t_s, right_frames)), odo.columns)
     if odo.n_frames < 2:
         raise DicvdError(f"side-slip: {odo.n_frames} frame(s); need at least 2 overlapping frames")
     if not df["quality_ok"].any():

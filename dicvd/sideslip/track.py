@@ -43,7 +43,7 @@ True
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -75,6 +75,7 @@ __all__ = [
     "as_intrinsics",
     "undistort_px",
     "normalise_px",
+    "feed",
     "iter_frames",
 ]
 
@@ -1013,24 +1014,29 @@ def track_run(frames, t_s, camera, params: TrackParams = TrackParams(), sampling
         K, dist = as_intrinsics(camera)
     m = as_mount(mount) if mount is not None else None
     trk = KeyFrameTracker(params, sampling, K, dist, geo, m)
-    out: list[Interval] = []
-    if geo is None:
-        for img, t in iter_frames(frames, t_s):
-            iv = trk.register_frame(img, t)
-            if iv is not None:
-                out.append(iv)
-    else:
-        for (img, t), (rimg, _) in zip(iter_frames(frames, t_s), iter_frames(right, t_s), strict=True):
-            if rimg.shape != img.shape:
-                raise DicvdError(f"stereo frames: left {img.shape} and right {rimg.shape} differ in size")
-            iv = trk.register_frame(img, t, rimg)
-            if iv is not None:
-                out.append(iv)
+    out: list[Interval] = list(feed(trk, frames, t_s, right if geo is not None else None))
     if trk.n_frames < 2:
         raise DicvdError(f"side-slip: {trk.n_frames} frame(s); need at least 2 overlapping frames")
     if not any(i.quality_ok for i in out):
         raise _no_usable(trk.n_frames, [i.reason for i in out])
     return intervals_to_tables(out, geo is not None)
+
+
+def feed(pipeline, frames, t_s, right=None):
+    """Push frames (and, for a stereo rig, the right frames) through ``pipeline.register_frame``;
+    yield what it returns for each completed sample. Shared by tracking and the live pipelines."""
+    if right is None:
+        for img, t in iter_frames(frames, t_s):
+            out = pipeline.register_frame(img, t)
+            if out is not None:
+                yield out
+        return
+    for (img, t), (rimg, _) in zip(iter_frames(frames, t_s), iter_frames(right, t_s), strict=True):
+        if rimg.shape != img.shape:
+            raise DicvdError(f"stereo frames: left {img.shape} and right {rimg.shape} differ in size")
+        out = pipeline.register_frame(img, t, rimg)
+        if out is not None:
+            yield out
 
 
 def iter_frames(frames, t_s=None):

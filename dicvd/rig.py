@@ -30,7 +30,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from dicvd.errors import DicvdError
 from dicvd.mount import Mount
@@ -339,13 +338,9 @@ def load_rig(path: str | Path) -> Rig:
     >>> rig = load_rig("rig.yaml")          # doctest: +SKIP
     >>> print(format_rig_report(rig_report(rig)))   # doctest: +SKIP
     """
+    from dicvd.spec import read_yaml
     path = Path(path)
-    if not path.is_file():
-        raise DicvdError(f"rig file {path} does not exist")
-    try:
-        d = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise DicvdError(f"rig file {path} is not valid YAML: {exc}") from None
+    d = read_yaml(path, "rig file")
     if not isinstance(d, dict):
         raise DicvdError(f"rig file {path}: expected a mapping with cameras, mount (stereo, design optional)")
     return rig_from_dict(d, source=str(path))

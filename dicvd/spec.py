@@ -126,13 +126,18 @@ def load_spec(path) -> dict:
     DicvdError naming the key and the fix, before any work is done.
     """
     path = Path(path)
+    return validate_spec(read_yaml(path, "campaign spec"), base=path.parent.resolve(), source=str(path))
+
+
+def read_yaml(path, what: str):
+    """A YAML file's content, or a DicvdError naming the file (``what``: campaign spec, rig file)."""
+    path = Path(path)
     if not path.is_file():
-        raise DicvdError(f"campaign spec {path} not found")
+        raise DicvdError(f"{what} {path} not found")
     try:
-        raw = yaml.safe_load(path.read_text())
+        return yaml.safe_load(path.read_text())
     except yaml.YAMLError as e:
-        raise DicvdError(f"{path}: not valid YAML ({e})") from None
-    return validate_spec(raw, base=path.parent.resolve(), source=str(path))
+        raise DicvdError(f"{what} {path} is not valid YAML ({e})") from None
 
 
 def validate_spec(raw, base: Path, source: str = "campaign spec") -> dict:

@@ -8,7 +8,6 @@ from pathlib import Path
 from dicvd.errors import DicvdError
 from tasks.stage import stage
 
-IMAGE_EXT = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 @dataclass(frozen=True)
@@ -40,10 +39,8 @@ def _write_mount(ctx) -> dict:
 
 
 def _images(folder: str) -> list[Path]:
-    files = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXT)
-    if not files:
-        raise DicvdError(f"{folder}: no calibration images ({', '.join(IMAGE_EXT)})")
-    return files
+    from dicvd.ingest.images import IMAGE_SUFFIXES, list_images
+    return list_images(folder, IMAGE_SUFFIXES + (".jpg", ".jpeg"), key="rig.calibration.images")
 
 
 def _sources(rig: dict) -> list[Path]:

@@ -68,8 +68,11 @@ def natural_key(name: str):
     return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
 
 
-def list_images(folder) -> list[Path]:
-    """Image files (PNG, TIFF, BMP) of a folder, sorted naturally; hidden files are skipped.
+def list_images(folder, suffixes=IMAGE_SUFFIXES, key: str = "frames.images") -> list[Path]:
+    """Image files of a folder (PNG, TIFF, BMP by default), sorted naturally; hidden files skipped.
+
+    ``suffixes`` widens the set (calibration targets may be JPEG, frames never are: lossy);
+    ``key`` is the spec key named in the error.
 
     Raises
     ------
@@ -79,12 +82,12 @@ def list_images(folder) -> list[Path]:
     if not folder.is_dir():
         raise DicvdError(f"{folder}: image folder not found")
     files = [p for p in folder.iterdir()
-             if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in IMAGE_SUFFIXES]
+             if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in suffixes]
     if not files:
         others = sorted(p.name for p in folder.iterdir())[:5]
-        raise DicvdError(f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)}) in the folder"
+        raise DicvdError(f"{folder}: no images ({', '.join(suffixes)}) in the folder"
                          + (f"; it holds {others}" if others else " (it is empty)")
-                         + "; point frames.images at the folder with the frames")
+                         + f"; point {key} at the folder with the images")
     return sorted(files, key=lambda p: natural_key(p.name))
 
 

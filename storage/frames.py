@@ -256,3 +256,17 @@ def set_frame_meta(path, camera: str, key: str, values) -> None:
     if len(values) != g[camera].shape[0]:
         raise DicvdError(f"{path}: {len(values)} values of {key} for {g[camera].shape[0]} frames of {camera!r}")
     meta.create_array(key, data=values, chunks=(max(1, min(len(values), 65536)),), overwrite=True)
+
+
+def frame_times_s(meta: dict, fps: float | None, what: str) -> np.ndarray:
+    """DAQ time of each frame if synced, else the camera clock, else frame index / fps."""
+    t = meta["t_daq_s"]
+    if np.isfinite(t).all():
+        return t
+    dev = meta["t_device_ns"]
+    if len(dev) > 1 and np.all(np.diff(dev) > 0):
+        return (dev - dev[0]) * 1e-9
+    if fps:
+        return np.arange(len(t)) / float(fps)
+    raise DicvdError(f"{what}: frames have no DAQ trigger times, no camera timestamps and the run no fps; "
+                     "give runs[].fps or a daq.trigger")

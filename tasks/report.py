@@ -5,10 +5,10 @@ import json
 import re
 from dataclasses import dataclass
 
-import numpy as np
 
 from dicvd.report import Section, channels_figure, frame_timing_figure, html_report
-from storage.frames import FrameStore
+from dicvd.errors import DicvdError
+from storage.frames import FrameStore, frame_times_s
 from storage.tables import read_table
 from tasks.stage import stage
 
@@ -27,20 +27,20 @@ def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
     return Section(f"Stage {name}", items=items)
 
 
-@stage("report", version="3", params=ReportParams, upstream=("ingest", "calibrate"), optional=("compare",))
+@stage("report", version="4", params=ReportParams, upstream=("ingest", "calibrate"), optional=("compare",))
 def report(ctx) -> dict:
     sections = []
     ingest_dir = ctx.input_dir("ingest")
     frames_path = ingest_dir / "frames.zarr"
     if frames_path.exists():
         fs = FrameStore(frames_path)
-        times = {}
-        for cam in fs.cameras:
-            meta = fs.meta(cam)
-            t = meta["t_daq_s"] if np.isfinite(meta["t_daq_s"]).all() else meta["t_device_ns"] * 1e-9
-            times[cam] = t
-        sections.append(Section("Frames", items={f"{c} frames": fs.n_frames(c) for c in fs.cameras},
-                                figures=[frame_timing_figure(times)]))
+        items = {f"{c} frames": fs.n_frames(c) for c in fs.cameras}
+        try:
+            times = {cam: frame_times_s(fs.meta(cam), ctx.spec.get("fps"), cam) for cam in fs.cameras}
+            figures = [frame_timing_figure(times)]
+        except DicvdError as e:   # no trigger, camera clock or fps: say so instead of plotting indices
+            figures, items["frame times"] = [], str(e)
+        sections.append(Section("Frames", items=items, figures=figures))
     daq_path = ingest_dir / "daq.parquet"
     if daq_path.exists():
         daq = read_table(daq_path)

@@ -44,20 +44,6 @@ def _load_rig(ctx):
     return cal, mount
 
 
-def frame_times_s(meta: dict, fps: float | None, what: str) -> np.ndarray:
-    """DAQ time of each frame if synced, else the camera clock, else frame index / fps."""
-    t = meta["t_daq_s"]
-    if np.isfinite(t).all():
-        return t
-    dev = meta["t_device_ns"]
-    if len(dev) > 1 and np.all(np.diff(dev) > 0):
-        return (dev - dev[0]) * 1e-9
-    if fps:
-        return np.arange(len(t)) / float(fps)
-    raise DicvdError(f"{what}: frames have no DAQ trigger times, no camera timestamps and the run no fps; "
-                     "give runs[].fps or a daq.trigger")
-
-
 @dataclass(frozen=True)
 class TrackStageParams:
     """Tracking settings per method, over the method's own defaults (planar samples at 10 px of
@@ -124,7 +110,7 @@ def _resolved_estimators(p, run: dict) -> dict:
 @stage("track", version="2", params=TrackStageParams, upstream=("ingest", "calibrate"),
        spec_keys=("frames", "measurements"), resolved=_resolved_tracking)
 def track(ctx) -> dict:
-    from storage.frames import FrameStore
+    from storage.frames import FrameStore, frame_times_s
     from storage.tables import write_table
     ss = _sideslip()
     cal, mount = _load_rig(ctx)

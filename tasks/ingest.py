@@ -80,7 +80,7 @@ def ingest(ctx) -> dict:
     else:
         summaries = ingest_frames(run["frames"], ctx.out / "frames.zarr",
                                   config=FrameStoreConfig(p.chunk_frames, p.compressor),
-                                  progress=ctx.progress, t_daq_s=t_daq, workers=p.workers)
+                                  progress=ctx.progress, t_daq_s=t_daq, workers=p.workers, infos=infos)
     if daq is not None:
         write_table(daq.table, ctx.out / "daq.parquet", daq.units, meta={"file": str(daq.file)})
     for sensor, ref in refs.items():

@@ -420,7 +420,7 @@ def ingest_frames(frames: Mapping[str, Mapping], frames_path, base_dir=None,
                   config: FrameStoreConfig = FrameStoreConfig(), progress: Progress | None = None,
                   t_daq_s: Mapping[str, np.ndarray] | None = None,
                   timestamp_pattern: str | None = None, timestamp_unit: str = "ns",
-                  workers: int = 2) -> dict[str, IngestSummary]:
+                  workers: int = 2, infos: Mapping[str, SourceInfo] | None = None) -> dict[str, IngestSummary]:
     """Ingest one camera or a stereo pair of recordings into ``frames_path``.
 
     Parameters
@@ -434,6 +434,7 @@ def ingest_frames(frames: Mapping[str, Mapping], frames_path, base_dir=None,
     timestamp_pattern, timestamp_unit : optional regex for host timestamps in image file names,
         stored as ``t_system_ns``.
     workers : decoding threads for image folders.
+    infos : the sources already probed with :func:`probe_source` (saves a second header pass).
 
     Returns
     -------
@@ -453,7 +454,8 @@ def ingest_frames(frames: Mapping[str, Mapping], frames_path, base_dir=None,
     if not isinstance(frames, Mapping) or not frames:
         raise DicvdError("frames: give {camera: {images: FOLDER} | {video: FILE}}")
     t_probe = time.perf_counter()
-    infos = {cam: probe_source(src, base_dir, f"frames.{cam}") for cam, src in frames.items()}
+    if infos is None:
+        infos = {cam: probe_source(src, base_dir, f"frames.{cam}") for cam, src in frames.items()}
     probe_s = (time.perf_counter() - t_probe) / len(infos)
     counts = {cam: i.n_frames for cam, i in infos.items()}
     if len(set(counts.values())) > 1:

@@ -199,18 +199,44 @@ def estimate_stereo(left, right, t_s, rig, mount, params: StereoParams = StereoP
     return estimate_from_tracks("stereo", intervals, tracks, (geo.K1, geo.d1), mount, params, rig=geo)
 
 
+def _rate_window(tb_s: np.ndarray, m: int, window_s: float) -> tuple[int, int]:
+    """Boundaries ``(a, b)`` (indices into the sample boundaries ``tb_s`` of a run) of the rate
+    window of sample ``m`` (``tb_s[m]`` to ``tb_s[m + 1]``): the shortest run of whole samples
+    around it that spans at least ``window_s``, grown on the side whose next boundary is nearer
+    the sample's centre. At the ends of a run it grows inwards instead of being cut short (a
+    window cut to half its length doubles the rate error); a run shorter than ``window_s`` is
+    one window.
+
+    Examples
+    --------
+    >>> tb = np.arange(8) * 0.01
+    >>> _rate_window(tb, 3, 0.04), _rate_window(tb, 0, 0.04), _rate_window(tb, 6, 0.04)
+    ((2, 6), (0, 4), (3, 7))
+    """
+    tc = 0.5 * (tb_s[m] + tb_s[m + 1])
+    a, b = m, m + 1
+    last = len(tb_s) - 1
+    while tb_s[b] - tb_s[a] < window_s * (1 - 1e-9) and (a > 0 or b < last):
+        if a > 0 and (b == last or tc - tb_s[a - 1] <= tb_s[b + 1] - tc):
+            a -= 1
+        else:
+            b += 1
+    return a, b
+
+
 def windowed_rates(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
     """Replace each sample's rates by the rotation over a window of about ``window_s`` around it.
 
     The per-sample relative rotations (``_rotvec``, vehicle frame) are chained into an attitude
     track within each run of good samples; the rate at sample k is the rotation between the
-    attitudes at the ends of the window divided by its duration. Why: the rotation of one
+    attitudes at the ends of the window (whole samples spanning at least ``window_s``,
+    :func:`_rate_window`) divided by its duration. Why: the rotation of one
     sample carries a per-frame error of ~0.01 deg (the tilt of the 3D points' plane), divided
     by a few ms; chained rotations telescope (one frame's error enters two consecutive samples
     with opposite signs), so over a 50 ms window the error is divided by 50 ms instead. The
     window low-passes the rates at ~1 / window_s (20 Hz at 50 ms; body modes are 1-2 Hz).
 
-    The window each rate covers is stored in ``rate_t0_s``/``rate_t1_s`` (cut to the run of
+    The window each rate covers is stored in ``rate_t0_s``/``rate_t1_s`` (within the run of
     good samples around it; NaN for flagged samples): a rate is the
     mean body angular velocity over that window, not over ``[t0_s, t1_s]``, and must be compared
     with a reference (gyro, INS, simulator truth) over the same window. On the simulated pave ride
@@ -241,11 +267,7 @@ def windowed_rates(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
             A.append(A[-1] @ cv2.Rodrigues(rv[k])[0])  # body rotates by R_k in its own (current) frame
         tb = np.concatenate([[t0[i]], t1[i:j + 1]])
         for m, k in enumerate(seg):
-            tc = 0.5 * (t0[k] + t1[k])
-            a = int(np.searchsorted(tb, tc - window_s / 2, side="left"))
-            b = int(np.searchsorted(tb, tc + window_s / 2, side="right")) - 1
-            a, b = min(a, m), max(b, m + 1)
-            a, b = max(a, 0), min(b, len(tb) - 1)
+            a, b = _rate_window(tb, m, window_s)
             R_ab = A[a].T @ A[b]
             # rotation vector in the frame at a; at 0.1 deg over a window the frame change is negligible
             w = cv2.Rodrigues(R_ab)[0].ravel() / (tb[b] - tb[a])

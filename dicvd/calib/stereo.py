@@ -14,7 +14,7 @@ Example
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -203,6 +203,16 @@ def pair_detections(left: Sequence[Detection], right: Sequence[Detection], targe
     return pl, pr, names, skipped
 
 
+def _with_points(detections: Sequence[Detection], cal: Calibration) -> list[Detection]:
+    """The detections with the points ``cal`` used for its views (by name; unused views unchanged)."""
+    used = dict(zip(cal.view_names, cal.image_points_px))
+    out = []
+    for d in detections:
+        p = used.get(d.name) if d.found else None
+        out.append(d if p is None else replace(d, corners_px=np.asarray(p, np.float32)))
+    return out
+
+
 def calibrate_stereo(left: Sequence[Detection], right: Sequence[Detection], target: TargetSpec,
                      params: StereoParams = StereoParams(), *, left_images: Sequence | None = None,
                      right_images: Sequence | None = None) -> StereoCalibration:
@@ -217,6 +227,8 @@ def calibrate_stereo(left: Sequence[Detection], right: Sequence[Detection], targ
                          "stereo rectification here needs both cameras at the same resolution")
     cal_l = calibrate_mono(left, target, params.mono, images=left_images, camera="left camera")
     cal_r = calibrate_mono(right, target, params.mono, images=right_images, camera="right camera")
+    # The pairs use the points the mono calibrations used (refined, see MonoParams.refine_passes).
+    pl, pr, names, skipped = pair_detections(_with_points(left, cal_l), _with_points(right, cal_r), target)
     if len(names) < params.mono.min_views:
         raise DicvdError(f"the target was found in both images of only {len(names)} pairs "
                          f"({_name_list(names)}); need at least {params.mono.min_views}: add views where both "
@@ -254,7 +266,6 @@ def calibrate_stereo(left: Sequence[Detection], right: Sequence[Detection], targ
             out = run(pl, pr)
     rms, K1, D1, K2, D2, R, T, E, F, _rvecs, _tvecs, per_view = out
     if params.refine_intrinsics:
-        from dataclasses import replace
         cal_l = replace(cal_l, K=K1, dist=np.ravel(D1)[:5].copy())
         cal_r = replace(cal_r, K=K2, dist=np.ravel(D2)[:5].copy())
     R1, R2, P1, P2, Q, roi1, roi2 = stereo_rectify(cal_l.K, cal_l.dist, cal_r.K, cal_r.dist, size, R, T,

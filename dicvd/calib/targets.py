@@ -42,6 +42,7 @@ __all__ = [
     "detect_targets",
     "require_detections",
     "found_views",
+    "refine_points_fronto_parallel",
 ]
 
 TARGET_KINDS = ("chessboard", "circles", "acircles")
@@ -299,6 +300,152 @@ def detect_targets(images: Sequence[np.ndarray | str | Path], spec: TargetSpec, 
         raise DicvdError(f"calibration images of one camera differ in size: {by_size}; "
                          "use images from one camera at one resolution")
     return dets
+
+
+# Fronto-parallel refinement (Datta, Kim & Kanade 2009, "Accurate camera calibration using iterative
+# refinement of control points"): with a first calibration, each view is resampled onto the target
+# plane (undistorted, perspective removed) and the points are located again there, where every
+# corner has the same square neighbourhood, then mapped back through the same model. 32 px per
+# square: on the rendered 4 mm-lens sets finer sampling gained < 10 % (48 px) at 2-3x the time.
+_FP_SPACING_PX = 32
+_FP_OVERSAMPLE = 2.0
+# cornerSubPix half window as a fraction of that spacing: the neighbouring corners' crossing edges
+# are one spacing away, so 0.6 keeps them out of the window (0.4 and 0.8 were worse on the renders).
+_FP_WIN_FRACTION = 0.6
+
+
+def _fronto_parallel_image(gray, spec: TargetSpec, K, dist, rvec, tvec, spacing_px: float):
+    """The view resampled on the target plane: (image float32, mm per px, offset mm, inside-image mask)."""
+    s = float(spec.square_mm)
+    obj = object_points(spec)
+    x0, y0 = float(obj[:, 0].min()) - s, float(obj[:, 1].min()) - s  # one spacing around the outer points
+    x1, y1 = float(obj[:, 0].max()) + s, float(obj[:, 1].max()) + s
+    mm_px = s / spacing_px
+    xs = np.arange(x0, x1 + 1e-9, mm_px)
+    ys = np.arange(y0, y1 + 1e-9, mm_px)
+    gx, gy = np.meshgrid(xs, ys)
+    uv = _project_plane(gx, gy, K, dist, rvec, tvec).astype(np.float32)
+    h, w = gray.shape[:2]
+    inside = (uv[..., 0] >= 0) & (uv[..., 0] <= w - 1) & (uv[..., 1] >= 0) & (uv[..., 1] <= h - 1)
+    can = cv2.remap(np.asarray(gray, np.float32), uv[..., 0], uv[..., 1], cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_REPLICATE)
+    return can, mm_px, (x0, y0), inside
+
+
+def _project_plane(gx, gy, K, dist, rvec, tvec) -> np.ndarray:
+    """Pixels (..., 2) of target-plane points (gx, gy, 0): OpenCV's model (k1, k2, p1, p2, k3) in numpy.
+
+    ``cv2.projectPoints`` took 80 ms per resampled view; this is the same formula, ~10x faster.
+    Other distortion models go through OpenCV.
+    """
+    d = np.ravel(np.asarray(dist, float))
+    R, _ = cv2.Rodrigues(np.asarray(rvec, float).reshape(3))
+    t = np.asarray(tvec, float).reshape(3)
+    if d.size > 5 and np.any(d[5:] != 0):
+        plane = np.column_stack([gx.ravel(), gy.ravel(), np.zeros(gx.size)])
+        uv, _ = cv2.projectPoints(plane, R, t, np.asarray(K, float), d)
+        return uv.reshape(gx.shape + (2,))
+    k1, k2, p1, p2, k3 = np.concatenate([d, np.zeros(5)])[:5]
+    X = R[0, 0] * gx + R[0, 1] * gy + t[0]
+    Y = R[1, 0] * gx + R[1, 1] * gy + t[1]
+    Z = R[2, 0] * gx + R[2, 1] * gy + t[2]
+    x, y = X / Z, Y / Z
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    K = np.asarray(K, float)
+    # No skew term: cv2.projectPoints (the way back) ignores K[0, 1] too.
+    return np.stack([K[0, 0] * xd + K[0, 2], K[1, 1] * yd + K[1, 2]], axis=-1)
+
+
+def refine_points_fronto_parallel(image, spec: TargetSpec, K, dist, rvec, tvec, points_px, *,
+                                  max_shift_px: float = 1.0) -> np.ndarray:
+    """Locate the target points again on the fronto-parallel view given by a calibration; (N, 2) float32.
+
+    ``(K, dist, rvec, tvec)`` are a first calibration of the camera and this view's pose,
+    ``points_px`` the first detection (N, 2). The view is resampled onto the target plane
+    (:data:`_FP_SPACING_PX` px per spacing at least, never coarser than the image), the points are
+    found there and projected back with the same model, so an error of the first calibration
+    cancels (the resampled image shows the true point wherever the model puts it); only its
+    smoothness matters. Chessboard corners by ``cornerSubPix`` with a window of
+    :data:`_FP_WIN_FRACTION` of the spacing; circle centres as the centroid of darkness in a disc
+    around each centre (on the plane a circle is a circle, so its centroid is its centre: this
+    removes the perspective/distortion bias of blob centroids in the image). Points whose window
+    leaves the image, or that would move more than ``max_shift_px`` (a failed refinement), keep
+    the first detection.
+    """
+    pts = np.asarray(points_px, np.float32).reshape(-1, 2)
+    gray = _as_gray(image)
+    grid = pts.reshape(spec.rows, spec.cols, 2)
+    widest = max(np.linalg.norm(np.diff(grid, axis=1), axis=2).max(), np.linalg.norm(np.diff(grid, axis=0), axis=2).max())
+    if spec.kind == "acircles":
+        widest /= 2.0  # row neighbours are 2 s apart
+    # Resampling coarser than the image loses detail (real set: RMS 0.28 px at 16 px per square, 0.18 px at 2x the image).
+    spacing = max(_FP_SPACING_PX, _FP_OVERSAMPLE * float(widest))
+    can, mm_px, (x0, y0), inside = _fronto_parallel_image(gray, spec, K, dist, rvec, tvec, spacing)
+    obj = object_points(spec)
+    c0 = np.column_stack([(obj[:, 0] - x0) / mm_px, (obj[:, 1] - y0) / mm_px]).astype(np.float32)
+    if spec.kind == "chessboard":
+        win = int(_FP_WIN_FRACTION * spacing)
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6)
+        c = cv2.cornerSubPix(can, c0.reshape(-1, 1, 2).copy(), (win, win), (-1, -1), crit).reshape(-1, 2)
+    else:
+        nearest = spacing * (np.sqrt(2.0) if spec.kind == "acircles" else 1.0)
+        win = int(np.ceil(_FP_DISC_FRACTION * nearest))
+        c = _dark_centroids(can, c0, _FP_DISC_FRACTION * nearest).astype(np.float32)
+    back = np.column_stack([c[:, 0] * mm_px + x0, c[:, 1] * mm_px + y0, np.zeros(len(c))])
+    out, _ = cv2.projectPoints(back, np.asarray(rvec, float), np.asarray(tvec, float), np.asarray(K, float),
+                               np.asarray(dist, float))
+    out = out.reshape(-1, 2).astype(np.float32)
+    ok = np.all(np.isfinite(out), axis=1) & (np.linalg.norm(out - pts, axis=1) <= max_shift_px)
+    for k, (u, v) in enumerate(np.rint(c0).astype(int)):
+        # The window (plus the gradient's 1 px) must be image, not replicated border.
+        ok[k] &= bool(inside[max(v - win - 1, 0):v + win + 2, max(u - win - 1, 0):u + win + 2].all())
+    return np.where(ok[:, None], out, pts)
+
+
+# Circle grids: disc radius as a fraction of the distance to the nearest neighbouring centre. It
+# must hold the whole blurred circle (the target's radius is not in the spec; OpenCV's pattern and
+# ours have 0.3 of the spacing) and no part of a neighbour (at 1 - 0.3 = 0.7 of it).
+_FP_DISC_FRACTION = 0.5
+
+
+def _dark_centroids(img: np.ndarray, start: np.ndarray, radius: float, iterations: int = 8) -> np.ndarray:
+    """Centroids (N, 2) of (white - grey) inside a disc of ``radius`` px around each start point,
+    re-centred on the estimate until it settles.
+
+    White is the 90th percentile of each disc (more than half of it is white paper), and the
+    weights are clipped at 0 so the paper's noise adds almost no mass; with the disc centred on
+    the estimate what remains is symmetric and pulls nowhere. All discs at once (vectorised).
+    """
+    c = np.asarray(start, float).reshape(-1, 2).copy()
+    h, w = img.shape
+    r = float(radius)
+    k = np.arange(-int(np.ceil(r)) - 1, int(np.ceil(r)) + 2)
+    ox, oy = np.meshgrid(k, k)
+    ox, oy = ox.ravel()[None, :], oy.ravel()[None, :]
+    for _ in range(iterations):
+        base = np.rint(c)
+        xx = base[:, :1] + ox
+        yy = base[:, 1:] + oy
+        disc = ((xx - c[:, :1]) ** 2 + (yy - c[:, 1:]) ** 2 <= r * r) & (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+        vals = img[np.clip(yy, 0, h - 1).astype(int), np.clip(xx, 0, w - 1).astype(int)].astype(float)
+        # 90th percentile of each disc: sorted with the outside at -inf, the disc is the tail of each row.
+        srt = np.sort(np.where(disc, vals, -np.inf), axis=1)
+        n_in = disc.sum(axis=1)
+        white = srt[np.arange(len(c)), srt.shape[1] - n_in + (0.9 * (n_in - 1)).astype(int)][:, None]
+        wgt = np.where(disc, np.clip(white - vals, 0, None), 0.0)
+        m = wgt.sum(axis=1)
+        good = m > 0
+        new = c.copy()
+        new[good, 0] = (wgt * xx).sum(axis=1)[good] / m[good]
+        new[good, 1] = (wgt * yy).sum(axis=1)[good] / m[good]
+        step = np.abs(new - c).max()
+        c = new
+        if step < 1e-4:
+            break
+    return c
 
 
 def found_views(detections: Sequence[Detection]) -> tuple[list[Detection], list[str]]:

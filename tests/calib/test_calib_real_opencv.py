@@ -15,9 +15,10 @@ from dicvd.calib import (DetectionParams, MonoParams, StereoParams, TargetSpec, 
 SPEC = TargetSpec("chessboard", 9, 6, 25.0)  # OpenCV's yml: square_size 0.025 m
 PUBLISHED_RMS_PX = 0.39259098975581364
 PUBLISHED_F_PX = 535.91573396163199
-# OpenCV's samples/cpp/calibration.cpp: cornerSubPix(11x11, eps 0.1, 30 it), CALIB_FIX_ASPECT_RATIO, k3 free.
+# OpenCV's samples/cpp/calibration.cpp: cornerSubPix(11x11, eps 0.1, 30 it), CALIB_FIX_ASPECT_RATIO, k3 free,
+# and no fronto-parallel corner refinement (dicvd's default; not part of OpenCV's procedure).
 OPENCV_SAMPLE_DETECTION = DetectionParams(methods=("classic",), subpix_win_px=11, subpix_eps=0.1)
-OPENCV_SAMPLE_MONO = MonoParams(k3=True, fix_aspect_ratio=True)
+OPENCV_SAMPLE_MONO = MonoParams(k3=True, fix_aspect_ratio=True, refine_passes=0)
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +43,10 @@ def test_left_mono_default_settings(left_images):
     # 22 px apart, OpenCV's 23 x 23 px window spans neighbours): RMS halves, f moves by ~0.5 %.
     cal = calibrate_mono_images(left_images, SPEC, MonoParams(k3=True))
     assert cal.rms_px < 0.25
+    # The fronto-parallel refinement (default) keeps the real set's RMS (0.181 px without, 0.182 px with).
+    plain = calibrate_mono_images(left_images, SPEC, MonoParams(k3=True, refine_passes=0))
+    assert cal.rms_px < 1.05 * plain.rms_px
+    assert abs(cal.K[0, 0] / plain.K[0, 0] - 1) < 0.001
     assert abs(cal.K[0, 0] / PUBLISHED_F_PX - 1) < 0.01
     assert abs(cal.K[1, 1] / cal.K[0, 0] - 1) < 0.001  # square pixels
     assert set(cal.std_intrinsics) >= {"fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2"}

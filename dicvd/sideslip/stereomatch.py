@@ -5,6 +5,20 @@ the left to the right image started at a disparity guess (the feature's previous
 ground plane for new features; ~1.8 ms instead of a 24-50 ms block-matching disparity map),
 checked against the epipolar geometry and triangulated (``cv2.triangulatePoints`` on
 undistorted normalised coordinates with the rig's R, T).
+
+Two things make the depth good to ~0.03 mm (0.02 px of disparity) where the rotation rates
+need it (measured on the simulated clips, :mod:`tests.sideslip`):
+
+* the LK template sits on whole pixels: LK's bilinear interpolation biases a match by up to
+  ~0.03 px depending on the sub-pixel phase of the template (pixel locking); a tracked
+  feature's phase changes from frame to frame, so its depth did by ~0.05 mm, which on flat
+  asphalt read as a 1.5 deg/s pitch rate at 20 km/h. With the template on the nearest whole
+  pixel the bias depends on the disparity alone, and the disparity found there is moved to the
+  feature (a sub-pixel step);
+* matches whose LK error is well above the noise level are dropped: on Belgian paving half the
+  corners lie on the joints between the setts, where the window straddles a 10 mm step that
+  the two views see with ~6 px of different parallax; their depth was off by ~2 mm (0.1 mm on
+  the sett tops) and their frame-to-frame tracks drifted by 0.3-0.6 px (0.06 px on the tops).
 """
 
 from __future__ import annotations
@@ -18,7 +32,8 @@ from dicvd.errors import DicvdError
 from dicvd.sideslip.camera import as_intrinsics, normalise_px
 from dicvd.sideslip.vehicle import Mount
 
-__all__ = ["StereoGeometry", "as_stereo", "ground_depth_mm", "match_stereo", "kabsch", "kabsch_ransac"]
+__all__ = ["StereoGeometry", "as_stereo", "ground_depth_mm", "overlap_box_px", "match_stereo", "kabsch",
+           "kabsch_ransac"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -63,37 +78,83 @@ def ground_depth_mm(rays: np.ndarray, mount: Mount, plane: tuple | None = None) 
     return z
 
 
-def match_stereo(left: np.ndarray, right: np.ndarray, pts_px: np.ndarray, depth_mm: np.ndarray,
-                 geo: StereoGeometry, params) -> tuple[np.ndarray, np.ndarray]:
-    """3D points (N, 3, mm, left camera frame) of left-image features; ``(X, ok)``.
+def overlap_box_px(geo: StereoGeometry, mount: Mount, shape: tuple, margin_px: float = 0.0,
+                   step_px: int = 8) -> tuple | None:
+    """``(y0, y1, x0, x1)``: the box of left-image pixels whose ground point (the mount's flat
+    ground) projects into the right image at least ``margin_px`` inside its border; None when
+    that is the whole image or nothing.
 
-    The right-image position predicted from ``depth_mm`` starts LK from left to right; the
-    match is triangulated and kept when it reprojects within ``params.stereo_epipolar_max_px``
-    in both views. ``params``: a :class:`~dicvd.sideslip.track.TrackParams`.
+    Examples
+    --------
+    >>> K = np.array([[500.0, 0, 319.5], [0, 500, 239.5], [0, 0, 1]])
+    >>> geo = StereoGeometry(K, np.zeros(5), K, np.zeros(5), np.eye(3), np.array([-100.0, 0, 0]))
+    >>> overlap_box_px(geo, Mount(300.0), (480, 640), 12)  # disparity 500 * 100 / 300 = 167 px
+    (12, 469, 180, 637)
+    """
+    h, w = shape
+    ys, xs = np.mgrid[0:h:step_px, 0:w:step_px]
+    uv = np.column_stack([xs.ravel(), ys.ravel()]).astype(np.float64)
+    nl = normalise_px(uv, geo.K1, geo.d1)
+    rays = np.column_stack([nl, np.ones(len(nl))])
+    XL = rays * ground_depth_mm(rays, mount)[:, None]
+    pr, _ = cv2.projectPoints(XL.reshape(-1, 1, 3), cv2.Rodrigues(geo.R)[0], geo.T_mm, geo.K2, geo.d2)
+    pr = pr.reshape(-1, 2)
+    ok = ((pr[:, 0] >= margin_px) & (pr[:, 0] < w - margin_px) & (pr[:, 1] >= margin_px)
+          & (pr[:, 1] < h - margin_px))
+    if ok.all() or not ok.any():
+        return None
+    x, y = uv[ok, 0], uv[ok, 1]
+    y0, x0 = max(0, int(y.min()) - step_px // 2), max(0, int(x.min()) - step_px // 2)
+    y1, x1 = min(h, int(y.max()) + step_px // 2 + 1), min(w, int(x.max()) + step_px // 2 + 1)
+    if y0 == 0 and x0 == 0 and y1 == h and x1 == w:
+        return None
+    return y0, y1, x0, x1
+
+
+def match_stereo(left: np.ndarray, right: np.ndarray, pts_px: np.ndarray, depth_mm: np.ndarray,
+                 geo: StereoGeometry, params, err_ref: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+    """3D points (N, 3, mm, left camera frame) of left-image features; ``(X, ok, err_ref)``.
+
+    The right-image position predicted from ``depth_mm`` starts LK from left to right with the
+    template on the feature's nearest whole pixel (module docstring); the match is kept when its
+    LK error is at most ``params.stereo_err_factor`` times the noise level ``err_ref`` and its
+    triangulated point reprojects within ``params.stereo_epipolar_max_px`` in both views.
+    ``params``: a :class:`~dicvd.sideslip.track.TrackParams`.
+
+    ``err_ref`` (DN, mean absolute window difference): the noise level of good matches, the
+    ``params.stereo_err_quantile`` quantile of this call's errors when it has at least
+    ``params.stereo_err_min_n`` matches, else the one given (a caller's previous call), else
+    this call's own. The noise level used is returned.
     """
     n = len(pts_px)
     X = np.full((n, 3), np.nan)
     if n == 0:
-        return X, np.zeros(0, bool)
-    nl = normalise_px(pts_px, geo.K1, geo.d1)
+        return X, np.zeros(0, bool), err_ref
+    pts = np.asarray(pts_px, np.float64).reshape(-1, 2)
+    nl = normalise_px(pts, geo.K1, geo.d1)
     XL = np.column_stack([nl, np.ones(n)]) * np.asarray(depth_mm, dtype=np.float64)[:, None]
     rvec, _ = cv2.Rodrigues(geo.R)
     guess, _ = cv2.projectPoints(XL.reshape(-1, 1, 3), rvec, geo.T_mm, geo.K2, geo.d2)
     ws = params.stereo_win_size_px or params.win_size_px
     crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, params.lk_iters, params.lk_eps)
-    pr, st, err = cv2.calcOpticalFlowPyrLK(left, right, np.ascontiguousarray(pts_px, np.float32).reshape(-1, 1, 2),
-                                           guess.astype(np.float32), winSize=(ws, ws),
-                                           maxLevel=params.stereo_max_level, criteria=crit,
-                                           flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    pr = pr.reshape(-1, 2)
+    # template on whole pixels (no pixel locking on the left side); the match is moved back by
+    # the same sub-pixel step, i.e. the disparity of the whole pixel is taken for the feature
+    step = np.round(pts) - pts
+    p0 = (pts + step).astype(np.float32).reshape(-1, 1, 2)
+    p1 = (guess.reshape(-1, 2) + step).astype(np.float32).reshape(-1, 1, 2)
+    pr, st, err = cv2.calcOpticalFlowPyrLK(left, right, p0, p1, winSize=(ws, ws), maxLevel=params.stereo_max_level,
+                                           criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+    pr = pr.reshape(-1, 2).astype(np.float64) - step
     ok = st.ravel() == 1
     err = err.ravel()
-    if ok.any():
-        ok &= err <= min(params.max_lk_error, params.lk_error_factor * max(float(np.median(err[ok])), 1.0))
+    if ok.sum() >= max(1, params.stereo_err_min_n) or (err_ref is None and ok.any()):
+        err_ref = float(np.quantile(err[ok], params.stereo_err_quantile))
+    if err_ref is not None:
+        ok &= err <= min(params.max_lk_error, params.stereo_err_factor * err_ref)
     h, w = right.shape[:2]
     ok &= (pr[:, 0] >= 0) & (pr[:, 0] < w) & (pr[:, 1] >= 0) & (pr[:, 1] < h)
     if not ok.any():
-        return X, ok
+        return X, ok, err_ref
     nr = normalise_px(pr, geo.K2, geo.d2)
     P0 = np.hstack([np.eye(3), np.zeros((3, 1))])
     P1 = np.hstack([geo.R, geo.T_mm.reshape(3, 1)])
@@ -107,7 +168,7 @@ def match_stereo(left: np.ndarray, right: np.ndarray, pts_px: np.ndarray, depth_
     lim = params.stereo_epipolar_max_px
     ok &= (Xt[:, 2] > 0) & (xr[:, 2] > 0) & (el <= lim) & (er <= lim)
     X[ok] = Xt[ok]
-    return X, ok
+    return X, ok, err_ref
 
 
 # ---------------------------------------------------------------------------------------------

@@ -52,7 +52,8 @@ import pandas as pd
 from dicvd.errors import DicvdError
 from dicvd.sideslip.camera import as_intrinsics, normalise_px, undistort_px
 from dicvd.sideslip.params import coerce_fields
-from dicvd.sideslip.stereomatch import StereoGeometry, as_stereo, ground_depth_mm, kabsch_ransac, match_stereo
+from dicvd.sideslip.stereomatch import (StereoGeometry, as_stereo, ground_depth_mm, kabsch_ransac, match_stereo,
+                                        overlap_box_px)
 from dicvd.sideslip.vehicle import Mount, as_mount, empty_row, fit_plane
 
 __all__ = [
@@ -139,6 +140,13 @@ class TrackParams:
         Pyramid levels of the left -> right LK (the disparity guess is within a few pixels).
     stereo_epipolar_max_px : float
         Left-right matches whose triangulated point reprojects further than this are rejected.
+    stereo_err_factor, stereo_err_quantile, stereo_err_min_n : float, float, int
+        Left-right matches with an LK error above ``stereo_err_factor`` times the noise level
+        (the ``stereo_err_quantile`` quantile of the errors of a frame's matches, from at least
+        ``stereo_err_min_n`` of them) are rejected (:func:`~dicvd.sideslip.stereomatch.match_stereo`):
+        windows across a depth step (paving joints) match badly and give depths off by mm. On
+        flat asphalt 1.3 x the 20 % quantile keeps ~95 % of the matches, on Belgian paving the
+        ~40 % on the sett tops.
     stereo_carry_mm : float
         Stereo: a feature whose 3D points at the two ends of the interval disagree with the
         rigid motion of the others by more than this (a loose 3D RANSAC) is stored but not
@@ -174,6 +182,9 @@ class TrackParams:
     stereo_win_size_px: int = 0
     stereo_max_level: int = 2
     stereo_epipolar_max_px: float = 0.5
+    stereo_err_factor: float = 1.3
+    stereo_err_quantile: float = 0.2
+    stereo_err_min_n: int = 30
     stereo_carry_mm: float = 1.0
 
     def __post_init__(self) -> None:
@@ -578,6 +589,7 @@ class FeatureTracker:
         self.key_pts = np.zeros((0, 2), np.float32)
         self.key_ids = np.zeros(0, np.int64)
         self._cur_image = None
+        self.roi_px: tuple | None = None  # (y0, y1, x0, x1): detect only there (stereo: the overlap)
         self._next_id = 0
         self.n_detections = 0
         self.n_retries = 0  # pairs tracked again without the prediction
@@ -587,13 +599,41 @@ class FeatureTracker:
         self._next_id += n
         return ids
 
+    def _detect(self, image: np.ndarray, existing: np.ndarray, n_max: int | None = None) -> np.ndarray:
+        """New corners in the free cells, within ``roi_px`` when one is set."""
+        n_max = self.params.max_features if n_max is None else n_max
+        if self.roi_px is None:
+            return detect_corners(image, self.params, existing, n_max)
+        y0, y1, x0, x1 = self.roi_px
+        off = np.float32([x0, y0])
+        inside = ((existing[:, 0] >= x0) & (existing[:, 0] < x1) & (existing[:, 1] >= y0)
+                  & (existing[:, 1] < y1))
+        n_in = n_max - int(np.count_nonzero(~inside))  # features outside still count towards n_max
+        return detect_corners(image[y0:y1, x0:x1], self.params, existing[inside] - off, n_in) + off
+
     def start(self, image: np.ndarray) -> int:
         """Set the key frame and detect its corners; returns how many."""
         self.key_image = image
-        self.key_pts = detect_corners(image, self.params)
+        self.key_pts = self._detect(image, np.zeros((0, 2), np.float32))
         self.key_ids = self._new_ids(len(self.key_pts))
         self.n_detections += 1
         return len(self.key_pts)
+
+    def drop(self, keep: np.ndarray) -> None:
+        """Keep only the key features ``keep`` (mask) selects."""
+        self.key_pts, self.key_ids = self.key_pts[keep], self.key_ids[keep]
+
+    def refill(self, blocked_px: np.ndarray) -> int:
+        """Detect corners in the key frame's free cells, the cells of ``blocked_px`` (rejected
+        corners, which the detector would pick again) counting as taken; returns how many."""
+        blocked = np.asarray(blocked_px, np.float32).reshape(-1, 2)
+        new = self._detect(self.key_image, np.vstack([self.key_pts, blocked]),
+                           self.params.max_features + len(blocked))
+        self.n_detections += 1
+        if len(new):
+            self.key_pts = np.vstack([self.key_pts, new.astype(np.float32)])
+            self.key_ids = np.concatenate([self.key_ids, self._new_ids(len(new))])
+        return len(new)
 
     def _lk(self, image: np.ndarray, guess: np.ndarray | None, levels: int) -> tuple[np.ndarray, np.ndarray]:
         p = self.params
@@ -637,7 +677,7 @@ class FeatureTracker:
         ids = (result.feature[kept] if result.feature is not None else self._new_ids(len(kept))).astype(np.int64)
         self.key_image, self._cur_image = self._cur_image, None
         if len(pts) < self.params.min_features:
-            new = detect_corners(self.key_image, self.params, pts)
+            new = self._detect(self.key_image, pts)
             self.n_detections += 1
             if len(new):
                 pts = np.vstack([pts, new])
@@ -716,6 +756,7 @@ class KeyFrameTracker:
         self.key_xyz = np.zeros((0, 3))
         self.key_right: np.ndarray | None = None
         self._plane: tuple | None = None  # last ground plane (camera frame): depth guess of new features
+        self._stereo_err_ref: float | None = None  # noise level of the left -> right LK error (DN)
 
     # -- stereo --------------------------------------------------------------------------------
     def _depth_guess(self, pts_px: np.ndarray) -> np.ndarray:
@@ -726,22 +767,46 @@ class KeyFrameTracker:
         if len(pts_px) == 0:
             return np.zeros((0, 3))
         z = self._depth_guess(pts_px) if depth_mm is None else depth_mm
-        X, _ = match_stereo(left, right, pts_px, z, self.geo, self.track_params)
+        X, _, self._stereo_err_ref = match_stereo(left, right, pts_px, z, self.geo, self.track_params,
+                                                  self._stereo_err_ref)
         return X
 
     def _key_xyz(self, image, right, carried: np.ndarray | None) -> None:
-        """3D points of the new key features: carried over where known, matched where not."""
+        """3D points of the new key features: carried over where known, matched where not.
+
+        Features without a 3D point (outside the overlap of the two views, or rejected by the
+        left -> right match: a window across a depth step) are dropped, and corners are detected
+        once more in their place if fewer than ``min_features`` remain: a feature without a
+        3D point costs tracking time and adds nothing to the stereo method, and on Belgian paving
+        half of the corners are on the joints.
+        """
         if self.geo is None:
             return
-        n = len(self.tracker.key_pts)
+        trk = self.tracker
+        n = len(trk.key_pts)
         xyz = np.full((n, 3), np.nan)
         if carried is not None and len(carried):
             xyz[:len(carried)] = carried
         miss = ~np.isfinite(xyz).all(axis=1)
         if miss.any():
-            xyz[miss] = self._match(image, right, self.tracker.key_pts[miss])
+            xyz[miss] = self._match(image, right, trk.key_pts[miss])
+        bad = ~np.isfinite(xyz).all(axis=1)
+        if bad.any():
+            rejected = trk.key_pts[bad]
+            trk.drop(~bad)
+            xyz = xyz[~bad]
+            if len(trk.key_pts) < self.track_params.min_features and trk.refill(rejected):
+                new = self._match(image, right, trk.key_pts[len(xyz):])
+                good = np.isfinite(new).all(axis=1)
+                trk.drop(np.concatenate([np.ones(len(xyz), bool), good]))
+                xyz = np.vstack([xyz, new[good]])
         self.key_xyz = xyz
         self.key_right = right
+
+    def _set_overlap(self, shape: tuple) -> None:
+        """Stereo: detect corners only where the right camera sees the ground too."""
+        if self.geo is not None and self.tracker.roi_px is None:
+            self.tracker.roi_px = overlap_box_px(self.geo, self.mount, shape, self.track_params.border_px)
 
     def _update_plane(self, X: np.ndarray) -> None:
         X = X[np.isfinite(X).all(axis=1)]
@@ -807,6 +872,7 @@ class KeyFrameTracker:
         if self.geo is not None and right is None:
             raise DicvdError("stereo tracking: register_frame needs the right image too")
         if self.t_key is None:
+            self._set_overlap(image.shape[:2])
             return self._set_key(image, right, t_s, frame)
         s = self.sampling
         tp = self.track_params

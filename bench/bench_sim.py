@@ -5,12 +5,20 @@ Prints figures only (no assertions on time). Baselines measured in the same run:
 * naive: a per-pixel-ray python loop (intersection + texture lookup one ray at a time) on a
   32x24 crop, scaled to the full frame.
 * old path: height fields rendered with ``method="march"`` (the original ray march for every
-  ray), timed in the same run, next to the default fixed-point intersection;
-* numba: height fields rendered with ``method="numba"`` (the compiled kernel); its compile time
-  is printed separately (cold, in a fresh process with an empty cache, and warm from the cache).
+  ray), timed in the same run, next to the default (``method="numba"``: the compiled first-hit
+  walk of :mod:`dicvd.sim._kernels`);
+* fixed_pt: height fields rendered with ``method="fixed_point"`` (the numpy path, the default
+  before the kernel). The kernels' compile time is printed separately (cold, in a fresh process
+  with an empty cache, and warm from the cache); it is paid once per process, and every case is
+  warmed up before it is timed.
 Target: well under 0.1 s per frame on one core. Last, the cost of writing the default demo
 campaign (:func:`dicvd.sim.demo.write_demo_campaign` into a temporary folder; target under a
 minute; ``--no-demo`` skips it).
+
+Figures (ms per frame, ss=1, on a shared 2-CPU machine under a load average of ~3, so +-20 %):
+plane 18; ISO 8608 C 59 (fixed_pt 46, march 247); sinusoid 65 (52, 186); Belgian paving 69
+(fixed_pt 109, march 200); stereo pair ISO C 88; kernels compile 2.2 s cold, 0.2 s from the
+cache; demo campaign 23 s wall.
 
 Run: .venv/bin/python bench/bench_sim.py
 """
@@ -69,7 +77,8 @@ def main() -> None:
 
     naive_full = _cpu(naive, 2) * (640 * 480) / (32 * 24)
 
-    # (name, new, old or None): the old path is the march for every ray (method="march")
+    # (name, new, old or None[, fixed point]): new is the default (method="numba"), old the march for every
+    # ray (method="march"), the last the numpy fixed-point path (method="fixed_point")
     cases = []
     for ss in (1, 2):
         im = Imaging(supersample=ss)
@@ -96,7 +105,7 @@ def main() -> None:
                                          method=method)
                 return f
 
-            cases.append((f"{name}, ss={ss}", make("fixed_point"), make("march"), make("numba")))
+            cases.append((f"{name}, ss={ss}", make("numba"), make("march"), make("fixed_point")))
     rig = StereoRig.canonical(cam, 120.0)
     cases.append(("stereo pair, plane, ss=2", lambda: render_stereo(rig, Pose.looking_down(300.0), heightfield.flat(),
                                                                    asphalt), None))
@@ -107,8 +116,8 @@ def main() -> None:
         return render_stereo(rig, Pose.looking_down(300.0, x_mm=state["x"]), road, asphalt,
                              imaging=Imaging(supersample=1), method=method)
 
-    cases.append(("stereo pair, ISO 8608 C, ss=1", lambda: stereo("fixed_point"), lambda: stereo("march"),
-                  lambda: stereo("numba")))
+    cases.append(("stereo pair, ISO 8608 C, ss=1", lambda: stereo("numba"), lambda: stereo("march"),
+                  lambda: stereo("fixed_point")))
     tyre = Tyre()
     ccam, cpose = default_contact_camera(tyre)
     for ss in (1, 2):
@@ -122,7 +131,7 @@ def main() -> None:
     print(f"  naive per-ray python loop, full frame       {1000 * naive_full:8.0f} ms  (from a 32x24 crop)")
     print("  target: well under 100 ms per frame (a stereo pair is two frames)")
     print(f"  {'frame':<42s}{'new':>8s}     {'old (march)':>11s}  {'speed-up':>8s}   {'x floor':>7s}  {'x naive':>7s}"
-          f"  {'numba':>8s}")
+          f"  {'fixed_pt':>8s}")
     for case in cases:
         name, fn, old = case[:3]
         t = _cpu(fn)
@@ -147,8 +156,9 @@ def compile_report() -> None:
     from dicvd.sim._kernels import compile_kernels
 
     warm = compile_kernels()
-    print(f"numba kernels (method='numba'): compile {cold:.2f} s cold (empty cache), {warm:.2f} s in this process "
-          "(loaded from the on-disk cache when present)")
+    print(f"numba kernels (the default method='numba'): compile {cold:.2f} s cold (empty cache), {warm:.2f} s in "
+          "this process (loaded from the on-disk cache when present); once per process, not in the figures below "
+          "(each case is warmed up first)")
 
 
 def demo_campaign() -> None:

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import functools
 from collections import OrderedDict
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
 import cv2
@@ -114,18 +114,32 @@ class GroundFrame:
     Attributes
     ----------
     image : ndarray (H, W) uint8 or uint16
+    pose : Pose
+        The mid-exposure pose.
     depth_mm : ndarray (H, W) float64
         Z in the camera frame at each pixel centre, mid-exposure pose.
     points_world_mm : ndarray (H, W, 3) float64
         World points seen at the pixel centres (mid-exposure pose).
-    pose : Pose
-        The mid-exposure pose.
+
+    The float64 truth arrays are built on first access from the float32 depth and pixel rays
+    of the render (most frames only need the image; a 640 x 480 frame's points are 7 MB).
     """
 
     image: np.ndarray
-    depth_mm: np.ndarray
-    points_world_mm: np.ndarray
     pose: Pose
+    depth_f32: np.ndarray = field(repr=False)
+    rays_world: np.ndarray = field(repr=False)
+
+    @functools.cached_property
+    def depth_mm(self) -> np.ndarray:
+        return self.depth_f32.astype(np.float64)
+
+    @functools.cached_property
+    def points_world_mm(self) -> np.ndarray:
+        pts = self.rays_world.astype(np.float64)
+        pts *= self.depth_mm[..., None]
+        pts += self.pose.t_world_mm
+        return pts
 
 
 def exposure_poses(pose_at: Callable[[float], Pose], t_s: float, exposure_s: float, n_sub: int = 5) -> list[Pose]:
@@ -202,6 +216,17 @@ class _Lookup:
         self.ou = np.float32((cx - gx0) / step)
         self.ov = np.float32((cy - gy0) / step)
         self.inv = np.float32(1.0 / step)
+        #: the :class:`_Region` the grid is, when it came from one (its caches are shared)
+        self.region = None
+        self._gradient = None
+
+    def gradient(self) -> np.ndarray:
+        """The raster's central-difference gradient (see :meth:`_Region.gradient`)."""
+        if self.region is not None:
+            return self.region.gradient()
+        if self._gradient is None:
+            self._gradient = _central_gradient(self.grid, self.step)
+        return self._gradient
 
     def at(self, t, dxs, dys):
         """h at the ray points t * d, with ``dxs, dys = d_x / step, d_y / step`` (2-D float32)."""
@@ -273,11 +298,9 @@ def _check_pose(pose: Pose, surface: HeightField, dz: np.ndarray) -> None:
                          "tilt the camera towards the ground or narrow the field of view")
 
 
-#: intersection methods of :func:`intersect_surface`
-METHODS = ("fixed_point", "march", "numba")
-#: blocks of the numba kernel's empty-space skipping, in raster cells per side
-_KERNEL_BLOCK = 4
-#: most steps per ray in the numba kernel before the ray is left to the march
+#: intersection methods of :func:`intersect_surface` (the first is the default)
+METHODS = ("numba", "fixed_point", "march")
+#: most walk steps per ray in the numba kernel before the ray is left to the march
 _KERNEL_MAX_STEPS = 4000
 #: depth residual (mm) under which a fixed-point solution counts as converged
 _FP_TOL_MM = 1e-3
@@ -301,14 +324,25 @@ class _Region:
         self.mean = float(grid.mean())
         self._blocks: dict = {}
         self._maxima = None
+        self._gradient = None
 
     def maxima(self):
-        """(cell max, block max) height rasters of the numba kernel's empty-space skipping."""
+        """(cell, 4 x 4 block, 16 x 16 block) maxima of the numba kernel's walk."""
         if self._maxima is None:
             from dicvd.sim import _kernels
 
-            self._maxima = _kernels.raster_bounds(self.grid, _KERNEL_BLOCK)
+            self._maxima = _kernels.max_pyramid(self.grid)
         return self._maxima
+
+    def gradient(self) -> np.ndarray:
+        """(ny, nx, 2) float32 central differences (dh/dx, dh/dy) of the raster, for shading.
+
+        Bilinear interpolation of these is what the differences h(x +- step) of the
+        interpolated surface give, so one lookup replaces four.
+        """
+        if self._gradient is None:
+            self._gradient = _central_gradient(self.grid, self.step)
+        return self._gradient
 
     def slope_blocks(self, dilate: int) -> np.ndarray:
         """(nby, nbx, 4) float32 bounds per block of ``_SLOPE_BLOCK`` cells, grown by ``dilate`` blocks.
@@ -400,6 +434,7 @@ class _Setup:
                               cx + fx1 + 2 * step, cy + fy1 + 2 * step)
         self.cx, self.cy = cx, cy
         self.lookup = _Lookup(self.region.grid, self.region.gx0, self.region.gy0, step, cx, cy)
+        self.lookup.region = self.region
         self.dxs = dx * np.float32(1.0 / step)
         self.dys = dy * np.float32(1.0 / step)
         # the bracket from the heights actually present under the footprint
@@ -567,19 +602,18 @@ def _march_rays(s: _Setup, t: np.ndarray, flat_idx: np.ndarray) -> None:
 
 
 def _kernel_rays(s: _Setup, stats: dict | None = None) -> np.ndarray:
-    """Every ray through the numba kernel (:mod:`dicvd.sim._kernels`); the few it reports
-    (ray leaving the raster, step budget spent) are redone by the march."""
+    """Every ray through the numba kernel (:func:`dicvd.sim._kernels.first_hit`); the few it
+    reports (ray leaving the raster, step budget spent) are redone by the march."""
     from dicvd.sim import _kernels
 
     reg = s.region
-    cmax, bmax = reg.maxima()
+    cm, m1, m2 = reg.maxima()
     shape = s.dz.shape
     t = np.empty(shape, np.float32)
     status = np.empty(shape, np.uint8)
     c = np.ascontiguousarray
-    n_bad, n_steps = _kernels.intersect_raster(reg.grid, _kernels.WTAB, cmax, bmax, _KERNEL_BLOCK, c(s.dxs),
-                                               c(s.dys), c(s.inv), c(s.t_a), c(s.t_b), s.lookup.ou, s.lookup.ov,
-                                               s.cz, _FP_TOL_MM, _KERNEL_MAX_STEPS, t, status)
+    n_bad, n_steps = _kernels.first_hit(reg.grid, cm, m1, m2, c(s.dxs), c(s.dys), c(s.inv), c(s.t_a), c(s.t_b),
+                                        s.lookup.ou, s.lookup.ov, s.cz, _KERNEL_MAX_STEPS, t, status)
     if n_bad:
         _march_rays(s, t, np.flatnonzero(status))
     if stats is not None:
@@ -589,7 +623,7 @@ def _kernel_rays(s: _Setup, stats: dict | None = None) -> np.ndarray:
 
 
 def intersect_surface(camera: Camera, pose: Pose, surface: HeightField, supersample: int = 1,
-                      seed_depth_mm: np.ndarray | None = None, *, method: str = "fixed_point",
+                      seed_depth_mm: np.ndarray | None = None, *, method: str = METHODS[0],
                       stats: dict | None = None):
     """Depth Z (mm, camera frame) where each sub-pixel ray first meets the surface.
 
@@ -597,19 +631,21 @@ def intersect_surface(camera: Camera, pose: Pose, surface: HeightField, supersam
     point is ``pose.t_world_mm + depth * world_ray``. ``seed_depth_mm`` (a coarser solution,
     e.g. at s = 1) is a starting point (``"fixed_point"``) or narrows the search (``"march"``).
 
-    ``method="numba"`` runs each ray through one compiled pass
-    (:func:`dicvd.sim._kernels.intersect_raster`, compiled on first use): empty-space skipping
-    over blocks and cells of the raster below the ray, steps bounded by each cell's slope, a
-    bracket of the first crossing refined to 1e-3 mm, on the very surface ``cv2.remap``
-    interpolates for the other methods; the seed is not needed. It finds the first crossing
-    where the others may not (paving joints, the 1/32-cell steps of the interpolated surface),
-    but is not yet faster than the default. ``method="fixed_point"`` (default) starts from the
-    seed or the plane at the raster's mean height and iterates t <- (c_z - h(c + t d)) / (-d_z)
-    with secant steps, h read from the height raster by ``cv2.remap``; rays that do not converge to 1e-3 mm, and rays for which a
-    slope bound along the ray cannot prove the root is the *first* crossing (oblique views of
-    steep paving joint walls, occlusions), are redone by the march. ``method="march"`` marches
-    every ray (the original, slower path). ``stats``, if given, receives the share of marched
-    rays and the iteration count.
+    ``method="numba"`` (default) runs each ray through one compiled walk
+    (:func:`dicvd.sim._kernels.first_hit`, compiled on first use, cached on disk): empty-space
+    skipping over a max pyramid of the height raster, then the first root of the ray with the
+    raster's bilinear surface in closed form -- the first crossing, exactly (float64), also
+    behind paving joint walls and at occlusions; the seed is not needed. The other methods
+    find the crossing of ``cv2.remap``'s version of the surface (lookup point rounded to 1/32
+    cell: up to the cell's slope times 1/64 cell of height apart, e.g. ~0.01 mm on the
+    sinusoid's 8 mm raster). ``method="fixed_point"`` (numpy only) starts from the seed or the
+    plane at the raster's mean height and iterates t <- (c_z - h(c + t d)) / (-d_z) with
+    secant steps; rays that do not converge to 1e-3 mm, and rays for which a slope bound along
+    the ray cannot prove the root is the *first* crossing (oblique views of steep paving joint
+    walls, occlusions), are redone by the march. ``method="march"`` marches every ray (the
+    original, slowest path; a fixed step of up to ``feature_mm``, so it can step past a wall
+    corner). ``stats``, if given, receives the share of marched rays (and for ``"numba"`` the
+    walk steps per ray).
     """
     if method not in METHODS:
         raise DicvdError(f"intersect_surface: method must be one of {METHODS}, got {method!r}")
@@ -703,16 +739,44 @@ def _vignette(camera: Camera, supersample: int, strength: float) -> np.ndarray |
     return (1.0 - strength * (1.0 - cos4)).astype(np.float32)
 
 
+def _central_gradient(grid: np.ndarray, step: float) -> np.ndarray:
+    """(ny, nx, 2) float32 (dh/dx, dh/dy) by central differences, edges replicated."""
+    gp = cv2.copyMakeBorder(grid, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    out = np.empty(grid.shape + (2,), np.float32)
+    np.subtract(gp[1:-1, 2:], gp[1:-1, :-2], out=out[..., 0])
+    np.subtract(gp[2:, 1:-1], gp[:-2, 1:-1], out=out[..., 1])
+    out *= np.float32(0.5 / step)
+    return out
+
+
 def _shade(imaging: Imaging, lookup, xl, yl, flat: bool) -> np.ndarray | float:
     L = imaging.light_dir
     if flat or lookup is None:
         return float(imaging.ambient + (1 - imaging.ambient) * L[2])
-    # surface normal from central differences of the raster: n ~ (-hx, -hy, 1)
-    e = np.float32(lookup.step)
-    hx = (lookup(xl + e, yl) - lookup(xl - e, yl)) / (2 * e)
-    hy = (lookup(xl, yl + e) - lookup(xl, yl - e)) / (2 * e)
-    ndotl = (-hx * L[0] - hy * L[1] + L[2]) / np.sqrt(hx * hx + hy * hy + 1)
-    return np.float32(imaging.ambient) + np.float32(1 - imaging.ambient) * np.maximum(ndotl, 0)
+    # surface normal from central differences of the raster: n ~ (-hx, -hy, 1); the
+    # differences h(x +- step) of the interpolated surface are the interpolated differences
+    # of the raster, read in one lookup of a (cached) gradient raster
+    mu = xl * lookup.inv + lookup.ou
+    mv = yl * lookup.inv + lookup.ov
+    if mu.ndim == 2 and max(mu.shape) < 32767:
+        hxy = cv2.remap(lookup.gradient(), mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        hx, hy = hxy[..., 0], hxy[..., 1]
+    else:
+        g = lookup.gradient()
+        hx, hy = (remap_points(np.ascontiguousarray(g[..., k]), mu, mv, wrap=False) for k in range(2))
+    Lf = L.astype(np.float32)
+    num = hx * -Lf[0]
+    num -= hy * Lf[1]
+    num += Lf[2]
+    den = hx * hx
+    den += hy * hy
+    den += np.float32(1)
+    np.sqrt(den, out=den)
+    num /= den
+    np.maximum(num, 0, out=num)
+    num *= np.float32(1 - imaging.ambient)
+    num += np.float32(imaging.ambient)
+    return num
 
 
 def _finish(radiance: np.ndarray, imaging: Imaging, gain: float, rng: np.random.Generator) -> np.ndarray:
@@ -731,7 +795,7 @@ def _finish(radiance: np.ndarray, imaging: Imaging, gain: float, rng: np.random.
     return out.astype(np.uint8 if imaging.bit_depth == 8 else np.uint16)
 
 
-def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None, method="fixed_point", hit=None):
+def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None, method=METHODS[0], hit=None):
     """Radiance at the supersampled grid (float32); ``hit`` reuses an intersection already made."""
     ss = imaging.supersample
     t, d, lookup = hit if hit is not None else intersect_surface(camera, pose, surface, ss, seed_depth_mm=seed_depth,
@@ -749,7 +813,7 @@ def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None, metho
 
 def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
                   imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0,
-                  method: str = "fixed_point") -> GroundFrame:
+                  method: str = METHODS[0]) -> GroundFrame:
     """Render one ground-camera frame.
 
     Parameters
@@ -770,8 +834,8 @@ def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightFi
         Seed of the noise; the same inputs and seed give the same image bit for bit.
     method : str
         Ray-surface intersection of height fields (see :func:`intersect_surface`):
-        ``"fixed_point"`` (default, numpy), ``"march"`` (the original, slowest reference) or
-        ``"numba"`` (compiled on first use; first crossing certified).
+        ``"numba"`` (default: compiled on first use, exact first crossing), ``"fixed_point"``
+        (numpy only) or ``"march"`` (the original, slowest reference).
 
     Returns
     -------
@@ -804,14 +868,12 @@ def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightFi
         acc = cv2.resize(acc, (camera.width_px, camera.height_px), interpolation=cv2.INTER_AREA)
     rng = np.random.default_rng([int(seed), 7])
     image = _finish(acc, imaging, gain, rng)
-    depth = depth_mid.astype(np.float64)
-    pts = mid.t_world_mm + depth[..., None] * d_mid.astype(np.float64)
-    return GroundFrame(image, depth, pts, mid)
+    return GroundFrame(image, mid, depth_mid, d_mid)
 
 
 def render_stereo(rig: StereoRig, left_pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
                   imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0,
-                  method: str = "fixed_point") -> tuple[GroundFrame, GroundFrame]:
+                  method: str = METHODS[0]) -> tuple[GroundFrame, GroundFrame]:
     """Render a synchronised stereo pair (left pose given; right pose from the rig).
 
     The two sensors get independent noise (seeds derived from ``seed``).

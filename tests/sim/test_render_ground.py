@@ -193,52 +193,64 @@ def test_impossible_parameters_are_refused(make, word):
         make()
 
 
-def _dense_g(lookup, cz, dxs, dys, inv, ts):
-    """g(t) = (c_z - h(t)) / -d_z - t at the float32 depths ts, heights by cv2.remap (the numpy paths)."""
-    ts = np.asarray(ts, np.float32)
-    m = ts.size
-    w = 1024
-    rows = -(-m // w)
-    tt = np.full(rows * w, ts[-1], np.float32)
-    tt[:m] = ts
-    tt = tt.reshape(rows, w)
-    h = lookup.at(tt, np.full_like(tt, dxs), np.full_like(tt, dys)).ravel()[:m]
-    return (np.float64(cz) - h.astype(np.float64)) * np.float64(inv) - ts.astype(np.float64)
+def _dense_first_hit(s, r, c, step=1e-3):
+    """First crossing of ray (r, c) with the raster's bilinear surface by a dense march (float64).
+
+    Samples every ``step`` mm of depth from the top of the bracket, then bisects the first
+    sign change: the reference the kernel's closed form must match.
+    """
+    g = s.region.grid.astype(np.float64)
+    du, dv, iv = float(s.dxs[r, c]), float(s.dys[r, c]), float(s.inv[r, c])
+    ou, ov, cz = float(s.lookup.ou), float(s.lookup.ov), float(s.cz)
+
+    def f(t):
+        u, v = ou + t * du, ov + t * dv
+        i = np.clip(np.floor(u).astype(int), 0, g.shape[1] - 2)
+        j = np.clip(np.floor(v).astype(int), 0, g.shape[0] - 2)
+        a, b = u - i, v - j
+        h = (g[j, i] * (1 - a) * (1 - b) + g[j, i + 1] * a * (1 - b) + g[j + 1, i] * (1 - a) * b
+             + g[j + 1, i + 1] * a * b)
+        return cz - t / iv - h
+
+    ts = np.arange(float(s.t_a[r, c]), float(s.t_b[r, c]), step)
+    k = int(np.argmax(f(ts) <= 0))
+    assert f(ts[k]) <= 0, "no crossing in the bracket"
+    lo, hi = ts[max(k - 1, 0)], ts[k]
+    for _ in range(40):
+        m = 0.5 * (lo + hi)
+        lo, hi = (m, hi) if f(np.array([m]))[0] > 0 else (lo, m)
+    return hi
 
 
 @pytest.mark.parametrize("name", ["iso_c", "sinusoid", "paving"])
-def test_numba_kernel_agrees_with_the_march(name):
-    """numba and march depths agree to 1e-2 mm; where they do not, a dense march finds the numba one."""
+def test_numba_kernel_is_the_first_hit(name):
+    """The default (numba) depth is the first crossing with the raster's bilinear surface: it
+    matches a dense reference march everywhere it is probed, and the original march to 0.05 mm
+    wherever the march does not step past a joint wall (where it does, the dense reference
+    sides with the kernel: no later hit behind a wall, no hit in front of a clear ray)."""
     from dicvd.sim import ground
 
     road = {"iso_c": lambda: heightfield.iso8608_road("C", seed=1), "sinusoid": heightfield.sinusoid,
             "paving": lambda: heightfield.belgian_paving(0)}[name]()
-    cam = Camera(F_PX / 4, F_PX / 4, 79.5, 59.5, 160, 120, k1=-0.2, k2=0.05)
-    pose = Pose.looking_down(300.0, x_mm=250.0, roll_deg=3.0)
+    # the full frame: at the raster the renderer picks for it (0.5 mm on paving)
+    cam = _cam(k1=-0.2, k2=0.05)
+    pose = Pose.looking_down(300.0, x_mm=250.0, roll_deg=3.0, pitch_deg=6.0)
     st = {}
-    tn, d, lookup = ground.intersect_surface(cam, pose, road, 1, method="numba", stats=st)
+    tn, d, _ = ground.intersect_surface(cam, pose, road, 1, method="numba", stats=st)
     tm, _, _ = ground.intersect_surface(cam, pose, road, 1, method="march")
     assert st["marched"] == 0.0
-    err = np.abs(tn.astype(float) - tm)
-    off = np.flatnonzero(err > 1e-2)
-    # off the march: the quantised (1/32-cell) surface crossed more than once, or a joint wall
-    # the march stepped over; those must be few, and the numba depth must be the first crossing
-    assert off.size <= (0.08 if name == "paving" else 0.02) * err.size, f"{off.size} rays off the march"
     s = ground._Setup(cam, pose, road, 1, d)
-    pick = off[:: max(1, off.size // 12)][:12]
-    for k in pick:
-        r, c = np.unravel_index(k, tn.shape)
-        args = (lookup, s.cz, s.dxs[r, c], s.dys[r, c], s.inv[r, c])
-        t_num = float(tn[r, c])
-        # dense reference march (1e-3 mm steps): the ray is above the surface all the way to the
-        # numba depth, and crosses it there (the crossing may be a sliver narrower than the
-        # steps, where the interpolated surface jumps at a 1/32-cell boundary: probe finely)
-        before = _dense_g(*args, np.arange(float(s.t_a[r, c]), t_num - 2e-3, 1e-3))
-        assert before.min() > 0, (r, c, t_num, float(tm[r, c]))
-        at = _dense_g(*args, t_num + np.arange(-2e-3, 2e-3, 2e-5))
-        assert at.min() <= 0, (r, c, t_num)
-    if name != "paving":
-        assert np.median(err) < 1e-3
+    err = np.abs(tn.astype(float) - tm)
+    # the march steps up to feature_mm (4 mm on paving) and can step past a wall's corner;
+    # elsewhere the surfaces differ only by cv2.remap's 1/32-cell rounding
+    assert np.mean(err <= 0.05) >= (0.99 if name == "paving" else 0.999), np.mean(err <= 0.05)
+    off = np.flatnonzero(err > 0.05)
+    rng = np.random.default_rng(0)
+    probe = np.concatenate([off[:: max(1, off.size // 600)], rng.choice(tn.size, 200, replace=False)])
+    ref = np.array([_dense_first_hit(s, *np.unravel_index(k, tn.shape)) for k in probe])
+    dev = np.abs(tn.ravel()[probe] - ref)
+    # float32 depth (3e-5 mm at 300 mm) and the reference's bisection: far under 1e-3 mm
+    assert dev.max() < 1e-3, (dev.max(), probe[np.argmax(dev)])
 
 
 def test_importing_the_renderer_compiles_nothing():

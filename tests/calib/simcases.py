@@ -28,7 +28,8 @@ CHESSBOARD = TargetSpec("chessboard", 11, 8, 15.0)
 CIRCLES = TargetSpec("circles", 9, 7, 18.0)
 N_MONO_VIEWS = 20
 N_STEREO_VIEWS = 32
-SEEDS = {"chessboard": 2, "circles": 1, "stereo": 5}  # the fixed seeds of the test suite
+# The fixed seeds of the test suite: each case's worst seed of the 0-7 sweep (field 0.050, 0.043, 0.063 px).
+SEEDS = {"chessboard": 3, "circles": 1, "stereo": 2}
 
 
 def chessboard_views(seed: int = SEEDS["chessboard"]):
@@ -81,13 +82,13 @@ def ray_errors(cam, cal, step_px: int = 8) -> tuple[float, float]:
 
 
 def field_errors(cam, cal, step_px: int = 8) -> tuple[float, float]:
-    """Diagnostic only: the same maxima for the distortion displacement fields, each in its own K.
+    """The same maxima for the distortion displacement fields, each in its own K: the issue's criterion.
 
     :func:`dicvd.calib.undistort.distortion_displacement` of each model in its own camera's
-    ideal pixels. Not a physical measure: the fields are centred on different principal points,
-    so a principal-point error alone (0.2 px) shifts the corner displacements by ~0.1 px even
-    when both models map every pixel to the same ray, while an error in the focal length is
-    not seen at all.
+    ideal pixels (what the tests check at 0.1 px, see the test module's docstring). The fields
+    are centred on different principal points, so a principal-point error alone (0.2 px) shifts
+    the corner displacements by ~0.1 px even when both models map every pixel to the same ray
+    (cross-talk that makes it stricter), while an error in the focal length is not seen at all.
     """
     grid, d_true = distortion_displacement(cam.K, cam.dist, cal.image_size_px, step_px=step_px)
     _, d_est = distortion_displacement(cal.K, cal.dist, cal.image_size_px, step_px=step_px)

@@ -15,9 +15,10 @@ grid over the whole image to normalised coordinates with (K_est, dist_est) and w
 (K_true, dist_true), difference x f_true, in px. It is reported by the sweep and printed here,
 but it is *not* how the issue's "distortion model within 0.1 px" reads: the full model is
 dominated by K, which the issue bounds separately at 0.5 %. With 20 views at 1.5 grey levels of
-noise OpenCV's own standard deviations are ~0.13 px on (cx, cy) and ~0.09 px on f, and a
-principal point 0.2 px off moves every ray by 0.2 px, so the full model lands at 0.1-0.4 px
-(chessboard seed 4: 0.38 px with K off by 0.036 %, inside the hull as much as in the corners);
+noise OpenCV's own standard deviations were ~0.13 px on (cx, cy) and ~0.09 px on f (before the
+point refinement below; ~0.06 and ~0.05 px with it), and a principal point 0.2 px off moves every
+ray by 0.2 px, so the full model landed at 0.1-0.4 px (chessboard seed 4: 0.38 px with K off by
+0.036 %, inside the hull as much as in the corners; 0.05-0.17 px now);
 reading the issue that way would put a ~0.02 % tolerance on K, 25x tighter than its own. The
 issue's distortion criterion is therefore checked on the distortion model itself, the
 undistortion displacement field of each model in its own camera's pixels
@@ -25,21 +26,47 @@ undistortion displacement field of each model in its own camera's pixels
 the principal point (0.2 px off moves corner displacements by ~0.1 px), which makes it stricter,
 not looser.
 
-SWEEP, seeds 0-7, with the retaking plan (before it: whole-image field worst 0.137 px chessboard,
-0.130 px circles, 0.127 px stereo; 2-9 of 20 circle views lost). Worst over the 8 seeds:
+What limited it was the localisation of the points, not the plan or the measure's definition.
+The field error at the corners was mostly that principal-point cross-talk: chessboard seed 4 had
+(cx, cy) 0.20/0.03 px off and a field of 0.117 px, 0.043 px with the true principal point put in;
+so the cure is a better principal point, i.e. better points. Calibrating iid-noisy true points at the detector's per-view noise gave
+fields of 0.04-0.19 px (mean 0.11): noise, not bias, for the chessboard. Its corners were
+0.030-0.036 px RMS off the rendered truth (at 1.5 grey levels of noise on a 180-level contrast
+and a 1 px PSF, a decent machine-vision camera), because cornerSubPix's window is one square for
+the whole view, capped at 40 % of the *smallest* spacing: 2-8 px on the far, tilted and
+corner-compressed boards (5-25 px squares); SB's own corners were 0.18 px RMS off. Circle centres
+were 0.049 px RMS off, nearly all of it smooth per view (0.012 px left after a quadratic per
+view): the known perspective/distortion bias of blob centroids.
+
+Fix: fronto-parallel refinement of the points (Datta, Kim & Kanade 2009;
+:func:`dicvd.calib.targets.refine_points_fronto_parallel`, ``MonoParams.refine_passes=2``, the
+default): with the first calibration each view is resampled on the target plane, points are
+located there (cornerSubPix with a window of 0.6 square; circles: disc centroid, a circle being a
+circle there) and projected back with the same model. Corner error 0.030-0.036 -> 0.014-0.016 px
+RMS, circle centres 0.049 -> 0.010 px, OpenCV's std of (cx, cy) 0.13 -> ~0.06 px. On OpenCV's real
+stereo set it keeps the mono RMS (0.181 -> 0.182 px) and lowers the epipolar error a little
+(0.123 -> 0.120 px). The view plan, rendering, 20 views and the measure are unchanged.
+
+SWEEP, seeds 0-7, worst over the 8 seeds, the same measures as before (``field`` the issue's
+criterion at 0.1 px; ``full model`` reported only):
 
 ==========  ======  ================  ==========  ==========  ===========  ==========
 case        K err   field, whole img  full model  (in hull)   baseline     row error
 ==========  ======  ================  ==========  ==========  ===========  ==========
+before (no refinement, commit 72d7d07):
 chessboard  0.036%  0.117 px (3 > .1) 0.38 px     0.38 px     -            -
 circles     0.022%  0.092 px (0 > .1) 0.27 px     0.27 px     -            -
 stereo      0.022%  0.120 px (1 > .1) 0.31 px     0.29 px     0.013 %      0.012 px
+after (2 refinement passes):
+chessboard  0.012%  0.050 px (0 > .1) 0.13 px     0.13 px     -            -
+circles     0.011%  0.043 px (0 > .1) 0.12 px     0.10 px     -            -
+stereo      0.015%  0.063 px (0 > .1) 0.17 px     0.14 px     0.009 %      0.007 px
 ==========  ======  ================  ==========  ==========  ===========  ==========
 
-All corners of every camera reached on every seed (gaps < 50 px); no mono view lost. Still NOT
-ROBUST on every seed for the chessboard (seeds 1, 4, 5: 0.116, 0.117, 0.111 px) and the rig
-(seed 0: 0.120 px); the fixed seeds here pass. With the corners covered, what remains is the
-estimation noise of 20 views (the full model is as large inside the hull as in the corners).
+Every seed of every case passes, with a margin of 1.6x at the worst one; the fixed seeds here
+(``simcases.SEEDS``) are each case's worst seed of the sweep. All corners of every camera reached
+on every seed (gaps < 50 px); one circle view lost on circles seed 3 (not detected in 8 retakes),
+none on the others.
 """
 from __future__ import annotations
 
@@ -47,7 +74,8 @@ import cv2
 import numpy as np
 import pytest
 
-from dicvd.calib import coverage, detect_targets, epipolar_errors, quality_report, rectification_maps, remap_stack
+from dicvd.calib import (MonoParams, calibrate_mono_images, coverage, detect_targets, epipolar_errors, quality_report,
+                         rectification_maps, remap_stack)
 from tests.calib import simcases
 from tests.calib.simcases import field_errors, ray_errors
 
@@ -122,6 +150,31 @@ def test_detected_points_match_truth(sim_circles):
     assert np.median(np.concatenate(errs)) < 0.1
 
 
+def _point_errors(v, cal):
+    """Per-point distance (px) of the calibration's points to the rendered truth (either numbering)."""
+    errs = []
+    for name, pts in zip(cal.view_names, cal.image_points_px):
+        truth = v.points_px[int(name[3:])]
+        if np.abs(pts - truth).mean() > np.abs(pts[::-1] - truth).mean():
+            pts = pts[::-1]  # a 180-deg symmetric grid numbered from the other end
+        errs.append(np.linalg.norm(pts - truth, axis=1))
+    return np.concatenate(errs)
+
+
+@pytest.mark.parametrize("case", ["chessboard", "circles"])
+def test_refined_points_beat_the_detector(case, sim_chessboard, sim_circles):
+    """The fronto-parallel refinement (default) against the detector's own points, both vs the truth.
+
+    Measured: chessboard 0.030 -> 0.015 px RMS, circles 0.049 -> 0.010 px (the centroid bias gone).
+    """
+    v = sim_chessboard if case == "chessboard" else sim_circles
+    refined = _point_errors(v, simcases.calibrate_mono_views(v))
+    plain = _point_errors(v, calibrate_mono_images(list(v.images), v.target,
+                                                   MonoParams(exclude_outliers=True, refine_passes=0), names=v.names))
+    rms = lambda e: float(np.sqrt(np.mean(e ** 2)))  # noqa: E731
+    assert rms(refined) < 0.02 and rms(refined) < 0.6 * rms(plain), (rms(refined), rms(plain))
+
+
 @pytest.fixture(scope="module")
 def stereo_cal(sim_stereo):
     return simcases.calibrate_stereo_views(sim_stereo)
@@ -145,8 +198,8 @@ def test_stereo_with_distortion(sim_stereo, stereo_cal):
 
 
 def test_stereo_distortion_over_whole_image(sim_stereo, stereo_cal):
-    """Was xfail (the rig plan left the outer image corners 160-180 px from any point); passes with the
-    retaking plan at the fixed seed (0.080 px); the sweep's worst seed is 0.120 px (see SWEEP)."""
+    """Was xfail (the rig plan left the outer image corners 160-180 px from any point); the retaking
+    plan reached the corners, the point refinement made it hold on every seed (worst 0.063 px, SWEEP)."""
     sv, st = sim_stereo, stereo_cal
     for side, cam, cal in (("left", sv.rig.left, st.left), ("right", sv.rig.right, st.right)):
         assert field_errors(cam, cal)[0] < 0.1

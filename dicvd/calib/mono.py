@@ -60,9 +60,9 @@ class MonoParams:
         When the images are given: passes of fronto-parallel point refinement
         (:func:`dicvd.calib.targets.refine_points_fronto_parallel`, Datta et al. 2009), each
         followed by a new calibration; 0 keeps the detector's points (OpenCV's own procedure).
-        On rendered 4 mm-lens views it takes the corner error from 0.030-0.036 px to 0.016-0.017 px
-        RMS and halves the principal point's standard deviation; the second pass settles what the
-        first one changed.
+        On rendered 4 mm-lens views it takes the chessboard corner error from 0.030-0.036 px to
+        0.014-0.016 px RMS and circle centres from 0.049 to 0.010 px (no centroid bias), and halves
+        the principal point's standard deviation; the second pass settles what the first changed.
     max_iter, eps : termination of the Levenberg-Marquardt refinement.
     """
 

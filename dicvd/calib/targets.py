@@ -305,8 +305,9 @@ def detect_targets(images: Sequence[np.ndarray | str | Path], spec: TargetSpec, 
 # Fronto-parallel refinement (Datta, Kim & Kanade 2009, "Accurate camera calibration using iterative
 # refinement of control points"): with a first calibration, each view is resampled onto the target
 # plane (undistorted, perspective removed) and the points are located again there, where every
-# corner has the same square neighbourhood, then mapped back through the same model. 32 px per
-# square: on the rendered 4 mm-lens sets finer sampling gained < 10 % (48 px) at 2-3x the time.
+# corner has the same square neighbourhood, then mapped back through the same model. Sampling:
+# at least 32 px per square and 2x the widest square of the view (on the renders corner error
+# 0.019 px RMS at 1x, 0.015 px at 2x; the real set's RMS rose at 1x, not at 2x).
 _FP_SPACING_PX = 32
 _FP_OVERSAMPLE = 2.0
 # cornerSubPix half window as a fraction of that spacing: the neighbouring corners' crossing edges

@@ -74,7 +74,7 @@ import cv2
 import numpy as np
 import pytest
 
-from dicvd.calib import (MonoParams, calibrate_mono_images, coverage, detect_targets, epipolar_errors, quality_report,
+from dicvd.calib import (MonoParams, calibrate_mono_images, coverage, detect_targets, epipolar_errors,
                          rectification_maps, remap_stack)
 from tests.calib import simcases
 from tests.calib.simcases import field_errors, ray_errors

@@ -20,8 +20,12 @@ Why a larger default sampling threshold (60 px): the rotation comes from ~0.1 mm
 over a ~0.3 m footprint, so its error per sample is fixed; the rate error is that divided by
 the sample interval. 60 px (~35 mm of travel) keeps samples at 35-110 Hz at 10-40 km/h, far
 above the 1-2 Hz body modes, and :func:`windowed_rates` divides the chained rotation by a 50 ms
-window. On Belgian paving the 3D point errors (LK on sloped setts, left -> right and frame to
-frame) still leave ~0.5-1 deg/s per axis; the 0.3 deg/s target is met on exact 3D points only.
+window. On Belgian paving (ride gain 5, 20 km/h) the rate RMS is 0.24/0.14/0.13 deg/s
+(roll/pitch/yaw) on the 80 ms test clip but 0.27-0.39/0.31-0.41/0.09-0.17 on 160-240 ms clips
+of three seeds, and a pitch-rate bias of ~0.4 deg/s remains on flat asphalt at 20 km/h: the
+per-frame attitude error of the 3D points (~0.01 deg on paving, ~80 points on the sett tops;
+~0.004 deg on flat ground) over a 50 ms window. What is left is the depth error on the sloped
+sett tops (a translation window across a disparity gradient of ~0.05 px/px).
 
 Example
 -------

@@ -21,6 +21,8 @@ class CalibrateParams:
     exclude_outliers: bool = True
     refine_intrinsics: bool = False
     alpha: float = 0.0
+    #: passes of fronto-parallel point refinement (Datta et al. 2009); 0 is OpenCV's plain procedure
+    refine_passes: int = 2
 
 
 def _write_mount(ctx) -> dict:
@@ -53,7 +55,8 @@ def _sources(rig: dict) -> list[Path]:
     return out
 
 
-@stage("calibrate", version="3", params=CalibrateParams, sources=_sources, campaign_level=True,
+# v4: target points refined on the fronto-parallel view by default (refine_passes)
+@stage("calibrate", version="4", params=CalibrateParams, sources=_sources, campaign_level=True,
        spec_keys=("file", "calibration", "mount", "stereo_baseline_mm"))
 def calibrate(ctx) -> dict:
     """Calibration from target images, a calibration file, or the rig file's nominal K (in that order)."""
@@ -69,7 +72,8 @@ def calibrate(ctx) -> dict:
         from dicvd.calib.targets import TargetSpec
         target = TargetSpec.from_dict(cal["target"])
         mono = MonoParams(k3=p.k3, fix_aspect_ratio=p.fix_aspect_ratio, zero_tangent=p.zero_tangent,
-                          min_views=p.min_views, exclude_outliers=p.exclude_outliers)
+                          min_views=p.min_views, exclude_outliers=p.exclude_outliers,
+                          refine_passes=p.refine_passes)
         left = _images(cal["images"]["left"])
         if "right" in cal["images"]:
             result = calibrate_stereo_images(left, _images(cal["images"]["right"]), target, StereoParams(

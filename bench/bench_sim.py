@@ -32,8 +32,13 @@ import tempfile
 import time
 from pathlib import Path
 
-import cv2
-import numpy as np
+# One core: OpenBLAS's worker threads (the cosine-sum rasters are matrix products) would otherwise
+# spin on the other CPU after each product, and that spinning is counted in the process CPU time
+# (it showed as 80-120 ms "spikes" on the frames where new raster tiles came into view).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")  # (the simulator also limits its own products)
+
+import cv2  # noqa: E402
+import numpy as np  # noqa: E402
 
 from dicvd.sim import heightfield, textures
 from dicvd.sim.camera import Camera, Pose, StereoRig
@@ -41,15 +46,15 @@ from dicvd.sim.contact_patch import ContactState, Tyre, default_contact_camera, 
 from dicvd.sim.ground import Imaging, exposure_poses, render_ground, render_stereo
 
 
-def _cpu(fn, repeat: int = 5) -> float:
-    """Median process CPU time of fn() (the machine is shared, CPU time is the fair figure)."""
+def _cpu(fn, repeat: int = 10) -> float:
+    """Mean process CPU time of fn() over ``repeat`` calls (the machine is shared, CPU time is the
+    fair figure). The height-field cases move the camera 20 mm per call, so the mean includes the
+    frames on which new raster tiles come into view, as in a run."""
     fn()  # warm caches (ray grids, textures, raster tiles)
-    ts = []
+    t0 = time.process_time()
     for _ in range(repeat):
-        t0 = time.process_time()
         fn()
-        ts.append(time.process_time() - t0)
-    return float(np.median(ts))
+    return (time.process_time() - t0) / repeat
 
 
 def main() -> None:
@@ -126,7 +131,7 @@ def main() -> None:
                                                          imaging=Imaging(supersample=ss)), None))
 
     compile_report()
-    print("dicvd.sim: one 640x480 frame, CPU time on one core (cv2.setNumThreads(1)), median of 5")
+    print("dicvd.sim: one 640x480 frame, CPU time on one core (cv2.setNumThreads(1)), mean of 10 frames")
     print(f"  floor: plain cv2.remap of a frame           {1000 * floor:8.2f} ms")
     print(f"  naive per-ray python loop, full frame       {1000 * naive_full:8.0f} ms  (from a 32x24 crop)")
     print("  target: well under 100 ms per frame (a stereo pair is two frames)")

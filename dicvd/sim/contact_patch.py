@@ -34,6 +34,7 @@ from dicvd.sim import textures
 from dicvd.sim.camera import Camera, Pose
 from dicvd.sim.ground import Imaging, _finish, _vignette
 from dicvd.sim.textures import Texture
+from dicvd.sim._threads import single_blas_thread
 
 __all__ = [
     "Tyre",
@@ -222,6 +223,7 @@ class _Points:
         return self.c + self.t[m][:, None] * self.d[m]
 
 
+@single_blas_thread
 def render_contact_patch(camera: Camera, pose: Pose, state: ContactState | Sequence[ContactState],
                          tyre: Tyre = Tyre(), road_texture: Texture | None = None,
                          tread_texture: Texture | None = None, sidewall_texture: Texture | None = None, *,

@@ -11,6 +11,7 @@ from pathlib import Path
 import yaml
 
 from dicvd.sim.scenarios import write_scenario
+from dicvd.sim._threads import single_blas_thread
 
 # (run name in the demo, scenario, overrides): small enough to simulate in well under a minute.
 DEMO_RUNS = (
@@ -37,6 +38,7 @@ def _rebase(entry, prefix: str):
     return entry
 
 
+@single_blas_thread
 def write_demo_campaign(out_dir, seed: int = 0, progress=None) -> Path:
     """Simulate the demo campaign into ``out_dir``; returns its campaign.yaml.
 

@@ -34,6 +34,7 @@ from dicvd.errors import DicvdError
 from dicvd.sim.camera import Camera, Pose, StereoRig
 from dicvd.sim.heightfield import Flat, HeightField
 from dicvd.sim.textures import Texture, remap_points
+from dicvd.sim._threads import single_blas_thread
 
 __all__ = [
     "Imaging",
@@ -811,6 +812,7 @@ def _sample_pose(camera, pose, surface, texture, imaging, seed_depth=None, metho
     return rad
 
 
+@single_blas_thread
 def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
                   imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0,
                   method: str = METHODS[0]) -> GroundFrame:
@@ -871,6 +873,7 @@ def render_ground(camera: Camera, pose: Pose | Sequence[Pose], surface: HeightFi
     return GroundFrame(image, mid, depth_mid, d_mid)
 
 
+@single_blas_thread
 def render_stereo(rig: StereoRig, left_pose: Pose | Sequence[Pose], surface: HeightField, texture: Texture, *,
                   imaging: Imaging = Imaging(), gain: float = 1.0, seed: int = 0,
                   method: str = METHODS[0]) -> tuple[GroundFrame, GroundFrame]:

@@ -32,6 +32,7 @@ import numpy as np
 from scipy import signal
 
 from dicvd.errors import DicvdError
+from dicvd.sim._threads import one_blas_thread
 from dicvd.sim.textures import PavingLayout, brick_random
 
 __all__ = [
@@ -161,7 +162,34 @@ class CosineSum(HeightField):
             out[s:s + chunk] = np.cos(ph) @ self.amplitude_mm
         return out.reshape(shape)
 
+    #: height error (mm) allowed when a smooth sum is evaluated on a coarser grid and interpolated
+    RASTER_TOL_MM = 2e-4
+
+    def coarse_factor(self, step_mm: float, tol_mm: float = RASTER_TOL_MM, max_factor: int = 16) -> int:
+        """Largest c <= ``max_factor`` for which bilinear interpolation from a grid c x ``step_mm``
+        apart stays within ``tol_mm`` of the exact sum.
+
+        The bound is rigorous: bilinear interpolation errs by at most h^2 / 8 (|h_xx| + |h_yy|),
+        and |h_xx| + |h_yy| <= sum_i |a_i| (2 pi)^2 (n_i^2 + m_i^2). Why: a low-frequency base
+        profile (Belgian paving's ISO 8608 undulation below 1 cycle/m) rasterised at the setts'
+        0.5 mm would otherwise cost more than the paving itself.
+        """
+        curv = (2 * np.pi) ** 2 * float(np.sum(np.abs(self.amplitude_mm) * (self.n_cyc_mm ** 2 + self.m_cyc_mm ** 2)))
+        if curv <= 0:
+            return max_factor
+        c = int(np.floor(np.sqrt(8.0 * tol_mm / curv) / step_mm))
+        return int(np.clip(c, 1, max_factor))
+
     def raster(self, x0_mm: float, y0_mm: float, step_mm: float, nx: int, ny: int) -> np.ndarray:
+        c = self.coarse_factor(step_mm)
+        if c == 1:
+            return self._raster_exact(x0_mm, y0_mm, step_mm, nx, ny).astype(np.float32)
+        # exact on every c-th node, separable linear interpolation in between (two small matrix products)
+        ncx, ncy = (nx - 1) // c + 2, (ny - 1) // c + 2
+        g = self._raster_exact(x0_mm, y0_mm, c * step_mm, ncx, ncy)
+        return (_lerp_matrix(ny, c, ncy) @ g @ _lerp_matrix(nx, c, ncx).T).astype(np.float32)
+
+    def _raster_exact(self, x0_mm: float, y0_mm: float, step_mm: float, nx: int, ny: int) -> np.ndarray:
         # cos(a + b) = cos a cos b - sin a sin b turns the grid into two matrix products:
         # O((nx + ny) K) cosines instead of O(nx ny K).
         x = x0_mm + step_mm * np.arange(nx)
@@ -169,8 +197,19 @@ class CosineSum(HeightField):
         ax = 2 * np.pi * np.outer(x, self.n_cyc_mm) + self.phase_rad
         by = 2 * np.pi * np.outer(y, self.m_cyc_mm)
         amp = self.amplitude_mm
-        g = np.cos(by) @ (np.cos(ax) * amp).T - np.sin(by) @ (np.sin(ax) * amp).T
-        return g.astype(np.float32)
+        with one_blas_thread():
+            return np.cos(by) @ (np.cos(ax) * amp).T - np.sin(by) @ (np.sin(ax) * amp).T
+
+
+
+def _lerp_matrix(n: int, c: int, n_coarse: int) -> np.ndarray:
+    """(n, n_coarse) weights of linear interpolation from nodes every c samples onto every sample."""
+    i = np.arange(n)
+    k, frac = i // c, (i % c) / c
+    w = np.zeros((n, n_coarse))
+    w[i, k] = 1.0 - frac
+    w[i, k + 1] = frac
+    return w
 
 
 def flat(z_mm: float = 0.0) -> Flat:

@@ -58,6 +58,7 @@ import yaml
 from dicvd.errors import DicvdError
 from dicvd.sim import daqlog, motion as mo, sensors as se
 from dicvd.sim.camera import Camera, Pose, StereoRig
+from dicvd.sim._threads import single_blas_thread
 
 __all__ = [
     "RunParams",
@@ -914,6 +915,7 @@ def _prepare_out(out_dir: Path) -> Path:
     return tmp
 
 
+@single_blas_thread
 def write_scenario(name: str, out_dir: Path, seed: int = 0, overrides: dict | None = None,
                    progress: Progress | None = None) -> Path:
     """Write scenario ``name`` into ``out_dir``; returns the path of its campaign.yaml.

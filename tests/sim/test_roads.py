@@ -77,3 +77,18 @@ def test_roads_reproducible_from_seed():
 def test_bad_road_parameters(call, word):
     with pytest.raises(DicvdError, match=word):
         call()
+
+
+def test_smooth_sum_rastered_coarse_within_its_bound():
+    # Belgian paving's base undulation (< 1 cycle/m) is evaluated every few 0.5 mm cells and
+    # interpolated; the bound is rigorous, so the raster stays within RASTER_TOL_MM of the sum.
+    base = hf.belgian_paving(seed=3).base
+    c = base.coarse_factor(0.5)
+    assert c > 1
+    x0, y0, n = 5432.1, -777.7, 300
+    g = base.raster(x0, y0, 0.5, n, n - 37)
+    xx, yy = np.meshgrid(x0 + 0.5 * np.arange(n), y0 + 0.5 * np.arange(n - 37))
+    assert np.abs(g - base.height_mm(xx, yy)).max() < hf.CosineSum.RASTER_TOL_MM
+    # a rough ISO road at its own raster step is too curved for that: evaluated exactly
+    iso = hf.iso8608_road("C", seed=1)
+    assert iso.coarse_factor(iso.raster_mm) == 1

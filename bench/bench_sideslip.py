@@ -4,7 +4,7 @@ Each method runs on the same simulated clip (flat asphalt, 500 fps camera, slip 
 ways, timed in the same run:
 
 * ours (the split: ``track_run`` then ``estimate_from_tracks``, timed separately too): kept
-  tracks (planar 80, pose 120, stereo 200), FAST re-detection only in the empty bands new
+  tracks (planar 80, pose 120, stereo 400), FAST re-detection only in the empty bands new
   ground enters by, LK with a predicted initial flow on the full-resolution level alone
   (retried with 3 levels when the prediction misses), forward-backward check, variable-frequency
   sampling that skips frames the prediction says cannot reach the threshold; pose: direction

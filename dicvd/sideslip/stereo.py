@@ -12,7 +12,7 @@ so vx, vy, vz (m/s) and the roll/pitch/yaw rates (deg/s) in real-world units. A 
 to the 3D points gives the roll and pitch angles and the ride height (thesis 5.7).
 
 The Kabsch RANSAC is written by hand and vectorised: all hypotheses' SVDs in one batched
-``np.linalg.svd`` and all residuals in one ``einsum`` (~1 ms); no maintained library offers
+``np.linalg.svd`` and all residuals in one matrix product (~0.5 ms at 300 points); no maintained library offers
 this in numpy (OpenCV's ``estimateAffine3D`` fits a general affine map; Open3D's RANSAC
 registration works on feature-matched point clouds and is far slower).
 
@@ -20,12 +20,15 @@ Why a larger default sampling threshold (60 px): the rotation comes from ~0.1 mm
 over a ~0.3 m footprint, so its error per sample is fixed; the rate error is that divided by
 the sample interval. 60 px (~35 mm of travel) keeps samples at 35-110 Hz at 10-40 km/h, far
 above the 1-2 Hz body modes, and :func:`windowed_rates` divides the chained rotation by a 50 ms
-window. On Belgian paving (ride gain 5, 20 km/h) the rate RMS is 0.24/0.14/0.13 deg/s
-(roll/pitch/yaw) on the 80 ms test clip but 0.27-0.39/0.31-0.41/0.09-0.17 on 160-240 ms clips
-of three seeds, and a pitch-rate bias of ~0.4 deg/s remains on flat asphalt at 20 km/h: the
-per-frame attitude error of the 3D points (~0.01 deg on paving, ~80 points on the sett tops;
-~0.004 deg on flat ground) over a 50 ms window. What is left is the depth error on the sloped
-sett tops (a translation window across a disparity gradient of ~0.05 px/px).
+window. On Belgian paving (ride gain 5, 20 km/h; 400 features, ~175 3D inliers) the rate RMS is
+0.09/0.12/0.06 deg/s (roll/pitch/yaw) on the 80 ms test clip and 0.17-0.25/0.24-0.47/0.06-0.12
+on 240 ms clips of seeds 0-4 (pitch above 0.3 on seeds 0, 2, 3, 4: 0.32/0.32/0.31/0.47); flat
+asphalt at 20 km/h gives 0.11/0.42/0.17. With the true depth at the tracked points the same
+clips give 0.01-0.03/0.10-0.18/0.08-0.17 (measured): what is left in roll and pitch is the
+stereo depth error (~0.1 mm per point on the sett tops, mostly sensor noise: the setts have
+~1/5 of the asphalt's gradient energy), whose tilt over the footprint does not cancel from one
+sample to the next because the point set changes (points enter and leave along the direction
+of travel, hence pitch > roll).
 
 Example
 -------
@@ -82,8 +85,12 @@ class StereoParams:
     track, sampling : TrackParams, SamplingParams
         The tracking this method is meant for (:func:`estimate_stereo` tracks with them, left ->
         right matching included; :func:`~dicvd.sideslip.estimate.estimate_from_tracks` ignores them).
-        200 features (150 kept): on Belgian paving the 3D inlier residual is ~0.4 mm, and the
-        slip RMS went from 0.055-0.08 deg (100 features) to 0.034 deg (measured, ride_gain 5).
+        400 features (300 kept): the rates' error is the per-frame tilt of the 3D points' depth
+        errors (~0.1 mm each on Belgian paving, only ~55 % of the features get a 3D point on
+        the sett tops), which falls as 1/sqrt(N): on paving (ride gain 5, 20 km/h, 240 ms clips,
+        seeds 0-4) the worst roll/pitch rate RMS went from 0.40/0.64 deg/s (200 features, ~80
+        3D inliers) to 0.25/0.47 (~175 inliers). 100 -> 200 features took the slip RMS from
+        0.055-0.08 to 0.034 deg.
     """
 
     threshold_mm: float = 0.5
@@ -92,7 +99,7 @@ class StereoParams:
     min_inliers: int = 12
     rate_window_s: float = 0.05
     seed: int = 0
-    track: TrackParams = field(default_factory=lambda: TrackParams(max_features=200, min_features=150))
+    track: TrackParams = field(default_factory=lambda: TrackParams(max_features=400, min_features=300))
     sampling: SamplingParams = field(default_factory=lambda: SamplingParams(min_motion_px=60.0))
 
     def __post_init__(self) -> None:

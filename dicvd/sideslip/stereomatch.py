@@ -112,7 +112,8 @@ def overlap_box_px(geo: StereoGeometry, mount: Mount, shape: tuple, margin_px: f
 
 
 def match_stereo(left: np.ndarray, right: np.ndarray, pts_px: np.ndarray, depth_mm: np.ndarray,
-                 geo: StereoGeometry, params, err_ref: float | None = None) -> tuple[np.ndarray, np.ndarray, float]:
+                 geo: StereoGeometry, params, err_ref: float | None = None,
+                 near_guess: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:
     """3D points (N, 3, mm, left camera frame) of left-image features; ``(X, ok, err_ref)``.
 
     The right-image position predicted from ``depth_mm`` starts LK from left to right with the
@@ -142,15 +143,36 @@ def match_stereo(left: np.ndarray, right: np.ndarray, pts_px: np.ndarray, depth_
     step = np.round(pts) - pts
     p0 = (pts + step).astype(np.float32).reshape(-1, 1, 2)
     p1 = (guess.reshape(-1, 2) + step).astype(np.float32).reshape(-1, 1, 2)
-    pr, st, err = cv2.calcOpticalFlowPyrLK(left, right, p0, p1, winSize=(ws, ws), maxLevel=params.stereo_max_level,
-                                           criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    pr = pr.reshape(-1, 2).astype(np.float64) - step
-    ok = st.ravel() == 1
-    err = err.ravel()
+    pr = p1.reshape(-1, 2).copy()
+    st = np.zeros(n, np.uint8)
+    err = np.full(n, np.inf, np.float32)
+    full = np.ones(n, bool)
+    tol = params.stereo_level0_px
+    if near_guess is not None and tol > 0 and np.any(near_guess):
+        # a guess from the feature's own previous depth is within ~1 px: the full-resolution level
+        # alone (~1/3 of the cost of 3 levels); the matches that end further than tol from
+        # their guess, or fail, are redone with the pyramid
+        i = np.nonzero(near_guess)[0]
+        q, s0, e0 = cv2.calcOpticalFlowPyrLK(left, right, p0[i], p1[i].copy(), winSize=(ws, ws), maxLevel=0,
+                                             criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        q = q.reshape(-1, 2)
+        good = (s0.ravel() == 1) & (np.hypot(*(q - p1[i, 0]).T) <= tol)
+        j = i[good]
+        pr[j], st[j], err[j] = q[good], 1, e0.ravel()[good]
+        full[j] = False
+    if full.any():
+        i = np.nonzero(full)[0]
+        q, s1, e1 = cv2.calcOpticalFlowPyrLK(left, right, p0[i], p1[i].copy(), winSize=(ws, ws),
+                                             maxLevel=params.stereo_max_level, criteria=crit,
+                                             flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        pr[i], st[i], err[i] = q.reshape(-1, 2), s1.ravel(), e1.ravel()
+    pr = pr.astype(np.float64)
+    ok = st == 1
     if ok.sum() >= max(1, params.stereo_err_min_n) or (err_ref is None and ok.any()):
         err_ref = float(np.quantile(err[ok], params.stereo_err_quantile))
     if err_ref is not None:
         ok &= err <= min(params.max_lk_error, params.stereo_err_factor * err_ref)
+    pr -= step
     h, w = right.shape[:2]
     ok &= (pr[:, 0] >= 0) & (pr[:, 0] < w) & (pr[:, 1] >= 0) & (pr[:, 1] < h)
     if not ok.any():
@@ -191,7 +213,7 @@ def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     Q = np.asarray(Q, dtype=np.float64)
     cp = P.mean(axis=-2, keepdims=True)
     cq = Q.mean(axis=-2, keepdims=True)
-    H = np.einsum("...ni,...nj->...ij", P - cp, Q - cq)  # eq. 5.21
+    H = np.matmul(np.swapaxes(P - cp, -1, -2), Q - cq)  # eq. 5.21 (matmul: ~5x faster than einsum)
     U, _, Vt = np.linalg.svd(H)
     V = np.swapaxes(Vt, -1, -2)
     d = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))
@@ -201,7 +223,7 @@ def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     D[..., 1, 1] = 1.0
     D[..., 2, 2] = d
     R = V @ D @ np.swapaxes(U, -1, -2)  # eqs 5.23 / 5.24
-    t = cq[..., 0, :] - np.einsum("...ij,...j->...i", R, cp[..., 0, :])  # eq. 5.25
+    t = cq[..., 0, :] - np.matmul(R, cp[..., 0, :, None])[..., 0]  # eq. 5.25
     return R, t
 
 
@@ -219,11 +241,24 @@ def kabsch_ransac(P: np.ndarray, Q: np.ndarray, threshold_mm: float, n_hypothese
     if n < 3:
         return None, None, np.zeros(n, bool), np.nan
     rng = np.random.default_rng(0) if rng is None else rng
-    # 3 distinct indices per hypothesis: the first 3 of a random permutation of each row
-    idx = np.argpartition(rng.random((n_hypotheses, n)), 3, axis=1)[:, :3]
+    # 3 distinct indices per hypothesis, uniform: draw from n, n - 1, n - 2 and step over the
+    # ones taken (an argpartition of (h, n) random keys cost as much as the whole fit)
+    h = n_hypotheses
+    a = rng.integers(0, n, h)
+    b = rng.integers(0, n - 1, h)
+    b += b >= a
+    c = rng.integers(0, n - 2, h) if n > 3 else np.zeros(h, np.int64)
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    c += c >= lo
+    c += c >= hi
+    idx = np.column_stack([a, b, c])
     R, t = kabsch(P[idx], Q[idx])
-    res = np.linalg.norm(Q[None, :, :] - (np.einsum("hij,nj->hni", R, P) + t[:, None, :]), axis=2)
-    inl = res <= threshold_mm
+    # all hypotheses' predictions in one GEMM, component-major: pred[:, j, k] = (R_k P)_j
+    pred = (P @ R.transpose(2, 1, 0).reshape(3, -1)).reshape(n, 3, -1)
+    pred += t.T[None]
+    pred -= Q[:, :, None]
+    np.square(pred, out=pred)
+    inl = ((pred[:, 0] + pred[:, 1] + pred[:, 2]) <= threshold_mm ** 2).T
     best = int(np.argmax(inl.sum(axis=1)))
     inliers = inl[best]
     Rb, tb = R[best], t[best]

@@ -138,6 +138,11 @@ class TrackParams:
         LK window of the left -> right match (0: ``win_size_px``).
     stereo_max_level : int
         Pyramid levels of the left -> right LK (the disparity guess is within a few pixels).
+    stereo_level0_px : float
+        A tracked feature's left -> right match starts from its key-frame depth (within ~1 px)
+        on the full-resolution level alone; it is redone with ``stereo_max_level`` levels if it
+        fails or ends further than this from the guess (0: always the pyramid). Saves ~1/3 of
+        the stereo LK time.
     stereo_epipolar_max_px : float
         Left-right matches whose triangulated point reprojects further than this are rejected.
     stereo_err_factor, stereo_err_quantile, stereo_err_min_n : float, float, int
@@ -186,6 +191,7 @@ class TrackParams:
     stereo_err_quantile: float = 0.2
     stereo_err_min_n: int = 30
     stereo_carry_mm: float = 1.0
+    stereo_level0_px: float = 1.5
 
     def __post_init__(self) -> None:
         coerce_fields(self)
@@ -763,12 +769,12 @@ class KeyFrameTracker:
         nl = normalise_px(pts_px, self.geo.K1, self.geo.d1)
         return ground_depth_mm(np.column_stack([nl, np.ones(len(nl))]), self.mount, self._plane)
 
-    def _match(self, left, right, pts_px, depth_mm=None) -> np.ndarray:
+    def _match(self, left, right, pts_px, depth_mm=None, near_guess=None) -> np.ndarray:
         if len(pts_px) == 0:
             return np.zeros((0, 3))
         z = self._depth_guess(pts_px) if depth_mm is None else depth_mm
         X, _, self._stereo_err_ref = match_stereo(left, right, pts_px, z, self.geo, self.track_params,
-                                                  self._stereo_err_ref)
+                                                  self._stereo_err_ref, near_guess)
         return X
 
     def _key_xyz(self, image, right, carried: np.ndarray | None) -> None:
@@ -929,7 +935,7 @@ class KeyFrameTracker:
                 X0 = self._match(self.tracker.key_image, self.key_right, sub.pts0)
             # depth guess in the current frame: the point's key-frame depth (moves by vz dt only)
             z = np.where(np.isfinite(X0[:, 2]), X0[:, 2], self._depth_guess(sub.pts1))
-            X1 = self._match(image, right, sub.pts1, z)
+            X1 = self._match(image, right, sub.pts1, z, np.isfinite(X0[:, 2]))
             sub = TrackResult(sub.pts0, sub.pts1, sub.index, sub.tracker, sub.n_key, sub.feature, X0, X1)
             self._update_plane(X1)
             carry = self._rigid_consistent(X0, X1)

@@ -128,11 +128,11 @@ def test_rough_planar_and_pose_at_equal_sampling(rough_clip):
     assert e["planar"]["slip_rms_deg"] <= 0.05 and e["pose"]["slip_rms_deg"] <= 0.05, e
 
 
-@pytest.mark.xfail(reason="met on this clip (roll/pitch/yaw 0.24/0.14/0.13 deg/s against the body rate over each "
-                          ">= 50 ms rate window) but not on longer clips of other seeds (0.27-0.39/0.31-0.41/"
-                          "0.09-0.17 deg/s, 160-240 ms, seeds 0-2): the per-frame attitude error of the 3D points "
-                          "(~0.01 deg, depth error on the sloped sett tops) over 50 ms; so not claimed yet",
-                   strict=False)
+@pytest.mark.xfail(reason="met on this clip (roll/pitch/yaw 0.09/0.12/0.06 deg/s against the body rate over each "
+                          ">= 50 ms rate window) but not robustly on longer clips (240 ms, seeds 0-4: roll 0.17-0.25, "
+                          "pitch 0.24-0.47, yaw 0.06-0.12 deg/s; pitch > 0.3 on 4 of 5 seeds): the per-frame tilt of "
+                          "the stereo depth errors (~0.1 mm per point on the sett tops) with ~175 3D points; so not "
+                          "claimed yet", strict=False)
 def test_rough_stereo_rates(rough_clip):
     c = rough_clip
     e = scenes.errors(c, estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount))
@@ -149,9 +149,9 @@ def test_pose_5_km_h_500_fps():
 
 def test_stereo_rates_flat():
     # Flat ground, 40 frames (80 ms) at 20 km/h: a regression guard at what is reached now
-    # (0.17/0.49/0.16 deg/s roll/pitch/yaw against the body rate over each rate window,
-    # scenes.errors; was 0.19/1.49/0.06 before the whole-pixel stereo template); the 0.3 deg/s
-    # target is not met yet (a ~0.4 deg/s pitch bias at 20 km/h).
+    # (0.11/0.42/0.17 deg/s roll/pitch/yaw against the body rate over each rate window,
+    # scenes.errors, 400 features; 0.17/0.49/0.16 with 200; 0.19/1.49/0.06 before the
+    # whole-pixel stereo template); the 0.3 deg/s target is not met yet in pitch.
     c = scenes.clip(20, 5.0, 40, fps=FPS[20], stereo=True)
     e = scenes.errors(c, estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount))
     for k in ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"):

@@ -20,15 +20,18 @@ Why a larger default sampling threshold (60 px): the rotation comes from ~0.1 mm
 over a ~0.3 m footprint, so its error per sample is fixed; the rate error is that divided by
 the sample interval. 60 px (~35 mm of travel) keeps samples at 35-110 Hz at 10-40 km/h, far
 above the 1-2 Hz body modes, and :func:`windowed_rates` divides the chained rotation by a 50 ms
-window. On Belgian paving (ride gain 5, 20 km/h; 400 features, ~175 3D inliers) the rate RMS is
-0.09/0.12/0.06 deg/s (roll/pitch/yaw) on the 80 ms test clip and 0.17-0.25/0.24-0.47/0.06-0.12
-on 240 ms clips of seeds 0-4 (pitch above 0.3 on seeds 0, 2, 3, 4: 0.32/0.32/0.31/0.47); flat
-asphalt at 20 km/h gives 0.11/0.42/0.17. With the true depth at the tracked points the same
-clips give 0.01-0.03/0.10-0.18/0.08-0.17 (measured): what is left in roll and pitch is the
-stereo depth error (~0.1 mm per point on the sett tops, mostly sensor noise: the setts have
-~1/5 of the asphalt's gradient energy), whose tilt over the footprint does not cancel from one
-sample to the next because the point set changes (points enter and leave along the direction
-of travel, hence pitch > roll).
+window. On Belgian paving (ride gain 5, 20 km/h; 400 features, ~175 3D inliers, Cauchy-weighted
+refit) the rate RMS is 0.13/0.08/0.01 deg/s (roll/pitch/yaw) on the 80 ms test clip and
+0.14-0.23/0.22-0.52/0.05-0.11 on 240 ms clips of seeds 0-6 (pitch above 0.3 on seeds 2-5:
+0.31/0.38/0.39/0.52); flat asphalt at 20 km/h gives 0.08/0.41/0.17. With the true depth at the
+tracked points the same clips give 0.01-0.03/0.10-0.18/0.08-0.17 (measured), and iid depth noise
+of 0.08 mm per point and frame on the true points reproduces the measured errors: what is left
+in roll and pitch is the stereo depth noise (~0.1 mm per point on the sett tops, mostly sensor
+noise: the setts have ~1/5 of the asphalt's gradient energy) over ~175 points. It does not
+cancel from one sample to the next because the point set changes (points enter and leave along
+the direction of travel, hence pitch > roll); more points help as 1/sqrt(N) but cost
+tracking time (500 features, FAST threshold 12: ~210 3D inliers, worst pitch 0.36 on seeds 0-4
+before the weighted refit, but 150-190 fps at 40 km/h).
 
 Example
 -------
@@ -77,6 +80,11 @@ class StereoParams:
     refine_iters : int
         Least-squares refits to all inliers after RANSAC (inliers re-taken each time).
     min_inliers : int
+    robust_mm : float
+        Scale of the Cauchy weights ``1 / (1 + (r / robust_mm)^2)`` of three reweighted refits
+        to the inliers (0: plain least squares). 0.2 mm: on Belgian paving (8 clips, seeds
+        0-6) the roll/pitch/yaw rate RMS over the clips went from 0.19/0.36/0.10 to
+        0.19/0.33/0.08 deg/s, the worst pitch from 0.63 to 0.52 (measured against truth).
     rate_window_s : float
         Rates are the rotation over a window of this length around each sample
         (:func:`windowed_rates`, which records the window in ``rate_t0_s``/``rate_t1_s``); 0 gives
@@ -97,6 +105,7 @@ class StereoParams:
     n_hypotheses: int = 128
     refine_iters: int = 2
     min_inliers: int = 12
+    robust_mm: float = 0.2
     rate_window_s: float = 0.05
     seed: int = 0
     track: TrackParams = field(default_factory=lambda: TrackParams(max_features=400, min_features=300))
@@ -147,6 +156,12 @@ def stereo_sample(P0: np.ndarray, P1: np.ndarray, t0_s: float, t1_s: float, moun
     inl[vidx[inl_v]] = True
     if R is None or k < p.min_inliers:
         return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers} (3D RANSAC)", n, k), inl
+    if p.robust_mm > 0:
+        # the depth errors have heavy tails (p90 / median ~3): Cauchy-weighted refits (IRLS)
+        A, B = P0[inl], P1[inl]
+        for _ in range(3):
+            r = np.linalg.norm(B - (A @ R.T + t), axis=1)
+            R, t = kabsch(A, B, 1.0 / (1.0 + (r / p.robust_mm) ** 2))
     dt = t1_s - t0_s
     c1_mm = -R.T @ t  # camera 1 centre in camera 0 coordinates
     rvec, _ = cv2.Rodrigues(R.T)

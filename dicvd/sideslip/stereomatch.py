@@ -196,11 +196,12 @@ def match_stereo(left: np.ndarray, right: np.ndarray, pts_px: np.ndarray, depth_
 # ---------------------------------------------------------------------------------------------
 # Arun / Kabsch
 # ---------------------------------------------------------------------------------------------
-def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def kabsch(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Least-squares rigid motion ``Q ~ R P + t`` (Arun et al. 1987; thesis eqs 5.20-5.25).
 
     Batched: ``P``, ``Q`` of shape (..., N, 3) give ``R`` (..., 3, 3) and ``t`` (..., 3).
-    A reflection (det < 0) is turned into the nearest rotation (eq. 5.24).
+    A reflection (det < 0) is turned into the nearest rotation (eq. 5.24). ``w`` (..., N):
+    optional point weights (weighted centroids and cross-covariance).
 
     Examples
     --------
@@ -211,9 +212,15 @@ def kabsch(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """
     P = np.asarray(P, dtype=np.float64)
     Q = np.asarray(Q, dtype=np.float64)
-    cp = P.mean(axis=-2, keepdims=True)
-    cq = Q.mean(axis=-2, keepdims=True)
-    H = np.matmul(np.swapaxes(P - cp, -1, -2), Q - cq)  # eq. 5.21 (matmul: ~5x faster than einsum)
+    if w is None:
+        cp = P.mean(axis=-2, keepdims=True)
+        cq = Q.mean(axis=-2, keepdims=True)
+        H = np.matmul(np.swapaxes(P - cp, -1, -2), Q - cq)  # eq. 5.21 (matmul: ~5x faster than einsum)
+    else:
+        w = np.asarray(w, dtype=np.float64)[..., :, None] / np.sum(w, axis=-1)[..., None, None]
+        cp = np.sum(w * P, axis=-2, keepdims=True)
+        cq = np.sum(w * Q, axis=-2, keepdims=True)
+        H = np.matmul(np.swapaxes(w * (P - cp), -1, -2), Q - cq)
     U, _, Vt = np.linalg.svd(H)
     V = np.swapaxes(Vt, -1, -2)
     d = np.sign(np.linalg.det(V @ np.swapaxes(U, -1, -2)))

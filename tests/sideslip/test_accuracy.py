@@ -128,11 +128,10 @@ def test_rough_planar_and_pose_at_equal_sampling(rough_clip):
     assert e["planar"]["slip_rms_deg"] <= 0.05 and e["pose"]["slip_rms_deg"] <= 0.05, e
 
 
-@pytest.mark.xfail(reason="met on this clip (roll/pitch/yaw 0.09/0.12/0.06 deg/s against the body rate over each "
-                          ">= 50 ms rate window) but not robustly on longer clips (240 ms, seeds 0-4: roll 0.17-0.25, "
-                          "pitch 0.24-0.47, yaw 0.06-0.12 deg/s; pitch > 0.3 on 4 of 5 seeds): the per-frame tilt of "
-                          "the stereo depth errors (~0.1 mm per point on the sett tops) with ~175 3D points; so not "
-                          "claimed yet", strict=False)
+@pytest.mark.xfail(reason="met on this clip (roll/pitch/yaw 0.13/0.08/0.01 deg/s against the body rate over each "
+                          ">= 50 ms rate window) but not robustly on longer clips (240 ms, seeds 0-6: roll 0.14-0.23, "
+                          "pitch 0.22-0.52, yaw 0.05-0.11 deg/s; pitch > 0.3 on seeds 2-5): the stereo depth noise "
+                          "(~0.1 mm per point on the sett tops) over ~175 3D points; so not claimed yet", strict=False)
 def test_rough_stereo_rates(rough_clip):
     c = rough_clip
     e = scenes.errors(c, estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount))
@@ -149,7 +148,7 @@ def test_pose_5_km_h_500_fps():
 
 def test_stereo_rates_flat():
     # Flat ground, 40 frames (80 ms) at 20 km/h: a regression guard at what is reached now
-    # (0.11/0.42/0.17 deg/s roll/pitch/yaw against the body rate over each rate window,
+    # (0.08/0.41/0.17 deg/s roll/pitch/yaw against the body rate over each rate window,
     # scenes.errors, 400 features; 0.17/0.49/0.16 with 200; 0.19/1.49/0.06 before the
     # whole-pixel stereo template); the 0.3 deg/s target is not met yet in pitch.
     c = scenes.clip(20, 5.0, 40, fps=FPS[20], stereo=True)

@@ -224,3 +224,50 @@ def compile_kernels() -> float:
     first_hit(g, cm, m1, m2, one * 0, one * 0, one, one * 1, one * 2, np.float32(4), np.float32(4),
               np.float32(1.5), 100, t, st)
     return time.perf_counter() - t0
+
+
+# ---- contact patch: nearest of road plane, tread cylinder and sidewall discs per ray ----
+
+@_jit
+def contact_hits(d, cx, cy, cz, R, half, t_out, label_out):
+    """Nearest hit of every ray c + t d (d: (H, W, 3) float64 world directions) with the road
+    z = 0, the tread cylinder x^2 + (z - R)^2 = R^2 (|y| <= half) and the sidewall discs
+    y = +-half; label 0 road, 1 tread, 2 sidewall, 3 nothing (t = inf).
+
+    The per-ray form of the numpy tests it replaced (same float64 arithmetic, same tie order:
+    road over tread over sidewall), in one pass instead of a dozen full-frame temporaries.
+    """
+    H, W = d.shape[0], d.shape[1]
+    c_cyl = cx * cx + (cz - R) ** 2 - R * R
+    for r in range(H):
+        for k in range(W):
+            dx = d[r, k, 0]
+            dy = d[r, k, 1]
+            dz = d[r, k, 2]
+            t_road = -cz / dz if dz < 0 else np.inf
+            a = dx * dx + dz * dz
+            b = 2.0 * (cx * dx + (cz - R) * dz)
+            disc = b * b - 4.0 * a * c_cyl
+            t_cyl = np.inf
+            if disc >= 0 and a > 0:
+                tc = (-b - np.sqrt(disc)) / (2.0 * a)
+                if tc > 0 and abs(cy + tc * dy) <= half:
+                    t_cyl = tc
+            t_side = np.inf
+            if dy != 0:
+                for ys in (-half, half):
+                    ts = (ys - cy) / dy
+                    xs = cx + ts * dx
+                    zs = cz + ts * dz
+                    if ts > 0 and xs * xs + (zs - R) ** 2 <= R * R and ts < t_side:
+                        t_side = ts
+            t = min(min(t_road, t_cyl), t_side)
+            t_out[r, k] = t
+            if not np.isfinite(t):
+                label_out[r, k] = 3
+            elif t == t_road:
+                label_out[r, k] = 0
+            elif t == t_cyl:
+                label_out[r, k] = 1
+            else:
+                label_out[r, k] = 2

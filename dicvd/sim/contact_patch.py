@@ -138,37 +138,16 @@ def _default_sidewall(seed: int) -> Texture:
 
 
 def _hits(camera: Camera, pose: Pose, tyre: Tyre, R: float, supersample: int, rays_cam=None):
-    """Per-ray nearest hit: (t, label, world rays) -- hand-written ray-cylinder/disc/plane tests."""
+    """Per-ray nearest hit: (t, label, world rays) -- ray-cylinder/disc/plane tests in closed
+    form (:func:`dicvd.sim._kernels.contact_hits`, compiled on first use, cached on disk)."""
+    from dicvd.sim import _kernels
+
     rays = camera.ray_grid(supersample) if rays_cam is None else rays_cam
-    d = rays.astype(np.float64) @ pose.R_world_cam.T
-    dx, dy, dz = d[..., 0], d[..., 1], d[..., 2]
-    cx, cy, cz = pose.t_world_mm
-    half = tyre.width_mm / 2
-    inf = np.inf
-    # road z = 0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t_road = np.where(dz < 0, -cz / dz, inf)
-        # tread: x^2 + (z - R)^2 = R^2, |y| <= half
-        a = dx * dx + dz * dz
-        b = 2 * (cx * dx + (cz - R) * dz)
-        c = cx * cx + (cz - R) ** 2 - R * R
-        disc = b * b - 4 * a * c
-        t_cyl = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
-        y_cyl = cy + t_cyl * dy
-        t_cyl = np.where((disc >= 0) & (t_cyl > 0) & (np.abs(y_cyl) <= half), t_cyl, inf)
-        # sidewalls y = +-half inside the circle
-        t_side = np.full(dx.shape, inf)
-        for ys in (-half, half):
-            t_s = (ys - cy) / dy
-            xs, zs = cx + t_s * dx, cz + t_s * dz
-            ok = (t_s > 0) & (xs * xs + (zs - R) ** 2 <= R * R)
-            t_side = np.where(ok & (t_s < t_side), t_s, t_side)
-    t = np.minimum(np.minimum(t_road, t_cyl), t_side)
-    label = np.full(t.shape, BACKGROUND, np.uint8)
-    label[t == t_side] = SIDEWALL
-    label[t == t_cyl] = TREAD
-    label[(t == t_road) & np.isfinite(t_road)] = ROAD
-    label[~np.isfinite(t)] = BACKGROUND
+    d = np.ascontiguousarray(rays.astype(np.float64) @ pose.R_world_cam.T)
+    cx, cy, cz = (float(v) for v in pose.t_world_mm)
+    t = np.empty(d.shape[:2], np.float64)
+    label = np.empty(d.shape[:2], np.uint8)
+    _kernels.contact_hits(d, cx, cy, cz, float(R), float(tyre.width_mm) / 2, t, label)
     return t, label, d
 
 

@@ -15,10 +15,12 @@ Target: well under 0.1 s per frame on one core. Last, the cost of writing the de
 campaign (:func:`dicvd.sim.demo.write_demo_campaign` into a temporary folder; target under a
 minute; ``--no-demo`` skips it).
 
-Figures (ms per frame, ss=1, on a shared 2-CPU machine under a load average of ~3, so +-20 %):
-plane 18; ISO 8608 C 59 (fixed_pt 46, march 247); sinusoid 65 (52, 186); Belgian paving 69
-(fixed_pt 109, march 200); stereo pair ISO C 88; kernels compile 2.2 s cold, 0.2 s from the
-cache; demo campaign 23 s wall.
+Figures (ms per frame, ss=1, mean of 10 frames, one core; five runs on a shared 2-CPU VM whose
+speed varied by up to 1.5x between runs, load 0.4-2.2): plane 17-30; ISO 8608 C 41-68 (march
+172-266); sinusoid 40-60 (132-184); Belgian paving 70-102 (march 184-292; 65-72 in a quiet
+isolated run: 40 ms kernel, 18 ms textures, 5 ms shading, 4 ms noise, raster tiles ~20 ms on
+one frame in six); stereo pair ISO C 82-121; contact patch 67-82 after the compiled hit test
+(64-105 before); kernels compile 1.6-2.2 s cold, 0.14 s from the cache; demo campaign 16-22 s wall.
 
 Run: .venv/bin/python bench/bench_sim.py
 """

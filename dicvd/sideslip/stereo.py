@@ -33,6 +33,20 @@ the direction of travel, hence pitch > roll); more points help as 1/sqrt(N) but 
 tracking time (500 features, FAST threshold 12: ~210 3D inliers, worst pitch 0.36 on seeds 0-4
 before the weighted refit, but 150-190 fps at 40 km/h).
 
+The flat-ground pitch error (0.41 deg/s on the test clip, seed 0) is not a bias: over seeds 0-5
+it is +0.40/+0.13/-0.34/+0.19/0.00/+0.05 deg/s (mean over the 80 ms clip; 40 km/h: -0.10..+0.46).
+It is mostly the simulator's aliasing: the clips point-sample the texture (``Imaging``
+``supersample=1``), which leaves each left -> right match a deterministic depth error that
+depends on the texture under the feature and on where the pixel grid samples it (0.045 of the
+0.053 mm per point without sensor noise, 0.026 mm at supersample 4; no fixed pattern across the
+image, no dependence on the matching path); it changes as the feature moves (correlation 0.28
+between a feature's errors 4 frames apart), so it does not cancel in the chained rotations. At
+supersample 2 the same clips give pitch 0.03-0.17 deg/s at 20 km/h and 0.04-0.12 at 40 km/h
+(seeds 0-3). The yaw bias (-0.05..-0.17 deg/s at 20 km/h, -0.41..-0.45 at 40 km/h at supersample
+2) is not from the stereo match: it stays with the true 3D points at the tracked pixels, and the
+frame-to-frame tracks themselves carry a rotation about the optical axis of ~-1.5e-5 rad per
+sample against truth.
+
 Example
 -------
 >>> rng = np.random.default_rng(0)

@@ -150,7 +150,9 @@ def test_stereo_rates_flat():
     # Flat ground, 40 frames (80 ms) at 20 km/h: a regression guard at what is reached now
     # (0.08/0.41/0.17 deg/s roll/pitch/yaw against the body rate over each rate window,
     # scenes.errors, 400 features; 0.17/0.49/0.16 with 200; 0.19/1.49/0.06 before the
-    # whole-pixel stereo template); the 0.3 deg/s target is not met yet in pitch.
+    # whole-pixel stereo template); the 0.3 deg/s target is not met yet in pitch. The pitch error
+    # changes sign with the seed (+0.40..-0.34 over seeds 0-5): the renderer's aliasing at
+    # supersample 1 (dicvd.sideslip.stereo docstring), 0.03-0.17 at supersample 2.
     c = scenes.clip(20, 5.0, 40, fps=FPS[20], stereo=True)
     e = scenes.errors(c, estimate_stereo(c.frames, c.right, c.t_s, c.rig, c.mount))
     for k in ("roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"):

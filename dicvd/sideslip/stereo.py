@@ -45,7 +45,10 @@ supersample 2 the same clips give pitch 0.03-0.17 deg/s at 20 km/h and 0.04-0.12
 (seeds 0-3). The yaw bias (-0.05..-0.17 deg/s at 20 km/h, -0.41..-0.45 at 40 km/h at supersample
 2) is not from the stereo match: it stays with the true 3D points at the tracked pixels, and the
 frame-to-frame tracks themselves carry a rotation about the optical axis of ~-1.5e-5 rad per
-sample against truth.
+sample against truth, and its sign follows the slip's (+0.11..+0.13 deg/s at -5 deg slip, ~0 at
+0). Putting the LK template of ``track.lk_track`` on whole pixels (as ``match_stereo`` does) took
+it to -0.04..0.00 on flat asphalt but raised it on Belgian paving (0.01-0.05 -> 0.04-0.15, seeds
+0-3), so it is not done.
 
 Example
 -------

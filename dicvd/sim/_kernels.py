@@ -96,6 +96,17 @@ def _first_root(A, B, C, L):
 
 
 @_jit_inline
+def _block_bound(m, shift, size, i, j, u, v, ox, oy, idu, idv, zc, iv):
+    """For the max-pyramid block (of ``size`` cells, ``m`` its maxima) holding cell (i, j):
+    (ray parameter from (u, v) to the block's exit edge, ray parameter where the ray comes
+    down to the block's max)."""
+    bi = i >> shift
+    bj = j >> shift
+    s = min(((bi + ox) * size - u) * idu, ((bj + oy) * size - v) * idv)
+    return s, (zc - m[bj, bi]) * iv
+
+
+@_jit_inline
 def _walk(grid, cm, m1, m2, du, dv, iv, t, tb, u0, v0, zc, max_steps):
     """One ray's first crossing from ``t`` (it is above the surface before); (t, status, steps)."""
     ny, nx = grid.shape
@@ -119,10 +130,7 @@ def _walk(grid, cm, m1, m2, du, dv, iv, t, tb, u0, v0, zc, max_steps):
         i = np.int64(u)
         j = np.int64(v)
         # level 2: leave the block, or come down to its bound (the ray is above it until there)
-        i2 = i >> PYR_SHIFT2
-        j2 = j >> PYR_SHIFT2
-        s = min(((i2 + ox) * S2 - u) * idu, ((j2 + oy) * S2 - v) * idv)
-        tm = (zc - m2[j2, i2]) * iv
+        s, tm = _block_bound(m2, PYR_SHIFT2, S2, i, j, u, v, ox, oy, idu, idv, zc, iv)
         if tm >= t + s:
             t += s + _EDGE_EPS
             continue
@@ -133,10 +141,7 @@ def _walk(grid, cm, m1, m2, du, dv, iv, t, tb, u0, v0, zc, max_steps):
             i = np.int64(u)
             j = np.int64(v)
         # level 1
-        i1 = i >> PYR_SHIFT1
-        j1 = j >> PYR_SHIFT1
-        s = min(((i1 + ox) * S1 - u) * idu, ((j1 + oy) * S1 - v) * idv)
-        tm = (zc - m1[j1, i1]) * iv
+        s, tm = _block_bound(m1, PYR_SHIFT1, S1, i, j, u, v, ox, oy, idu, idv, zc, iv)
         if tm >= t + s:
             t += s + _EDGE_EPS
             continue

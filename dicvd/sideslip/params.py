@@ -48,6 +48,19 @@ def _default_of(f: dataclasses.Field):
     return None
 
 
+def _as_number(value, where: str, what: str):
+    """``value`` as an int or float (a numeric string is parsed); never a bool."""
+    v = value
+    if isinstance(v, str):
+        try:
+            v = float(v.strip())
+        except ValueError:
+            raise DicvdError(f"{where}: expected {what}, got {value!r}") from None
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise DicvdError(f"{where}: expected {what}, got {value!r}")
+    return v
+
+
 def _coerce(where: str, value, default):
     if default is None:
         return value
@@ -60,27 +73,12 @@ def _coerce(where: str, value, default):
             return value.strip().lower() in _TRUE
         raise DicvdError(f"{where}: expected true or false, got {value!r}")
     if isinstance(default, int):
-        v = value
-        if isinstance(v, str):
-            try:
-                v = float(v.strip())
-            except ValueError:
-                raise DicvdError(f"{where}: expected an integer, got {value!r}") from None
-        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise DicvdError(f"{where}: expected an integer, got {value!r}")
+        v = _as_number(value, where, "an integer")
         if not np.isfinite(v) or float(v) != int(v):
             raise DicvdError(f"{where}: expected an integer, got {value!r}")
         return int(v)
     if isinstance(default, float):
-        v = value
-        if isinstance(v, str):
-            try:
-                v = float(v.strip())
-            except ValueError:
-                raise DicvdError(f"{where}: expected a number, got {value!r}") from None
-        if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
-            raise DicvdError(f"{where}: expected a number, got {value!r}")
-        return float(v)
+        return float(_as_number(value, where, "a number"))
     if isinstance(default, str):
         if not isinstance(value, str):
             raise DicvdError(f"{where}: expected a string, got {value!r}")

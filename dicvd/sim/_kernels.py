@@ -129,28 +129,25 @@ def _walk(grid, cm, m1, m2, du, dv, iv, t, tb, u0, v0, zc, max_steps):
             return t, 1, n
         i = np.int64(u)
         j = np.int64(v)
-        # level 2: leave the block, or come down to its bound (the ray is above it until there)
-        s, tm = _block_bound(m2, PYR_SHIFT2, S2, i, j, u, v, ox, oy, idu, idv, zc, iv)
-        if tm >= t + s:
-            t += s + _EDGE_EPS
+        # levels 2 then 1: leave the block, or come down to its bound (the ray is above it until there)
+        left = False
+        for level in range(2):
+            if level == 0:
+                s, tm = _block_bound(m2, PYR_SHIFT2, S2, i, j, u, v, ox, oy, idu, idv, zc, iv)
+            else:
+                s, tm = _block_bound(m1, PYR_SHIFT1, S1, i, j, u, v, ox, oy, idu, idv, zc, iv)
+            if tm >= t + s:
+                t += s + _EDGE_EPS
+                left = True
+                break
+            if tm > t:
+                t = tm
+                u = u0 + t * du
+                v = v0 + t * dv
+                i = np.int64(u)
+                j = np.int64(v)
+        if left:
             continue
-        if tm > t:
-            t = tm
-            u = u0 + t * du
-            v = v0 + t * dv
-            i = np.int64(u)
-            j = np.int64(v)
-        # level 1
-        s, tm = _block_bound(m1, PYR_SHIFT1, S1, i, j, u, v, ox, oy, idu, idv, zc, iv)
-        if tm >= t + s:
-            t += s + _EDGE_EPS
-            continue
-        if tm > t:
-            t = tm
-            u = u0 + t * du
-            v = v0 + t * dv
-            i = np.int64(u)
-            j = np.int64(v)
         # the cell
         fi = np.float64(i)
         fj = np.float64(j)

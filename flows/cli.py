@@ -70,13 +70,26 @@ def _print_states(states: dict, indent=""):
 
 
 class _Group(click.Group):
-    """Turns DicvdError into one line on stderr and exit code 2."""
+    """Turns DicvdError, and a full (or read-only) disk, into one line on stderr and exit code 2."""
 
     def invoke(self, ctx):
         try:
             return super().invoke(ctx)
         except DicvdError as e:
             click.echo(f"dicvd: error: {e}", err=True)
+            ctx.exit(2)
+        except OSError as e:
+            # a stage write converts this itself (naming the stage); this catches the writes
+            # around the stages: the campaign spec, Prefect's results and database under the store
+            from storage.store import _disk_error, _free
+            err = _disk_error(e)
+            if err is None:
+                raise
+            root = Path((ctx.obj or {}).get("store") or os.environ.get("DICVD_STORE") or "./dicvd-store")
+            click.echo(f"dicvd: error: {err.strerror or err} writing "
+                       f"{err.filename or 'to the store'} (store {root.resolve()}, {_free(root)} free); "
+                       f"the stages already published are kept -- free space there or choose another "
+                       f"store (--store / DICVD_STORE)", err=True)
             ctx.exit(2)
 
 
@@ -195,12 +208,94 @@ def ls_cmd(obj, campaign, run):
         spec = store.load_spec(campaign)
     except DicvdError:
         pass
+    damaged, legacy = [], []
     for r in runs:
         for s in store.stages(campaign, r):
-            cache = _cache_state(store, spec, campaign, r, s)
+            status = s.status
+            if status == "complete":   # sizes of every file, digests of the files changed since
+                chk = store.check_stage(campaign, r, s.stage, manifest=s.manifest)
+                if not chk.ok:
+                    status = "damaged"
+                    damaged.append((r, s.stage, chk))
+                elif chk.method == "legacy":
+                    legacy.append(f"{r}/{s.stage}")
+            cache = _cache_state(store, spec, campaign, r, s) if status != "damaged" else "-"
             t = f"{s.duration_s:.2f}" if s.duration_s is not None else "-"
-            click.echo(f"{r:<14} {s.stage:<11} {s.status:<9} {cache:<8} {t:>8} "
+            click.echo(f"{r:<14} {s.stage:<11} {status:<9} {cache:<8} {t:>8} "
                        f"{_fmt_bytes(s.bytes):>9}  {s.finished or '-'}")
+    _print_damage(campaign, damaged)
+    if legacy:
+        click.echo(f"\nunverified (written before per-file digests; file counts and sizes checked): "
+                   f"{', '.join(legacy)} -- dicvd verify {campaign} checks their content")
+
+
+def _print_damage(campaign: str, damaged: list) -> None:
+    """The damaged artifacts found, what they hold, and how each is recomputed (or why it cannot be)."""
+    if not damaged:
+        return
+    from storage.store import RIG_RUN
+    from tasks import register_all
+    register_all()
+    from tasks.stage import REGISTRY
+    click.echo("\ndamaged (never used; a run recomputes them):")
+    for r, stage, chk in damaged:
+        for d in chk.damage[:8]:
+            click.echo(f"  {r} {stage}: {d}")
+        if len(chk.damage) > 8:
+            click.echo(f"  {r} {stage}: and {len(chk.damage) - 8} more")
+        sdef = REGISTRY.get(stage)
+        if sdef is not None and sdef.external:
+            click.echo(f"    recorded frames cannot be recomputed: restore the acquisition from a copy, "
+                       f"or record the run again (dicvd acquire {campaign} {r} ...)")
+        elif r == RIG_RUN:
+            click.echo("    recomputed by the next dicvd campaign run SPEC.yaml")
+        else:
+            click.echo(f"    recomputed by the next dicvd run {campaign} {r}")
+
+
+@main.command("verify")
+@click.argument("campaign")
+@click.argument("run", required=False)
+@click.pass_obj
+def verify_cmd(obj, campaign, run):
+    """Check every stored file of CAMPAIGN (or of one RUN) against the digests in its manifests.
+
+    Reads everything: one line per artifact (ok / legacy / damaged, with the files and the frames
+    affected), then interrupted writes left on disk. Exit code 1 when anything is damaged.
+    """
+    store = _store(obj)
+    runs = [run] if run else store.runs(campaign)
+    click.echo(f"{'run':<14} {'stage':<11} {'result':<9} {'files':>6} {'size':>9}")
+    damaged, n, read, t0 = [], 0, 0, time.perf_counter()
+    debris, legacy = [], False
+    for r in runs:
+        for s in store.stages(campaign, r):
+            n += 1
+            if s.status != "complete":
+                why = ("its manifest is unreadable" if s.status == "corrupt" else f"status {s.status}")
+                click.echo(f"{r:<14} {s.stage:<11} {s.status:<9} {'-':>6} {'-':>9}")
+                damaged.append((r, s.stage, None))
+                click.echo(f"    {why}: recompute it")
+                continue
+            chk = store.check_stage(campaign, r, s.stage, full=True, manifest=s.manifest)
+            read += chk.digested_bytes
+            result = "DAMAGED" if not chk.ok else ("legacy" if chk.method == "legacy" else "ok")
+            legacy = legacy or chk.method == "legacy"
+            click.echo(f"{r:<14} {s.stage:<11} {result:<9} {chk.files:>6} {_fmt_bytes(chk.bytes):>9}")
+            if not chk.ok:
+                damaged.append((r, s.stage, chk))
+        debris += [(r, d) for d in store.sweep_debris(campaign, r, remove=False)]
+    _print_damage(campaign, [d for d in damaged if d[2] is not None])
+    for r, d in debris:
+        click.echo(f"debris: {r} {Path(d['path']).name} ({_fmt_bytes(d['bytes'])}): {d['why']}")
+    dt = time.perf_counter() - t0
+    if legacy:
+        click.echo("legacy: written before per-file digests; checked against one digest per output "
+                   "(a damaged one is found, not which of its files)")
+    click.echo(f"\n{n - len(damaged)} of {n} artifacts intact, {len(damaged)} damaged; "
+               f"{_fmt_bytes(read)} read and checked in {dt:.1f} s")
+    if damaged:
+        sys.exit(1)
 
 
 def _cache_state(store, spec, campaign, run, info) -> str:

@@ -15,10 +15,15 @@ Layout (DESIGN.md)::
 A stage is written into a fresh directory under ``.versions`` and published by replacing the
 ``stages/<stage>`` symlink with ``os.replace`` -- atomic on POSIX -- so a reader sees either the
 old complete version or the new complete one, and a writer killed mid-write leaves the old
-version in place. Unpublished directories are swept by the next writer of that stage.
+version in place. Unpublished directories of dead writers are swept at the start of every run
+(:meth:`Store.sweep_debris`; a writer at work holds its stage's lock, so its directory is kept).
+
+Every file of a published version is recorded in its manifest with size, mtime and CRC-32C
+(``contents``; see :mod:`storage.integrity`), checked by :meth:`Store.check_stage`.
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -33,7 +38,7 @@ from pathlib import Path
 import filelock
 
 from dicvd.errors import DicvdError
-from storage.fingerprint import tree_digest
+from storage import integrity
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 RIG_RUN = "_rig"  # pseudo-run holding campaign-level stages (calibration)
@@ -41,6 +46,8 @@ RUN_LINKS = {"frames.zarr": "ingest/frames.zarr", "daq.parquet": "ingest/daq.par
              "reference": "ingest/reference"}
 MANIFEST = "manifest.json"
 STATUSES = ("complete", "failed")
+# errors that mean "the store's filesystem cannot take this write": reported as one line
+DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS}
 
 
 def check_name(kind: str, name: str) -> str:
@@ -181,13 +188,15 @@ class Store:
             versions.mkdir(parents=True, exist_ok=True)
             self._sweep(stages, stage)
             new = versions / f"{stage}-{manifest['fingerprint'][:12]}-{uuid.uuid4().hex[:8]}"
-            new.mkdir()
             t0 = time.time()
             try:
+                new.mkdir()
                 yield new
-                outputs = {p.name: tree_digest(p) for p in sorted(new.iterdir())}
+                contents = integrity.record_contents(new)
                 m = dict(manifest)
-                m.update(outputs=outputs, status="complete",
+                m.update(outputs=integrity.summarize(contents),
+                         contents={"algorithm": integrity.ALGORITHM, "files": contents},
+                         status="complete",
                          timings={**manifest.get("timings", {}),
                                   "started": _iso(t0), "finished": _iso(time.time()),
                                   "duration_s": round(time.time() - t0, 4)})
@@ -197,8 +206,16 @@ class Store:
                 os.symlink(Path(".versions") / new.name, tmp_link)
                 os.replace(tmp_link, link)  # the publish: atomic
                 _fsync_dir(stages)
-            except BaseException:
+            except BaseException as e:
                 shutil.rmtree(new, ignore_errors=True)
+                err = _disk_error(e)
+                if err is not None:
+                    raise DicvdError(
+                        f"{campaign}/{run}: stage {stage!r} could not be written to the store {self.root}: "
+                        f"{err.strerror or err}{f' ({err.filename})' if err.filename else ''}; the previous "
+                        f"version is kept and the partial write removed -- free space on that "
+                        f"filesystem ({_free(self.root)} free now) or choose another store "
+                        f"(--store / DICVD_STORE)") from None
                 raise
             self._sweep(stages, stage)
             if run != RIG_RUN and stage == "ingest":
@@ -214,6 +231,86 @@ class Store:
                 shutil.rmtree(d, ignore_errors=True)
         for tmp in stages.glob(f".{stage}.link-*"):
             tmp.unlink(missing_ok=True)
+
+    def sweep_debris(self, campaign: str, run: str, remove: bool = True) -> list[dict]:
+        """Remove the unpublished stage directories of this run that no live writer owns.
+
+        A writer holds its stage's lock for the whole write, and a dead writer's lock is released
+        by the kernel, so a lock taken here without waiting proves the directory is debris; a
+        held lock means work in progress, which is kept. Interrupted *acquisitions* are kept too
+        (recorded frames cannot be recomputed) and only reported. Returns one dict per directory:
+        stage, path, bytes, and ``removed`` (bool) with ``why`` when kept. ``remove=False``
+        only reports (``dicvd verify``).
+        """
+        stages = self.run_dir(campaign, run) / "stages"
+        versions = stages / ".versions"
+        if not versions.is_dir():
+            return []
+        by_stage: dict[str, list[Path]] = {}
+        for d in versions.iterdir():
+            name = d.name.rsplit("-", 2)[0] if d.name.count("-") >= 2 else None
+            if name is None:
+                continue
+            link = stages / name
+            current = Path(os.readlink(link)).name if link.is_symlink() else None
+            if d.name != current:
+                by_stage.setdefault(name, []).append(d)
+        for tmp in stages.glob(".*.link-*"):
+            by_stage.setdefault(tmp.name[1:].rsplit(".link-", 1)[0], [])
+        out = []
+        for name, dirs in sorted(by_stage.items()):
+            sizes = {d: _tree_bytes(d) for d in dirs}
+            held = self._try_lock(campaign, run, name)
+            if held is None:
+                who = self._owner(campaign, run, name)
+                out += [{"stage": name, "path": d, "bytes": sizes[d], "removed": False,
+                         "why": f"being written by {who}"} for d in dirs]
+                continue
+            try:
+                for d in dirs:
+                    if not remove:
+                        out.append({"stage": name, "path": d, "bytes": sizes[d], "removed": False,
+                                    "why": "an interrupted write; the next run of this run removes it"
+                                    if name != "acquire" else "an interrupted acquisition (kept)"})
+                        continue
+                    if name == "acquire":
+                        out.append({"stage": name, "path": d, "bytes": sizes[d], "removed": False,
+                                    "why": "an interrupted acquisition: recorded frames cannot be "
+                                           "recomputed, so it is kept; move or delete it yourself"})
+                        continue
+                    shutil.rmtree(d, ignore_errors=True)
+                    out.append({"stage": name, "path": d, "bytes": sizes[d], "removed": not d.exists()})
+                for tmp in stages.glob(f".{name}.link-*") if remove else ():
+                    tmp.unlink(missing_ok=True)
+            finally:
+                held.release()
+        return out
+
+    def _try_lock(self, campaign: str, run: str, stage: str):
+        """The stage's lock if free now (caller releases it), else None."""
+        locks = self.run_dir(campaign, run) / "stages" / ".locks"
+        locks.mkdir(parents=True, exist_ok=True)
+        lk = filelock.FileLock(str(locks / f"{stage}.lock"))
+        try:
+            lk.acquire(timeout=0)
+        except filelock.Timeout:
+            return None
+        return lk
+
+    def _owner(self, campaign: str, run: str, stage: str) -> str:
+        owner = self.run_dir(campaign, run) / "stages" / ".locks" / f"{stage}.owner"
+        try:
+            return owner.read_text().strip()
+        except OSError:
+            return "another process"
+
+    # ---- integrity ---------------------------------------------------------------------------
+    def check_stage(self, campaign: str, run: str, stage: str, full: bool = False,
+                    manifest: dict | None = None) -> integrity.Check:
+        """Check a published stage against its manifest: sizes (and changed files' digests), or
+        with ``full`` every digest. See :mod:`storage.integrity`."""
+        m = manifest if manifest is not None else self.manifest(campaign, run, stage)
+        return integrity.check_artifact(self.stage_dir(campaign, run, stage), m, full=full)
 
     def _link_run_artifacts(self, run_dir: Path) -> None:
         for name, target in RUN_LINKS.items():
@@ -276,6 +373,13 @@ STAGE_ORDER = ("calibrate", "acquire", "ingest", "track", "estimate", "register"
                "compare", "report")
 
 
+def recompute_command(campaign: str, run: str, stage: str) -> str:
+    """The command that recomputes one stage (and its downstream) of a run, as the user types it."""
+    if run == RIG_RUN:
+        return f"dicvd campaign run SPEC.yaml --force {stage}"
+    return f"dicvd run {campaign} {run} --stage {stage} --force"
+
+
 def _iso(t: float) -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(t)) + f".{int(t % 1 * 1000):03d}Z"
 
@@ -287,6 +391,47 @@ def _atomic_write_text(path: Path, text: str) -> None:
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
+
+
+def _disk_error(e: BaseException) -> OSError | None:
+    """The OSError behind ``e`` if it says the filesystem is full (or read-only), else None.
+
+    Libraries wrap it (pyarrow raises OSError with the errno only in the text, zarr's async
+    writers chain it), so the cause chain and the message are both looked at.
+    """
+    seen = set()
+    while e is not None and id(e) not in seen:
+        seen.add(id(e))
+        if isinstance(e, OSError):
+            if e.errno in DISK_ERRNOS:
+                return e
+            if "No space left on device" in str(e) or "Disk quota exceeded" in str(e):
+                return OSError(errno.ENOSPC, "No space left on device")
+        e = e.__cause__ or e.__context__
+    return None
+
+
+def _free(path: Path) -> str:
+    try:
+        free = shutil.disk_usage(path).free
+    except OSError:
+        return "unknown"
+    return f"{free / 1e6:.1f} MB"
+
+
+def _tree_bytes(path: Path) -> int:
+    """Bytes that removing ``path`` frees: files hard-linked elsewhere (frames ingest took over
+    from acquire) stay on disk and are not counted."""
+    n = 0
+    for dirpath, _, files in os.walk(path):
+        for f in files:
+            try:
+                st = os.lstat(os.path.join(dirpath, f))
+            except OSError:
+                continue
+            if st.st_nlink <= 1:
+                n += st.st_size
+    return n
 
 
 def _fsync_dir(path: Path) -> None:

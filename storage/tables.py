@@ -46,13 +46,31 @@ def read_table(path) -> pd.DataFrame:
     try:
         table = pq.read_table(path)
     except (pa.ArrowInvalid, OSError) as e:
-        raise DicvdError(f"{path}: not a readable Parquet table ({e})") from None
+        raise DicvdError(f"{path}: not a readable Parquet table ({e}){_recompute_hint(path)}") from None
     df = table.to_pandas()
     md = table.schema.metadata or {}
     df.attrs["units"] = json.loads(md.get(b"dicvd.units", b"{}"))
     df.attrs["meta"] = json.loads(md.get(b"dicvd.meta", b"{}"))
     df.attrs["schema_version"] = int(md.get(b"dicvd.schema_version", b"0"))
     return df
+
+
+def _recompute_hint(path: Path) -> str:
+    """'; it is an output of stage X: recompute it with ...' for a table inside a stage directory."""
+    parts = Path(path).absolute().parts
+    try:
+        i = len(parts) - 1 - parts[::-1].index("stages")
+        campaign, run = parts[i - 3], parts[i - 1]
+        stage = parts[i + 1]
+    except (ValueError, IndexError):
+        return ""
+    if stage == ".versions":                       # resolved path: .versions/<stage>-<fp>-<nonce>
+        stage = parts[i + 2].rsplit("-", 2)[0]
+    if parts[i - 2] != "runs" or parts[i - 4] != "campaigns":
+        return ""
+    from storage.store import recompute_command
+    return (f"; it is an output of stage {stage!r} of {campaign}/{run}: recompute it with "
+            f"{recompute_command(campaign, run, stage)}")
 
 
 def table_units(path) -> dict[str, str]:

@@ -8,7 +8,14 @@ dataclass and its upstream stages. :class:`StageRunner` runs stages of one run a
   fingerprints, source fingerprint), so a hit shows as ``Cached`` in Prefect and calls nothing;
 * the task's persisted result is a small JSON reference to the stored artifact, never data;
 * the store is the source of truth: when the published artifact does not carry the fingerprint
-  (deleted, replaced by another parameter set, killed mid-write), the cache is refreshed;
+  (deleted, replaced by another parameter set, killed mid-write) or fails its integrity check
+  (a file missing, resized or rewritten since it was published), the cache is refreshed, and a
+  damaged artifact is said so on the console;
+* a stage that computes first checks every digest of its inputs: a damaged upstream of the same
+  run is recomputed first, anything else (acquired frames, a stage read as it is) is refused
+  with the damage and the fix named;
+* the first stage of a run sweeps the debris of dead writers (unpublished versions) and says
+  how much it freed;
 * ``force`` reruns the named stages and, because their downstream must see the new outputs,
   every stage downstream of them in this flow run.
 """
@@ -30,7 +37,7 @@ from prefect.context import TaskRunContext
 
 from dicvd.errors import DicvdError
 from storage.fingerprint import canonical, hash_json, stage_fingerprint, stat_fingerprint
-from storage.store import Store
+from storage.store import Store, recompute_command
 
 LIBRARIES = ("dicvd", "numpy", "opencv-python-headless", "open3d", "zarr", "pyarrow", "pandas",
              "prefect", "scipy")
@@ -103,6 +110,10 @@ def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: 
         "source_fingerprint": source_fp, "libraries": library_versions(),
         "host": {"python": platform.python_version(), "pid": os.getpid()},
     }
+    for up, ref in inputs.items():   # never compute from damaged inputs (the runner repairs first)
+        chk = store.check_stage(campaign, ref["run"], up, full=True)
+        if not chk.ok:
+            raise DicvdError(damaged_input_message(campaign, ref["run"], up, chk, stage_name))
     t0 = time.perf_counter()
     bars = ProgressBars(f"{run}/{stage_name}")
     try:
@@ -114,6 +125,27 @@ def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: 
         bars.close()
     return make_ref(store, campaign, run, stage_name, fingerprint, summary,
                     duration_s=time.perf_counter() - t0)
+
+
+def damaged_input_message(campaign: str, run: str, stage_name: str, chk, needed_by: str) -> str:
+    """The one-line refusal of a stage whose input artifact is damaged, with the fix."""
+    sdef = REGISTRY.get(stage_name)
+    if sdef is not None and sdef.external:
+        frames = "; ".join(chk.frames_affected()) or chk.describe()
+        return (f"{campaign}/{run}: the recorded frames (stage {stage_name!r}) are damaged -- {frames} "
+                f"[{chk.describe()}]; they cannot be recomputed, so {needed_by!r} is not run on them: "
+                f"restore the acquisition from a copy, or record the run again")
+    return (f"{campaign}/{run}: stage {stage_name!r}, an input of {needed_by!r}, is damaged in the store "
+            f"({chk.describe()}); recompute it: {recompute_command(campaign, run, stage_name)}")
+
+
+def console(msg: str) -> None:
+    """A line the user must see (damage, debris): on stderr, whatever the progress setting."""
+    print(msg, file=sys.stderr, flush=True)
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
 
 
 def progress_enabled() -> bool:
@@ -229,6 +261,8 @@ class StageRunner:
         self.active = downstream_of([start_at]) if start_at else None
         self.rerun: set[str] = rerun if rerun is not None else set()
         self.states: dict[str, str] = {}  # stage -> Prefect state name
+        self._calls: dict[str, tuple] = {}  # stage -> its upstream refs, to recompute a damaged one
+        self._swept = False
 
     def fingerprint(self, name: str, inputs: dict) -> tuple[str, str | None, Any]:
         sdef = REGISTRY[name]
@@ -254,10 +288,64 @@ class StageRunner:
         if m["status"] != "complete":
             raise DicvdError(f"{self.campaign}/{self.run}: stage {name!r} did not complete; "
                              f"rerun it (dicvd run {self.campaign} {self.run} --stage {name})")
+        chk = self.store.check_stage(self.campaign, self.run, name, manifest=m)
+        if not chk.ok and not REGISTRY[name].external:
+            raise DicvdError(f"{self.campaign}/{self.run}: stage {name!r} is damaged in the store "
+                             f"({chk.describe()}) and this run reads it as it is (it starts downstream "
+                             f"of it); recompute it: {recompute_command(self.campaign, self.run, name)}")
         summary_path = self.store.stage_dir(self.campaign, self.run, name) / "summary.json"
-        summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
-        self.states[name] = "Stored"
-        return make_ref(self.store, self.campaign, self.run, name, m["fingerprint"], summary)
+        summary = json.loads(summary_path.read_text()) if chk.ok and summary_path.exists() else {}
+        self.states[name] = "Stored" if chk.ok else "Damaged"
+        ref = make_ref(self.store, self.campaign, self.run, name, m["fingerprint"], summary)
+        if not chk.ok:   # recorded frames: reported, never used (a stage that would read them refuses)
+            console(f"  {self.run} {name}: DAMAGED, cannot be recomputed: "
+                    f"{'; '.join(chk.frames_affected()) or chk.describe()} [{chk.describe()}]")
+            ref["damage"] = chk.describe()
+        return ref
+
+    def sweep(self) -> None:
+        """Remove the debris of dead writers of this run (once per runner) and say what was freed."""
+        if self._swept:
+            return
+        self._swept = True
+        found = self.store.sweep_debris(self.campaign, self.run)
+        removed = [d for d in found if d["removed"]]
+        if removed:
+            stages = ", ".join(sorted({d["stage"] for d in removed}))
+            console(f"  {self.run}: removed {len(removed)} interrupted write(s) ({stages}), "
+                    f"{_mb(sum(d['bytes'] for d in removed))} freed")
+        for d in found:
+            if not d["removed"]:
+                console(f"  {self.run}: kept {d['path']} ({_mb(d['bytes'])}): {d.get('why', 'could not remove it')}")
+
+    def _cache_ok(self, name: str, fp: str) -> tuple[bool, str | None]:
+        """(published artifact is current and intact, why it is not when that must be said)."""
+        try:
+            m = self.store.manifest(self.campaign, self.run, name, missing_ok=True)
+        except DicvdError as e:
+            return False, str(e).split(": ", 1)[-1].split(";")[0]
+        if not m or m["status"] != "complete" or m["fingerprint"] != fp:
+            return False, None
+        chk = self.store.check_stage(self.campaign, self.run, name, manifest=m)
+        return chk.ok, (None if chk.ok else f"damaged in the store ({chk.describe()})")
+
+    def _check_inputs(self, name: str, inputs: dict) -> None:
+        """Every digest of the inputs of a stage about to compute; recompute a damaged upstream
+        of this run, refuse the rest (see :func:`damaged_input_message`)."""
+        for up, ref in inputs.items():
+            if ref.get("damage"):
+                chk = self.store.check_stage(self.campaign, ref["run"], up, full=True)
+                raise DicvdError(damaged_input_message(self.campaign, ref["run"], up, chk, name))
+            chk = self.store.check_stage(self.campaign, ref["run"], up, full=True)
+            if chk.ok:
+                continue
+            if up in self._calls and ref["run"] == self.run and not REGISTRY[up].external:
+                console(f"  {self.run} {up}: damaged in the store ({chk.describe()}); recomputing it before {name}")
+                up_inputs = {r["stage"]: r for r in self._calls[up]}
+                fp, source_fp, params = self.fingerprint(up, up_inputs)
+                self._run(up, up_inputs, fp, source_fp, params, refresh=True)
+                continue
+            raise DicvdError(damaged_input_message(self.campaign, ref["run"], up, chk, name))
 
     def __call__(self, name: str, *upstream_refs: dict) -> dict:
         sdef = REGISTRY[name]
@@ -266,11 +354,21 @@ class StageRunner:
         unexpected = set(inputs) - set(sdef.upstream) - set(sdef.optional)
         if missing or unexpected:
             raise RuntimeError(f"flow wiring: stage {name!r} needs {sorted(missing)}, got unexpected {sorted(unexpected)}")
+        self.sweep()
         if sdef.external or (self.active is not None and name not in self.active):
             return self.stored_ref(name)
         fp, source_fp, params = self.fingerprint(name, inputs)
+        self._calls[name] = upstream_refs
         forced = name in self.force or any(r["stage"] in self.rerun for r in upstream_refs)
-        refresh = forced or not self.store.is_current(self.campaign, self.run, name, fp)
+        current, why = (False, None) if forced else self._cache_ok(name, fp)
+        if why:
+            console(f"  {self.run} {name}: {why}; recomputing")
+        return self._run(name, inputs, fp, source_fp, params, refresh=forced or not current)
+
+    def _run(self, name: str, inputs: dict, fp: str, source_fp, params, refresh: bool) -> dict:
+        sdef = REGISTRY[name]
+        if refresh:
+            self._check_inputs(name, inputs)
         t0 = time.perf_counter()
         t = sdef.task.with_options(refresh_cache=refresh,
                                    result_storage=self.store.prefect_home() / "results")

@@ -34,7 +34,10 @@ class _QuietUserErrors:
 
     def filter(self, record) -> bool:
         exc = record.exc_info[1] if record.exc_info else None
-        return not (isinstance(exc, DicvdError) or "DicvdError" in str(record.getMessage()))
+        msg = str(record.getMessage())
+        if "Failed to write result" in msg and "No space left on device" in msg:
+            return False   # a full store: the CLI's one line says so, naming the stage
+        return not (isinstance(exc, DicvdError) or "DicvdError" in msg)
 
 
 def _quiet_prefect_console() -> None:

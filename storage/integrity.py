@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import threading
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -36,11 +35,6 @@ ALGORITHM = "crc32c"
 MANIFEST = "manifest.json"
 _BLOCK = 1 << 22
 
-# Files digested in this process, by (path, inode, size, mtime_ns): a flow run whose track and
-# report both read ingest's frames reads them for checking once.
-_memo: dict[tuple, str] = {}
-_memo_lock = threading.Lock()
-
 
 def file_crc32c(path: Path) -> str:
     """CRC-32C of a file's content, as 8 hex digits (streamed in 4 MiB blocks)."""
@@ -51,17 +45,16 @@ def file_crc32c(path: Path) -> str:
     return c.hexdigest().decode()
 
 
-def _digest(path: Path, st: os.stat_result) -> str:
+def _digest(path: Path, st: os.stat_result, memo: dict | None = None) -> str:
+    """CRC-32C of ``path``; ``memo`` (one flow run's) keeps it by (path, inode, size, mtime_ns), so a
+    flow whose track and report both read ingest's frames reads them for checking once. Never a
+    process-wide memo: a rewrite that keeps size and time is what the full check is there for."""
+    if memo is None:
+        return file_crc32c(path)
     key = (str(path), st.st_ino, st.st_size, st.st_mtime_ns)
-    with _memo_lock:
-        hit = _memo.get(key)
-    if hit is None:
-        hit = file_crc32c(path)
-        with _memo_lock:
-            if len(_memo) > 200_000:   # bounded: a long-lived worker process must not grow forever
-                _memo.clear()
-            _memo[key] = hit
-    return hit
+    if key not in memo:
+        memo[key] = file_crc32c(path)
+    return memo[key]
 
 
 def record_contents(version_dir: Path) -> dict[str, list]:
@@ -122,7 +115,7 @@ class Check:
         return [d.frames for d in self.damage if d.frames]
 
 
-def check_artifact(stage_dir: Path, manifest: dict, full: bool = False) -> Check:
+def check_artifact(stage_dir: Path, manifest: dict, full: bool = False, memo: dict | None = None) -> Check:
     """Check a published stage directory against its manifest (see the module docstring)."""
     stage_dir = Path(stage_dir)
     contents = (manifest.get("contents") or {}).get("files")
@@ -143,7 +136,7 @@ def check_artifact(stage_dir: Path, manifest: dict, full: bool = False) -> Check
             continue
         if full or st.st_mtime_ns != mtime_ns:
             chk.digested_bytes += st.st_size
-            if _digest(p, st) != crc:
+            if _digest(p, st, memo) != crc:
                 chk.damage.append(Damage(rel, "content differs from its recorded digest",
                                          frames_of(stage_dir, rel)))
     for rel in set(tree_files(stage_dir)) - set(contents) - {MANIFEST}:

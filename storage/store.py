@@ -184,42 +184,52 @@ class Store:
         run_dir = self.run_dir(campaign, run)
         stages = run_dir / "stages"
         versions = stages / ".versions"
-        with self.lock(campaign, run, stage, lock_timeout_s):
-            versions.mkdir(parents=True, exist_ok=True)
-            self._sweep(stages, stage)
-            new = versions / f"{stage}-{manifest['fingerprint'][:12]}-{uuid.uuid4().hex[:8]}"
-            t0 = time.time()
-            try:
-                new.mkdir()
-                yield new
-                contents = integrity.record_contents(new)
-                m = dict(manifest)
-                m.update(outputs=integrity.summarize(contents),
-                         contents={"algorithm": integrity.ALGORITHM, "files": contents},
-                         status="complete",
-                         timings={**manifest.get("timings", {}),
-                                  "started": _iso(t0), "finished": _iso(time.time()),
-                                  "duration_s": round(time.time() - t0, 4)})
-                _atomic_write_text(new / MANIFEST, json.dumps(m, indent=2, default=str))
-                link = stages / stage
-                tmp_link = stages / f".{stage}.link-{uuid.uuid4().hex[:8]}"
-                os.symlink(Path(".versions") / new.name, tmp_link)
-                os.replace(tmp_link, link)  # the publish: atomic
-                _fsync_dir(stages)
-            except BaseException as e:
-                shutil.rmtree(new, ignore_errors=True)
-                err = _disk_error(e)
-                if err is not None:
-                    raise DicvdError(
-                        f"{campaign}/{run}: stage {stage!r} could not be written to the store {self.root}: "
-                        f"{err.strerror or err}{f' ({err.filename})' if err.filename else ''}; the previous "
-                        f"version is kept and the partial write removed -- free space on that "
-                        f"filesystem ({_free(self.root)} free now) or choose another store "
-                        f"(--store / DICVD_STORE)") from None
+        published = False
+        try:   # a full disk anywhere in here (lock owner, outputs, manifest) is one line
+            with self.lock(campaign, run, stage, lock_timeout_s):
+                versions.mkdir(parents=True, exist_ok=True)
+                self._sweep(stages, stage)
+                new = versions / f"{stage}-{manifest['fingerprint'][:12]}-{uuid.uuid4().hex[:8]}"
+                t0 = time.time()
+                try:
+                    new.mkdir()
+                    yield new
+                    contents = integrity.record_contents(new)
+                    m = dict(manifest)
+                    m.update(outputs=integrity.summarize(contents),
+                             contents={"algorithm": integrity.ALGORITHM, "files": contents},
+                             status="complete",
+                             timings={**manifest.get("timings", {}),
+                                      "started": _iso(t0), "finished": _iso(time.time()),
+                                      "duration_s": round(time.time() - t0, 4)})
+                    _atomic_write_text(new / MANIFEST, json.dumps(m, indent=2, default=str))
+                    link = stages / stage
+                    tmp_link = stages / f".{stage}.link-{uuid.uuid4().hex[:8]}"
+                    os.symlink(Path(".versions") / new.name, tmp_link)
+                    os.replace(tmp_link, link)  # the publish: atomic
+                    published = True
+                    _fsync_dir(stages)
+                except BaseException:
+                    shutil.rmtree(new, ignore_errors=True)
+                    raise
+                self._sweep(stages, stage)
+                if run != RIG_RUN and stage == "ingest":
+                    self._link_run_artifacts(run_dir)
+        except BaseException as e:
+            err = _disk_error(e)
+            if err is None:
                 raise
-            self._sweep(stages, stage)
-            if run != RIG_RUN and stage == "ingest":
-                self._link_run_artifacts(run_dir)
+            if published:
+                raise DicvdError(
+                    f"{campaign}/{run}: stage {stage!r} was written to the store {self.root}, then the "
+                    f"filesystem ran out of space ({err.strerror or err}, {_free(self.root)} free); free "
+                    f"space there or choose another store (--store / DICVD_STORE)") from None
+            raise DicvdError(
+                f"{campaign}/{run}: stage {stage!r} could not be written to the store {self.root}: "
+                f"{err.strerror or err}{f' ({err.filename})' if err.filename else ''}; the previous "
+                f"version is kept and the partial write removed -- free space on that "
+                f"filesystem ({_free(self.root)} free now) or choose another store "
+                f"(--store / DICVD_STORE)") from None
 
     def _sweep(self, stages: Path, stage: str) -> None:
         """Remove versions of ``stage`` that are not published (older ones, or crashed writes)."""
@@ -233,7 +243,8 @@ class Store:
             tmp.unlink(missing_ok=True)
 
     def sweep_debris(self, campaign: str, run: str, remove: bool = True) -> list[dict]:
-        """Remove the unpublished stage directories of this run that no live writer owns.
+        """Remove the interrupted writes of this run (stage directories without a manifest) that
+        no live writer owns.
 
         A writer holds its stage's lock for the whole write, and a dead writer's lock is released
         by the kernel, so a lock taken here without waiting proves the directory is debris; a
@@ -253,7 +264,10 @@ class Store:
                 continue
             link = stages / name
             current = Path(os.readlink(link)).name if link.is_symlink() else None
-            if d.name != current:
+            # the manifest is written last: without it the write never completed. A complete
+            # version that is not published (its link removed by hand) is not debris of a killed
+            # writer; the stage's next write replaces it, as before.
+            if d.name != current and not (d / MANIFEST).exists():
                 by_stage.setdefault(name, []).append(d)
         for tmp in stages.glob(".*.link-*"):
             by_stage.setdefault(tmp.name[1:].rsplit(".link-", 1)[0], [])
@@ -306,11 +320,12 @@ class Store:
 
     # ---- integrity ---------------------------------------------------------------------------
     def check_stage(self, campaign: str, run: str, stage: str, full: bool = False,
-                    manifest: dict | None = None) -> integrity.Check:
+                    manifest: dict | None = None, memo: dict | None = None) -> integrity.Check:
         """Check a published stage against its manifest: sizes (and changed files' digests), or
-        with ``full`` every digest. See :mod:`storage.integrity`."""
+        with ``full`` every digest (``memo``: digests already computed in this flow run). See
+        :mod:`storage.integrity`."""
         m = manifest if manifest is not None else self.manifest(campaign, run, stage)
-        return integrity.check_artifact(self.stage_dir(campaign, run, stage), m, full=full)
+        return integrity.check_artifact(self.stage_dir(campaign, run, stage), m, full=full, memo=memo)
 
     def _link_run_artifacts(self, run_dir: Path) -> None:
         for name, target in RUN_LINKS.items():
@@ -400,14 +415,14 @@ def _disk_error(e: BaseException) -> OSError | None:
     writers chain it), so the cause chain and the message are both looked at.
     """
     seen = set()
-    while e is not None and id(e) not in seen:
+    while e is not None and id(e) not in seen and not isinstance(e, DicvdError):
         seen.add(id(e))
         if isinstance(e, OSError):
             if e.errno in DISK_ERRNOS:
                 return e
             if "No space left on device" in str(e) or "Disk quota exceeded" in str(e):
                 return OSError(errno.ENOSPC, "No space left on device")
-        e = e.__cause__ or e.__context__
+        e = e.__cause__ or (None if e.__suppress_context__ else e.__context__)
     return None
 
 
@@ -416,7 +431,7 @@ def _free(path: Path) -> str:
         free = shutil.disk_usage(path).free
     except OSError:
         return "unknown"
-    return f"{free / 1e6:.1f} MB"
+    return f"{free / 1e6:.1f} MB" if free >= 1e6 else f"{free / 1e3:.0f} kB"
 
 
 def _tree_bytes(path: Path) -> int:

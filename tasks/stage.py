@@ -110,8 +110,8 @@ def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: 
         "source_fingerprint": source_fp, "libraries": library_versions(),
         "host": {"python": platform.python_version(), "pid": os.getpid()},
     }
-    for up, ref in inputs.items():   # never compute from damaged inputs (the runner repairs first)
-        chk = store.check_stage(campaign, ref["run"], up, full=True)
+    for up, ref in inputs.items():   # never compute from damaged inputs (the runner checked every
+        chk = store.check_stage(campaign, ref["run"], up)   # digest and repaired; this is the cheap net)
         if not chk.ok:
             raise DicvdError(damaged_input_message(campaign, ref["run"], up, chk, stage_name))
     t0 = time.perf_counter()
@@ -262,6 +262,7 @@ class StageRunner:
         self.rerun: set[str] = rerun if rerun is not None else set()
         self.states: dict[str, str] = {}  # stage -> Prefect state name
         self._calls: dict[str, tuple] = {}  # stage -> its upstream refs, to recompute a damaged one
+        self._memo: dict = {}               # input digests computed in this flow run
         self._swept = False
 
     def fingerprint(self, name: str, inputs: dict) -> tuple[str, str | None, Any]:
@@ -333,10 +334,7 @@ class StageRunner:
         """Every digest of the inputs of a stage about to compute; recompute a damaged upstream
         of this run, refuse the rest (see :func:`damaged_input_message`)."""
         for up, ref in inputs.items():
-            if ref.get("damage"):
-                chk = self.store.check_stage(self.campaign, ref["run"], up, full=True)
-                raise DicvdError(damaged_input_message(self.campaign, ref["run"], up, chk, name))
-            chk = self.store.check_stage(self.campaign, ref["run"], up, full=True)
+            chk = self.store.check_stage(self.campaign, ref["run"], up, full=True, memo=self._memo)
             if chk.ok:
                 continue
             if up in self._calls and ref["run"] == self.run and not REGISTRY[up].external:

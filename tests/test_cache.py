@@ -88,3 +88,30 @@ def test_sigkill_mid_write_keeps_previous_artifact(prefect, store_root, tmp_path
     assert states["toy_a"] == "Completed"
     assert (store.stage_dir("toy", "run01", "toy_a") / "numbers.txt").read_text().split() == ["0", "1", "2", "3"]
     assert len(list((store.run_dir("toy", "run01") / "stages" / ".versions").glob("toy_a-*"))) == 1
+
+
+def test_fully_cached_rerun_sweeps_a_killed_writes_debris(prefect, store_root, tmp_path, capsys):
+    """issue 12: the debris of a kill -9 was only swept by the next *write* of that stage."""
+    toy_flow(str(store_root))
+    store = Store(store_root)
+    marker = tmp_path / "marker"
+    env = {**os.environ, "PREFECT_API_URL": prefect, "TOY_MARKER": str(marker), "PYTHONPATH": str(REPO)}
+    proc = subprocess.Popen([sys.executable, str(REPO / "tests" / "toy_stages.py"), str(store_root),
+                             "50", "0.5"], env=env, cwd=REPO)
+    try:
+        t0 = time.time()
+        while not marker.exists():
+            assert proc.poll() is None, "the writer exited before it started writing"
+            assert time.time() - t0 < 120, "the writer never started writing"
+            time.sleep(0.05)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    versions = store.run_dir("toy", "run01") / "stages" / ".versions"
+    assert len(list(versions.glob("toy_a-*"))) == 2
+    capsys.readouterr()
+    assert toy_flow(str(store_root)) == {"toy_a": "Cached", "toy_b": "Cached", "toy_c": "Cached"}
+    assert len(list(versions.glob("toy_a-*"))) == 1, "a fully cached rerun left the debris"
+    assert "run01: removed 1 interrupted write(s) (toy_a)" in capsys.readouterr().err

@@ -174,3 +174,77 @@ def test_frames_of_wrong_size_or_type_are_refused(tmp_path):
         FrameWriter(tmp_path / "g.zarr", "left", (4, 4), dtype="float32")
     with pytest.raises(DicvdError, match="compressor 'gzip' unknown"):
         FrameWriter(tmp_path / "h.zarr", "left", (4, 4), config=FrameStoreConfig(16, "gzip"))
+
+
+# ---- integrity (issue 12) ----------------------------------------------------------------------
+
+def _frames_stage(store, n=40):
+    rng = np.random.default_rng(3)
+    frames = rng.integers(0, 255, (n, 8, 12), dtype=np.uint8)
+    with store.write_stage("c", "r", "ingest", {**MANIFEST, "stage": "ingest"}) as out:
+        with FrameWriter(out / "frames.zarr", "left", (8, 12), config=FrameStoreConfig(16, "lz4")) as w:
+            w.append(frames, frame_id=np.arange(n))
+        write_table(pd.DataFrame({"t_s": np.arange(5.0)}), out / "daq.parquet", {"t_s": "s"})
+    return store.stage_dir("c", "r", "ingest")
+
+
+def test_manifest_records_every_file_with_size_time_and_crc32c(tmp_path):
+    import google_crc32c
+    store = Store(tmp_path / "st")
+    d = _frames_stage(store)
+    m = store.manifest("c", "r", "ingest")
+    files = m["contents"]["files"]
+    assert m["contents"]["algorithm"] == "crc32c" and "manifest.json" not in files
+    on_disk = {p.relative_to(d).as_posix() for p in d.rglob("*") if p.is_file()} - {"manifest.json"}
+    assert set(files) == on_disk
+    assert {"frames.zarr/left/c/0/0/0", "frames.zarr/left/c/2/0/0", "daq.parquet"} <= set(files)
+    size, mtime_ns, crc = files["daq.parquet"]
+    assert size == (d / "daq.parquet").stat().st_size and mtime_ns == (d / "daq.parquet").stat().st_mtime_ns
+    assert crc == google_crc32c.Checksum((d / "daq.parquet").read_bytes()).hexdigest().decode()
+    assert m["outputs"]["frames.zarr"]["files"] == sum(f.startswith("frames.zarr/") for f in files)
+    assert store.check_stage("c", "r", "ingest", full=True).ok
+
+
+def test_check_names_missing_resized_rewritten_and_extra_files_with_their_frames(tmp_path):
+    store = Store(tmp_path / "st")
+    d = _frames_stage(store)     # 40 frames in 16-frame chunks: 0-15, 16-31, 32-39
+    (d / "frames.zarr/left/c/2/0/0").unlink()
+    os.truncate(d / "daq.parquet", 100)
+    meta = d / "frames.zarr/left_meta/frame_id/c/0"
+    st = meta.stat()
+    data = bytearray(meta.read_bytes())
+    data[-1] ^= 0x55
+    meta.write_bytes(bytes(data))
+    os.utime(meta, ns=(st.st_atime_ns, st.st_mtime_ns))       # same size, same time
+    (d / "frames.zarr/left/c/5").mkdir()
+    (d / "frames.zarr/left/c/5/0").write_bytes(b"x")
+    cheap = {x.path: x for x in store.check_stage("c", "r", "ingest").damage}
+    assert cheap["frames.zarr/left/c/2/0/0"].problem == "missing"
+    assert cheap["frames.zarr/left/c/2/0/0"].frames == "camera left, frames 32-39"
+    assert cheap["daq.parquet"].problem.startswith("100 bytes,") and cheap["daq.parquet"].frames is None
+    assert "unexpected file" in cheap["frames.zarr/left/c/5/0"].problem
+    assert "frames.zarr/left_meta/frame_id/c/0" not in cheap     # only a full check reads it
+    full = {x.path: x for x in store.check_stage("c", "r", "ingest", full=True).damage}
+    assert full["frames.zarr/left_meta/frame_id/c/0"].problem == "content differs from its recorded digest"
+    assert full["frames.zarr/left_meta/frame_id/c/0"].frames == "frame metadata frame_id of camera left, frames 0-39"
+
+
+def test_a_full_disk_in_a_stage_write_is_a_dicvd_error_and_leaves_nothing(tmp_path, monkeypatch):
+    import errno
+    import storage.store as st_mod
+    store = Store(tmp_path / "st")
+    publish(store, "good")
+    before = snapshot(store.root)
+    real = st_mod._atomic_write_text
+
+    def full(path, text):
+        if path.name == "manifest.json":
+            path.with_name(".manifest.json.tmp-x").write_text(text[:10])
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path, text)
+    monkeypatch.setattr(st_mod, "_atomic_write_text", full)
+    with pytest.raises(DicvdError, match=r"c/r: stage 's' could not be written to the store .*"
+                                         r"No space left on device.*previous version is kept"):
+        publish(store, "new", fp="e" * 32)
+    assert snapshot(store.root) == before
+    assert (store.stage_dir("c", "r", "s") / "data.txt").read_text() == "good"

@@ -325,6 +325,8 @@ class StageRunner:
             m = self.store.manifest(self.campaign, self.run, name, missing_ok=True)
         except DicvdError as e:
             return False, str(e).split(": ", 1)[-1].split(";")[0]
+        if m is None and self.store.stage_dir(self.campaign, self.run, name).is_dir():
+            return False, "damaged in the store (its manifest.json is missing)"
         if not m or m["status"] != "complete" or m["fingerprint"] != fp:
             return False, None
         chk = self.store.check_stage(self.campaign, self.run, name, manifest=m)

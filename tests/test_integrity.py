@@ -86,6 +86,12 @@ def test_deleted_frame_chunk_is_reported_and_the_stage_recomputed(tiny):
     r = run_cli("verify", "tiny", store=root)
     assert r.exit_code == 0 and "3 of 3 artifacts intact" in r.output, r.output
     assert "Cached" in run_cli("run", "tiny", "run01", store=root).output
+    # a lost manifest is said too, not silently recomputed
+    (store.stage_dir("tiny", "run01", "report") / "manifest.json").unlink()
+    assert "corrupt" in run_cli("ls", "tiny", store=root).output
+    r = run_cli("run", "tiny", "run01", store=root)
+    assert "run01 report: damaged in the store (its manifest.json is missing); recomputing" in r.output
+    assert "report       Completed" in r.output
 
 
 def test_truncated_table_is_never_served_from_the_cache(tiny):

@@ -196,7 +196,11 @@ def campaign_run(obj, spec_path, runs, force, sets):
 @click.argument("run", required=False)
 @click.pass_obj
 def ls_cmd(obj, campaign, run):
-    """List campaigns, runs, or the stages of a run (status, cache state, timings, sizes)."""
+    """List campaigns, runs, or the stages of a run (status, cache state, timings, sizes).
+
+    Every stored file is checked for presence and size (and rewritten ones by digest): a damaged
+    stage shows as `damaged` with the files and frames affected. `dicvd verify` reads everything.
+    """
     store = _store(obj)
     if campaign is None:
         from storage.store import RIG_RUN

@@ -248,3 +248,41 @@ def test_a_full_disk_in_a_stage_write_is_a_dicvd_error_and_leaves_nothing(tmp_pa
         publish(store, "new", fp="e" * 32)
     assert snapshot(store.root) == before
     assert (store.stage_dir("c", "r", "s") / "data.txt").read_text() == "good"
+
+
+def test_any_damage_to_any_stored_file_is_found_and_named(tmp_path_factory):
+    """Property: flipping bits of one byte of any file (time kept), truncating it or deleting it is
+    found -- by the full check always, by the cheap one for size changes -- naming that file only."""
+    from hypothesis import HealthCheck, given, settings, strategies as hs
+
+    store = Store(tmp_path_factory.mktemp("prop") / "st")
+    d = _frames_stage(store)
+    files = sorted(store.manifest("c", "r", "ingest")["contents"]["files"])
+    pristine = {f: (d / f).read_bytes() for f in files}
+
+    @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+    @given(f=hs.sampled_from(files), where=hs.floats(0, 1, exclude_max=True), mask=hs.integers(1, 255),
+           kind=hs.sampled_from(["flip", "truncate", "delete"]))
+    def damage(f, where, mask, kind):
+        p = d / f
+        st = p.stat()
+        data = bytearray(pristine[f])
+        try:
+            if kind == "flip":
+                data[int(where * len(data))] ^= mask
+                p.write_bytes(bytes(data))
+                os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
+            elif kind == "truncate":
+                os.truncate(p, int(where * len(data)))
+            else:
+                p.unlink()
+            full = store.check_stage("c", "r", "ingest", full=True)
+            assert [x.path for x in full.damage] == [f]
+            if kind != "flip":
+                assert [x.path for x in store.check_stage("c", "r", "ingest").damage] == [f]
+        finally:
+            p.write_bytes(pristine[f])
+            os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns))
+        assert store.check_stage("c", "r", "ingest", full=True).ok
+
+    damage()

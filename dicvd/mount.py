@@ -3,13 +3,22 @@
 Convention (rig.yaml and the campaign spec): ``height_mm`` of the optical centre above the
 ground, ``rpy_deg`` rotating camera axes (OpenCV: x right, y down, z optical axis) into vehicle
 axes (x forward, y left, z up) as ``R_body_cam = Rz(yaw) Ry(pitch) Rx(roll)``, and optional
-``x_mm``/``y_mm`` of the optical centre from the vehicle origin. The default (180, 0, -90)
-looks straight down with the top of the image forward.
+``x_mm``/``y_mm`` of the optical centre from the vehicle origin. The columns of ``R_body_cam``
+are the camera axes in vehicle axes. The default (180, 0, -90) gives
+``R_body_cam = [[0, -1, 0], [-1, 0, 0], [0, 0, -1]]``: looking straight down, image x (camera +x)
+to the vehicle's right (-y), the top of the image (camera -y) forward (+x), so travel runs
+along the image height (480 px of a 640 x 480 sensor; the ground moves down the image when
+driving forward). (180, 0, 0) puts image x forward instead (travel along the 640 px width,
+the thesis' worked example of eqs 5.26-5.31), the top of the image to the left.
 
 Examples
 --------
 >>> Mount(300.0).R_body_cam @ [0.0, 0.0, 1.0]   # the optical axis points down
 array([ 0.,  0., -1.])
+>>> Mount(300.0).R_body_cam @ [0.0, -1.0, 0.0]  # the top of the image points forward
+array([1., 0., 0.])
+>>> Mount(300.0).R_body_cam @ [1.0, 0.0, 0.0]   # image x points to the vehicle's right
+array([ 0., -1.,  0.])
 """
 from __future__ import annotations
 

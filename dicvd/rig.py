@@ -39,7 +39,7 @@ __all__ = [
     "DepthOfField", "depth_of_field", "hyperfocal_distance_mm",
     "depth_resolution_canonical_mm", "depth_resolution_convergent_mm",
     "max_speed_overlap_m_s", "max_speed_blur_m_s", "max_speed_m_s",
-    "footprint_mm", "mm_per_px", "rotation_rpy_deg",
+    "footprint_mm", "mm_per_px", "rotation_rpy_deg", "image_axes_in_vehicle",
     "CameraSpec", "StereoSpec", "Mount", "Design", "Rig", "load_rig", "rig_from_dict",
     "rig_report", "format_rig_report",
 ]
@@ -358,12 +358,43 @@ def _travel_axis(R_vc: np.ndarray) -> tuple[float, float, float]:
     return float(v[0] / n), float(v[1] / n), tilt
 
 
+_VEHICLE_AXES = (((1, 0, 0), "forward (+x)"), ((-1, 0, 0), "rearward (-x)"), ((0, 1, 0), "left (+y)"),
+                 ((0, -1, 0), "right (-y)"), ((0, 0, 1), "up (+z)"), ((0, 0, -1), "down (-z)"))
+
+
+def image_axes_in_vehicle(R_vc: np.ndarray) -> dict:
+    """Where the image axes point on the vehicle: ``{"image_x": ..., "image_top": ...}``.
+
+    Image x is the camera's +x column of ``R_vehicle_cam`` (to the right in the image), the top of
+    the image its -y column (OpenCV's y points down the image). Each is named by the vehicle
+    axis it lies on (x forward, y left, z up), or given with its angle to the nearest one.
+
+    Examples
+    --------
+    >>> image_axes_in_vehicle(rotation_rpy_deg((180, 0, -90)))   # the default mount
+    {'image_x': 'right (-y)', 'image_top': 'forward (+x)'}
+    >>> image_axes_in_vehicle(rotation_rpy_deg((180, 0, 0)))     # image x along travel
+    {'image_x': 'forward (+x)', 'image_top': 'left (+y)'}
+    """
+    R = np.asarray(R_vc, float)
+    out = {}
+    for key, v in (("image_x", R[:, 0]), ("image_top", -R[:, 1])):
+        cos = [float(np.dot(v, a)) for a, _ in _VEHICLE_AXES]
+        k = int(np.argmax(cos))
+        off_deg = math.degrees(math.acos(min(1.0, cos[k])))
+        out[key] = _VEHICLE_AXES[k][1] if off_deg < 0.5 else f"{off_deg:.0f} deg off {_VEHICLE_AXES[k][1]}"
+    return out
+
+
 def rig_report(rig: Rig) -> dict:
     """All design figures of the rig, keys named with units (for ``dicvd rig RIGFILE``).
 
     Figures use the left camera's nominal lens (focal_length_mm, pixel size); ``Z`` is the distance
     to the ground along the optical axis (mount height / cos(tilt)); lengths along the direction
-    of travel follow the mount's yaw (vehicle x projected into the image).
+    of travel follow the mount's yaw (vehicle x projected into the image). ``image_x`` and
+    ``image_top`` say where the image axes point on the vehicle (:func:`image_axes_in_vehicle`):
+    the default mount (180, 0, -90) has the top of the image forward, so travel runs along the
+    image height; the thesis' 90 m/s example (640 px along travel) needs image x forward, (180, 0, 0).
     """
     cam = rig.primary
     des = rig.design
@@ -389,6 +420,7 @@ def rig_report(rig: Rig) -> dict:
         "sensor_width_mm": cam.sensor_mm[0], "sensor_height_mm": cam.sensor_mm[1],
         "distance_to_ground_mm": Z, "optical_axis_tilt_deg": tilt,
         "footprint_width_mm": w_mm, "footprint_height_mm": h_mm,
+        **image_axes_in_vehicle(rig.mount.R_vehicle_cam),
         "footprint_along_travel_mm": l_travel, "pixels_along_travel": px_travel,
         "mm_per_px": mm_per_px(p, Z, f),
         "overlap": des.overlap, "blur_px": des.blur_px,
@@ -427,6 +459,7 @@ _LABELS = {
     "camera": "camera", "sensor_width_mm": "sensor width", "sensor_height_mm": "sensor height",
     "distance_to_ground_mm": "distance to ground (optical axis)", "optical_axis_tilt_deg": "optical axis tilt",
     "footprint_width_mm": "ground footprint, image width", "footprint_height_mm": "ground footprint, image height",
+    "image_x": "image x (rightwards) points", "image_top": "top of the image points",
     "footprint_along_travel_mm": "footprint along travel", "pixels_along_travel": "pixels along travel",
     "mm_per_px": "ground resolution", "overlap": "required overlap", "blur_px": "allowed blur",
     "max_speed_overlap_m_s": "max speed (overlap, eq 5.27)", "max_speed_blur_m_s": "max speed (blur, eq 5.29)",

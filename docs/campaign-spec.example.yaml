@@ -11,7 +11,7 @@ rig:
     # file: calib/rig_calibration.yaml   # ... OR a calibration file (dicvd or OpenCV intrinsics.yml)
   mount:                           # camera -> vehicle (vehicle frame: x forward, y left, z up)
     height_mm: 300.0               # optical centre above the ground
-    rpy_deg: [180.0, 0.0, -90.0]   # roll, pitch, yaw (x-y-z extrinsic); this one: looking down, image x to the rear
+    rpy_deg: [180.0, 0.0, -90.0]   # roll, pitch, yaw (x-y-z extrinsic); this one: looking down, top of the image forward, image x to the right
   # stereo_baseline_mm: 120.0      # stereo rig: checked against the calibration (2 %)
 defaults:                          # stage parameters for every run (dicvd run --set overrides them)
   ingest: {compressor: lz4}

@@ -164,6 +164,82 @@ def test_rig_command_prints_the_thesis_example(tmp_path):
     assert r.exit_code == 2 and "cameras.left: missing key 'height_px'" in r.output
 
 
+THESIS_CAMERA = {"width_px": 640, "height_px": 480, "pixel_size_um": 7.5, "fps": 500, "exposure_ms": 0.006,
+                 "focal_length_mm": 4.0, "f_number": 2.8}   # thesis section 5.6: 4.8 mm over 640 px
+
+
+def _readme_rig_example() -> dict:
+    import re
+    import yaml
+    from tests.helpers import REPO
+    blocks = re.findall(r"```yaml\n(.*?)```", (REPO / "README.md").read_text(), re.S)
+    rig = [yaml.safe_load(b) for b in blocks if b.lstrip().startswith("cameras:")]
+    assert len(rig) == 1, "the README must hold one rig file example"
+    return rig[0]
+
+
+def _rig_figures(output: str) -> dict:
+    """'label  value unit' lines of `dicvd rig` -> {label: 'value unit'}."""
+    import re
+    return dict(m.groups() for m in re.finditer(r"^(\S.*?)\s{2,}(\S.*)$", output, re.M))
+
+
+def test_rig_command_thesis_example_in_a_subprocess(tmp_path):
+    """The thesis' worked example (eqs 5.26-5.31: 90 m/s) with the README's rig file, as a user types it.
+
+    The README's mount (180, 0, -90) has the top of the image forward: travel along the 480 px
+    side, 67.5 m/s. The thesis' layout, 640 px along travel, is image x forward: (180, 0, 0)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    import yaml
+    rig = _readme_rig_example()
+    rig["cameras"]["left"] = dict(THESIS_CAMERA)
+    rig["design"] = {"overlap": 0.5, "blur_px": 1.0}
+    dicvd = str(Path(sys.executable).with_name("dicvd"))
+    out = {}
+    for rpy in ([180, 0, -90], [180, 0, 0]):
+        rig["mount"] = {"height_mm": 300.0, "rpy_deg": rpy}
+        (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
+        r = subprocess.run([dicvd, "rig", "rig.yaml"], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                           env=os.environ)
+        assert r.returncode == 0, r.stdout + r.stderr
+        out[tuple(rpy)] = _rig_figures(r.stdout)
+    thesis = out[(180, 0, 0)]
+    assert thesis["max speed (overlap, eq 5.27)"] == "90 m/s"
+    assert thesis["max speed (blur, eq 5.29)"] == "93.75 m/s"
+    assert thesis["max speed (eq 5.26)"] == "90 m/s" and thesis["limited by"] == "overlap"
+    assert thesis["image x (rightwards) points"] == "forward (+x)" and thesis["pixels along travel"] == "640"
+    default = out[(180, 0, -90)]
+    assert default["top of the image points"] == "forward (+x)"
+    assert default["image x (rightwards) points"] == "right (-y)"
+    assert default["pixels along travel"] == "480" and default["max speed (overlap, eq 5.27)"] == "67.5 m/s"
+
+
+def test_readme_mount_comments_say_what_dicvd_rig_prints(tmp_path):
+    """Every mount comment in the README names the image axes as `dicvd rig` finds them for that mount."""
+    import re
+    import yaml
+    from tests.helpers import REPO
+    readme = (REPO / "README.md").read_text()
+    lines = [ln for ln in readme.splitlines() if "rpy_deg" in ln and "#" in ln and "[" in ln]
+    assert len(lines) >= 2, lines
+    for ln in lines:
+        rpy = [float(v) for v in re.search(r"rpy_deg: \[([^\]]+)\]", ln).group(1).split(",")]
+        comment = ln.split("#", 1)[1]
+        rig = _readme_rig_example()
+        rig["mount"] = {"height_mm": 300.0, "rpy_deg": rpy}
+        (tmp_path / "rig.yaml").write_text(yaml.safe_dump(rig))
+        r = run_cli("rig", tmp_path / "rig.yaml")
+        assert r.exit_code == 0, r.output
+        fig = _rig_figures(r.output)
+        top, x = fig["top of the image points"], fig["image x (rightwards) points"]
+        assert top == "forward (+x)" and "top of the image forward" in comment, ln
+        assert x == "right (-y)" and "image x to the" in comment and "right" in comment.split("image x to the")[1], ln
+        assert "rear" not in comment, ln
+
+
 def test_sim_command_writes_a_run_with_its_spec(tmp_path):
     r = run_cli("sim", "sideslip_flat", "--out", tmp_path / "s", "--seed", "2",
                 "--set", "n_frames=4", "--set", "width_px=160", "--set", "height_px=120")

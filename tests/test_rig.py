@@ -117,6 +117,23 @@ def test_rotation_matches_simulator_convention():
         assert np.allclose(rotation_rpy_deg(rpy), rotation_from_euler_deg(*rpy))
 
 
+def test_mount_convention_image_axes_match_the_simulator():
+    """(180, 0, -90): top of the image forward, image x to the vehicle's right, as the simulator renders it
+    (tests/sim/test_render_ground.py: driving forward moves the ground down the image)."""
+    from dicvd.mount import Mount
+    from dicvd.rig import image_axes_in_vehicle
+    from dicvd.sim.camera import R_BODY_CAM_DOWN, Pose
+    R = Mount(300.0).R_body_cam
+    assert np.allclose(R, R_BODY_CAM_DOWN) and np.allclose(R, Pose.looking_down(300.0).R_world_cam)
+    assert np.allclose(R @ [0, -1, 0], [1, 0, 0])   # camera -y (image up) -> vehicle +x
+    assert np.allclose(R @ [1, 0, 0], [0, -1, 0])   # camera +x (image right) -> vehicle -y (right)
+    assert image_axes_in_vehicle(R) == {"image_x": "right (-y)", "image_top": "forward (+x)"}
+    assert image_axes_in_vehicle(rotation_rpy_deg([180, 0, 0])) == {"image_x": "forward (+x)", "image_top": "left (+y)"}
+    assert image_axes_in_vehicle(rotation_rpy_deg([180, 0, 180])) == {"image_x": "rearward (-x)",
+                                                                      "image_top": "right (-y)"}
+    assert image_axes_in_vehicle(rotation_rpy_deg([180, 0, -80]))["image_top"] == "10 deg off forward (+x)"
+
+
 @pytest.mark.parametrize("patch, key", [
     ({"cameras": {"left": {**RIG["cameras"]["left"], "fps": "fast"}}, "stereo": None}, "cameras.left.fps"),
     ({"cameras": {"left": {k: v for k, v in RIG["cameras"]["left"].items() if k != "exposure_ms"}},

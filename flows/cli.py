@@ -157,6 +157,20 @@ def campaign_grp():
     """Process whole campaigns from a campaign spec (YAML)."""
 
 
+def _echo_calibration_warnings(store, campaign: str) -> None:
+    """The calibration's warnings on the console (they are in quality.json too), computed or cached."""
+    from storage.store import RIG_RUN
+    p = store.stage_dir(campaign, RIG_RUN, "calibrate") / "summary.json"
+    try:
+        warnings = json.loads(p.read_text()).get("warnings", []) if p.exists() else []
+    except (OSError, json.JSONDecodeError):
+        warnings = []
+    for w in warnings:
+        click.echo(f"calibrate WARNING: {w}", err=True)
+    if warnings:
+        click.echo(f"  (dicvd --store {store.root} show {campaign} {RIG_RUN} calibrate)", err=True)
+
+
 @campaign_grp.command("run")
 @click.argument("spec_path", metavar="SPEC.yaml", type=click.Path())
 @click.option("--run", "runs", multiple=True, help="Only these runs (repeatable).")
@@ -178,14 +192,25 @@ def campaign_run(obj, spec_path, runs, force, sets):
         if f != "all" and f not in REGISTRY:
             raise DicvdError(f"--force {f!r}: no such stage; stages are {sorted(REGISTRY)}")
     parsed = _sets(spec, sets)
-    store.save_spec(spec)
-    from flows.campaign import campaign_flow
+    from flows.campaign import CampaignFailed, campaign_flow, store_accepted_spec
     _announce_prefect()
     t0 = time.perf_counter()
-    states = campaign_flow(str(store.root), spec, sets=parsed,
-                           force=sorted(REGISTRY) if "all" in force else list(force),
-                           runs=list(runs) or None)
+    # The spec is stored after processing, without the runs whose inputs were refused: a refused
+    # spec leaves the stored one (what `dicvd ls` and `dicvd run` read) as it was.
+    try:
+        states = campaign_flow(str(store.root), spec, sets=parsed,
+                               force=sorted(REGISTRY) if "all" in force else list(force),
+                               runs=list(runs) or None)
+    except CampaignFailed as exc:
+        store_accepted_spec(store, spec, exc.failures)
+        _print_states(exc.states)
+        _echo_calibration_warnings(store, spec["campaign"])
+        click.echo(f"campaign {spec['campaign']}: {len(exc.failures)} failed run(s) after "
+                   f"{time.perf_counter() - t0:.1f} s; artifacts in {store.campaign_dir(spec['campaign'])}")
+        raise
+    store_accepted_spec(store, spec)
     _print_states(states)
+    _echo_calibration_warnings(store, spec["campaign"])
     click.echo(f"campaign {spec['campaign']} done in {time.perf_counter() - t0:.1f} s; "
                f"artifacts in {store.campaign_dir(spec['campaign'])}")
     click.echo(f"browse: dicvd --store {store.root} ls {spec['campaign']}")
@@ -338,20 +363,54 @@ def _cache_state(store, spec, campaign, run, info) -> str:
 @click.argument("run")
 @click.argument("stage_name", metavar="STAGE")
 @click.option("--rows", default=5, show_default=True, help="Rows of each table to print.")
+@click.option("--manifest", "with_manifest", is_flag=True, help="Also print the whole manifest (JSON).")
 @click.pass_obj
-def show_cmd(obj, campaign, run, stage_name, rows):
-    """Print a stage's manifest and the head of its tables."""
+def show_cmd(obj, campaign, run, stage_name, rows, with_manifest):
+    """Print a stage's results readably (calibration, sync, ...), and the head of its tables."""
+    from flows import show
     store = _store(obj)
     m = store.manifest(campaign, run, stage_name)
-    click.echo(json.dumps(m, indent=2))
+    d = store.stage_dir(campaign, run, stage_name)
+
+    def doc(name):
+        p = d / name
+        if not p.exists():
+            return None
+        try:
+            return json.loads(p.read_text())
+        except json.JSONDecodeError as e:
+            raise DicvdError(f"{p}: corrupted ({e}); rerun the stage: dicvd run {campaign} {run} "
+                             f"--stage {stage_name} --force") from None
+
+    took = m.get("timings", {}).get("duration_s") if isinstance(m.get("timings"), dict) else None
+    click.echo(f"{campaign}/{run} {stage_name}: {m.get('status')}, version {m.get('version')}, fingerprint "
+               f"{str(m.get('fingerprint'))[:12]}" + (f", {took:.2f} s" if took is not None else ""))
+    click.echo(f"parameters: {json.dumps(m.get('params', {}))}")
+    shown = {"manifest.json"}
+    if stage_name == "calibrate":
+        lines = show.format_calibrate(doc("calibration.json"), doc("quality.json"), doc("rig.json"),
+                                      doc("summary.json"))
+        shown |= {"calibration.json", "quality.json", "rig.json", "summary.json"}
+    elif stage_name == "ingest":
+        lines = show.format_ingest(doc("summary.json"), doc("sync.json"))
+        shown |= {"summary.json", "sync.json"}
+    else:
+        lines = []
+    for p in sorted(d.glob("*.json")):
+        if p.name not in shown:
+            lines += show.format_json_doc(p.name, doc(p.name))
+    for ln in lines:
+        click.echo(ln)
     from storage.tables import read_table
     import pandas as pd
-    d = store.stage_dir(campaign, run, stage_name)
     for p in sorted(d.rglob("*.parquet")):
         df = read_table(p)
         click.echo(f"\n{p.relative_to(d)}  ({len(df)} rows; units {df.attrs['units']})")
         with pd.option_context("display.width", 160, "display.max_columns", 20):
             click.echo(df.head(rows).to_string())
+    if with_manifest:
+        click.echo("\nmanifest.json:")
+        click.echo(json.dumps(m, indent=2))
 
 
 @main.command("demo")

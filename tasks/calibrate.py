@@ -56,7 +56,8 @@ def _sources(rig: dict) -> list[Path]:
 
 
 # v4: target points refined on the fronto-parallel view by default (refine_passes)
-@stage("calibrate", version="4", params=CalibrateParams, sources=_sources, campaign_level=True,
+# v5: quality.json and the summary carry the model's pixel error from the parameters' covariance and warnings
+@stage("calibrate", version="5", params=CalibrateParams, sources=_sources, campaign_level=True,
        spec_keys=("file", "calibration", "mount", "stereo_baseline_mm"))
 def calibrate(ctx) -> dict:
     """Calibration from target images, a calibration file, or the rig file's nominal K (in that order)."""
@@ -102,7 +103,7 @@ def calibrate(ctx) -> dict:
         quality = calib_report.stereo_quality_report(result)
         mono_views = {"left": result.left, "right": result.right}
     else:
-        quality = calib_report.quality_report(result) if result.n_views else {}
+        quality = calib_report.quality_report(result, camera="left") if result.n_views else {}
         mono_views = {"left": result} if result.n_views else {}
     (ctx.out / "quality.json").write_text(json.dumps(quality, indent=1, default=float))
     for cam, c in mono_views.items():
@@ -114,7 +115,8 @@ def calibrate(ctx) -> dict:
                "cx_px": float(left.K[0][2]), "cy_px": float(left.K[1][2]),
                "n_views": len(getattr(result, "view_names", ())),
                "skipped_views": list(getattr(result, "skipped_views", ())),
-               "excluded_views": list(getattr(result, "excluded_views", ()))}
+               "excluded_views": list(getattr(result, "excluded_views", ())),
+               "warnings": list(quality.get("warnings", []))}
     if stereo:
         summary["baseline_mm"] = float(result.baseline_mm)
         summary["epipolar"] = quality.get("epipolar", {})

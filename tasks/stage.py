@@ -379,7 +379,13 @@ class StageRunner:
         if progress_enabled():
             took = "" if state.name == "Cached" else f" in {time.perf_counter() - t0:.1f} s"
             print(f"  {self.run:<14} {name:<11} {state.name}{took}", file=sys.stderr, flush=True)
-        ref = state.result()  # re-raises a failed stage's exception (DicvdError with its message)
+        try:
+            ref = state.result()  # re-raises a failed stage's exception (DicvdError with its message)
+        except Exception as exc:
+            # which run and stage failed, and the states so far: the campaign flow lists it and goes on
+            if getattr(exc, "dicvd_stage", None) is None:
+                exc.dicvd_run, exc.dicvd_stage, exc.dicvd_states = self.run, name, dict(self.states)
+            raise
         if state.name != "Cached":
             self.rerun.add(name)
         return ref

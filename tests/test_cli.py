@@ -149,6 +149,40 @@ def test_bad_recorded_data_refused_and_store_unchanged(prefect, tiny, store_root
     assert not versions.exists() or not any(versions.iterdir())
 
 
+def _corrupt_image(folder):
+    (folder / "000005.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    return "000005.png"
+
+
+def _bad_daq(folder):
+    (folder.parent / "daq.csv").write_text("time_s,trigger_V,wheel_rpm\n0.0,0.0\nnot,a,number\n")
+    return "daq.csv"
+
+
+@pytest.mark.parametrize("spoil", [_corrupt_image, _bad_daq])
+def test_refused_spec_leaves_the_stored_spec_as_it_was(prefect, tiny, store_root, spoil):
+    """Issue 11: a spec refused at ingest replaced spec.json, so `ls` said stale and `dicvd run` read the bad inputs."""
+    import shutil
+    folder, path = tiny
+    assert run_cli("campaign", "run", path, store=store_root).exit_code == 0
+    stored = Store(store_root).campaign_dir("tiny") / "spec.json"
+    before = stored.read_bytes()
+    # the engineer points run01 at a new recording, which turns out to be broken
+    shutil.copytree(folder / "run01", folder / "run01b")
+    named = spoil(folder / "run01b" / "cam0")
+    spec = spec_dict(folder)
+    spec["runs"][0]["frames"]["left"]["images"] = "run01b/cam0"
+    spec["runs"][0]["daq"]["file"] = "run01b/daq.csv"
+    r = run_cli("campaign", "run", write_spec(folder, spec), store=store_root)
+    assert r.exit_code == 2 and named in r.output, r.output
+    assert stored.read_bytes() == before, "a refused spec replaced the stored one"
+    assert "run01          ingest" in r.output, r.output   # the failed run and stage are named
+    r = run_cli("ls", "tiny", store=store_root)
+    assert [ln.split()[3] for ln in r.output.splitlines()[1:]] == ["fresh"] * 3, r.output
+    r = run_cli("run", "tiny", "run01", store=store_root)     # reads the accepted inputs, all cached
+    assert r.exit_code == 0 and "ingest       Cached" in r.output, r.output
+
+
 def test_rig_command_prints_the_thesis_example(tmp_path):
     rig = tmp_path / "rig.yaml"
     # thesis section 5.6: 4.8 mm sensor over 640 px, 4 mm lens, 300 mm up, 500 fps, 0.006 ms, 50 % overlap

@@ -147,17 +147,38 @@ def epipolar_errors(stereo: "StereoCalibration", left_px=None, right_px=None) ->
             "rectified_row_mean_px": float(dy.mean()), "rectified_row_max_px": float(dy.max()), "n_points": int(len(pl))}
 
 
-def quality_report(cal: "Calibration") -> dict:
+def quality_report(cal: "Calibration", *, camera: str = "camera") -> dict:
     """Plain dict of the quality figures of a mono calibration (JSON/YAML-ready).
+
+    ``reliability`` is :func:`dicvd.calib.uncertainty.model_reliability` (the model's 1-sigma
+    pixel error over the image from the parameters' covariance; None with ``reliability_note``
+    when the calibration carries no views), ``warnings`` the messages a user must see: outlier
+    views, uncovered image corners, and parameters so poorly determined that the model is
+    unreliable outside the covered area (which parameter, how much, what to do).
 
     Example
     -------
     >>> quality_report(cal)["coverage"]["hull_fraction"]   # doctest: +SKIP
     """
+    from dicvd.calib.uncertainty import model_reliability
     pve = np.asarray(cal.per_view_rms_px, float)
     bad = flag_outlier_views(pve, cal.rms_px)
     cov = coverage(cal.image_points_px, cal.image_size_px, centre_px=np.asarray(cal.K)[:2, 2])
+    try:
+        rel, note = model_reliability(cal, camera=camera), ""
+    except ValueError as e:
+        rel, note = None, str(e)
+    outliers = [n for n, b in zip(cal.view_names, bad) if b]
+    warnings = []
+    if outliers:
+        warnings.append(f"{camera}: outlier views {outliers} (per-view RMS well above the median "
+                        f"{float(np.median(pve)):.3f} px); check them or set calibrate.exclude_outliers: true")
+    if cov["message"]:
+        warnings.append(f"{camera}: {cov['message']}")
+    if rel is not None:
+        warnings += rel["warnings"]
     return {
+        "reliability": rel, "reliability_note": note, "warnings": warnings,
         "n_views": cal.n_views,
         "rms_px": float(cal.rms_px),
         "per_view_rms_px": {n: float(e) for n, e in zip(cal.view_names, pve)},
@@ -189,8 +210,9 @@ def stereo_quality_report(stereo: "StereoCalibration") -> dict:
         "outlier_pairs": [n for n, b in zip(stereo.view_names, bad) if b],
         "skipped_pairs": list(stereo.skipped_views),
         "epipolar": epipolar_errors(stereo) if len(stereo.left_points_px) else {},
-        "left": quality_report(stereo.left),
-        "right": quality_report(stereo.right),
+        "left": (left := quality_report(stereo.left, camera="left")),
+        "right": (right := quality_report(stereo.right, camera="right")),
+        "warnings": left["warnings"] + right["warnings"],
     }
 
 

@@ -47,7 +47,7 @@ def test_campaign_run_ingests_and_reports(prefect, tiny, store_root):
         ("_rig", "calibrate", "complete", "fresh"), ("run01", "ingest", "complete", "fresh"),
         ("run01", "report", "complete", "fresh")]
     r = run_cli("show", "tiny", "run01", "ingest", store=store_root)
-    assert r.exit_code == 0 and '"stage": "ingest"' in r.output and "speed_m_s" in r.output
+    assert r.exit_code == 0 and "tiny/run01 ingest: complete" in r.output and "speed_m_s" in r.output
 
 
 def test_run_with_set_and_force(prefect, tiny, store_root):
@@ -181,6 +181,148 @@ def test_refused_spec_leaves_the_stored_spec_as_it_was(prefect, tiny, store_root
     assert [ln.split()[3] for ln in r.output.splitlines()[1:]] == ["fresh"] * 3, r.output
     r = run_cli("run", "tiny", "run01", store=store_root)     # reads the accepted inputs, all cached
     assert r.exit_code == 0 and "ingest       Cached" in r.output, r.output
+
+
+def _with_calibration(folder, views=("left07", "left08", "left09", "left11"), **defaults):
+    """The tiny campaign with a rig calibrated from some of OpenCV's left chessboard views."""
+    import shutil
+    from tests.helpers import SHARED_DATA
+    src = SHARED_DATA / "opencv-stereo-chessboard"
+    if not src.is_dir():
+        pytest.skip(f"real data not found at {src}")
+    (folder / "calib" / "left").mkdir(parents=True)
+    for v in views:
+        shutil.copy(src / f"{v}.jpg", folder / "calib" / "left")
+    spec = spec_dict(folder)
+    spec["rig"] = {"calibration": {"images": {"left": "calib/left"},
+                                   "target": {"type": "chessboard", "cols": 9, "rows": 6, "square_mm": 25.0}},
+                   "mount": {"height_mm": 300.0, "rpy_deg": [180.0, 0.0, -90.0]}}
+    if defaults:
+        spec["defaults"] = {"calibrate": defaults}
+    return write_spec(folder, spec)
+
+
+def test_poorly_determined_k3_is_flagged_and_shown(prefect, tiny, store_root):
+    """Issue 11: k3 = 0.62 +/- 0.81 on four views was not flagged, and `show _rig calibrate` printed only
+    the manifest. Now the campaign run says so on the console, and show prints K, distortion, RMS,
+    coverage and the warnings readably."""
+    import json
+    folder, _ = tiny
+    path = _with_calibration(folder, k3=True)
+    r = run_cli("campaign", "run", path, store=store_root)
+    assert r.exit_code == 0, r.output
+    warned = [ln for ln in r.output.splitlines() if ln.startswith("calibrate WARNING: left: k3 = ")]
+    assert len(warned) == 1 and "calibrate.k3: false" in warned[0], r.output
+    r = run_cli("show", "tiny", "_rig", "calibrate", store=store_root)
+    assert r.exit_code == 0, r.output
+    out = r.output
+    q = json.loads((Store(store_root).stage_dir("tiny", "_rig", "calibrate") / "quality.json").read_text())
+    assert "camera left: 640 x 480 px" in out
+    assert f"fx {q['K'][0][0]:.2f} +/- {q['std_intrinsics']['fx']:.2g}" in out
+    assert f"k3 {q['dist'][4]:.4g} +/- {q['std_intrinsics']['k3']:.2g}" in out
+    assert f"RMS reprojection error {q['rms_px']:.3f} px over 4 views" in out
+    assert "coverage    target points span" in out and "corners NOT reached" in out
+    assert f"{q['reliability']['image_std_px']:.2f} px at worst" in out
+    assert "top of the image points forward (+x), image x right (-y)" in out
+    assert "warnings:\n  - left: " in out and "k3 = " in out
+    assert '"fingerprint"' not in out                     # the manifest only on request
+    assert '"fingerprint"' in run_cli("show", "tiny", "_rig", "calibrate", "--manifest", store=store_root).output
+    # the user's fix: k3 off -> the k3 warning is gone (the corners are still flagged: they are not covered)
+    r = run_cli("run", "tiny", "run01", "--set", "calibrate.k3=false", store=store_root)
+    assert r.exit_code == 0 and "calibrate    Completed" in r.output, r.output
+    out = run_cli("show", "tiny", "_rig", "calibrate", store=store_root).output
+    assert "k3 0 (fixed)" in out and "left: k3 = " not in out
+
+
+def test_show_ingest_prints_the_sync(prefect, tiny, store_root):
+    """Issue 11: missing and extra trigger pulses were only in sync.json; show ingest prints the sync readably."""
+    import json
+    import pandas as pd
+    from flows.show import frame_list
+    folder, path = tiny
+    daq = pd.read_csv(folder / "run01" / "daq.csv")
+    t = daq["time_s"].to_numpy()
+    k = 10                                    # the 11th trigger pulse is lost (a loose wire)
+    lost = (t >= 0.01 + k / 100.0 - 1e-9) & (t < 0.01 + k / 100.0 + 4 / 2000.0 - 1e-9)
+    daq.loc[lost, "trigger_V"] = 0.0
+    daq.to_csv(folder / "run01" / "daq.csv", index=False)
+    r = run_cli("campaign", "run", path, store=store_root)
+    assert r.exit_code == 0, r.output
+    sync = json.loads((Store(store_root).stage_dir("tiny", "run01", "ingest") / "sync.json").read_text())
+    assert sync["missing_pulse_frames"] == [k], sync
+    r = run_cli("show", "tiny", "run01", "ingest", store=store_root)
+    assert r.exit_code == 0, r.output
+    out = r.output
+    assert "frames left: 24" in out
+    assert f"sync: {sync['report']}" in out and f"  method: {sync['method']}" in out
+    assert f"missing trigger pulses (frames without an edge): {frame_list([k])}" in out
+    assert "extra trigger pulses (after frame): none" in out
+    assert f"frames matched to a trigger edge: {24 - 1} of 24" in out
+    assert "speed_m_s" in out                              # and the tables' heads, as before
+
+
+def test_show_ingest_prints_what_sync_json_holds():
+    """sync.json of the burst-aware matcher: camera clock, bursts, trustworthiness and warnings printed when present."""
+    from flows.show import format_ingest
+    summary = {"cameras": {"left": {"frames": 75, "source": "run01/cam0", "kind": "images", "shape_hw": [480, 640],
+                                    "dtype": "uint8"}}, "daq_rate_hz": 10000.0, "daq_channels": ["t_s", "trigger_V"]}
+    sync = {"ok": False, "report": "75 frames, 74 edges", "method": "camera timestamps",
+            "missing_pulse_frames": [15], "extra_pulse_after_frame": [40, 41], "ambiguous_frames": [],
+            "period_s": 0.005, "residual_rms_s": 2e-6, "camera_clock_offset_s": -0.01234,
+            "camera_clock_drift_ppm": 35.0, "bursts": [[0, 14], [15, 29], [30, 74]], "trustworthy": True,
+            "warnings": ["frame 15 has no trigger pulse: its time is interpolated"]}
+    text = "\n".join(format_ingest(summary, sync))
+    for want in ("trustworthy: yes (problems found)", "method: camera timestamps",
+                 "frames matched to a trigger edge: 74 of 75", "missing trigger pulses (frames without an edge): [15]",
+                 "extra trigger pulses (after frame): [40-41]", "bursts: 3: 0-14, 15-29, 30-74",
+                 "camera clock against the DAQ: offset -0.01234 s, drift 35 ppm", "trigger period 5.0000 ms (200.00 Hz)",
+                 "    - frame 15 has no trigger pulse"):
+        assert want in text, (want, text)
+    old = {k: sync[k] for k in ("ok", "report", "method", "missing_pulse_frames", "extra_pulse_after_frame",
+                                "ambiguous_frames", "period_s", "residual_rms_s")}
+    text = "\n".join(format_ingest(summary, old))
+    assert "camera clock" not in text and "bursts" not in text and "missing trigger pulses" in text
+
+
+def test_campaign_goes_on_past_a_broken_run(prefect, tmp_path):
+    """Issue 17: one run that could not be processed aborted the campaign with a message naming neither the run
+    nor the stage. Three simulated side-slip runs, the middle one broken (the vehicle never moves: no sample):
+    the other two are processed, the failure is listed with run, stage and reason, and the exit is non-zero."""
+    import shutil
+    import yaml
+    from dicvd.sim.scenarios import write_scenario
+    sim = tmp_path / "sim"
+    write_scenario("sideslip_flat", sim, seed=2, overrides={"n_frames": 24})
+    spec = yaml.safe_load((sim / "campaign.yaml").read_text())
+    run = spec["runs"][0]
+    text = yaml.safe_dump(run)
+    spec["runs"] = []
+    for name in ("run01", "run02", "run03"):
+        if name != "run01":
+            shutil.copytree(sim / "run01", sim / name)
+        spec["runs"].append(yaml.safe_load(text.replace("run01/", f"{name}/").replace("name: run01", f"name: {name}")))
+    frames = sorted((sim / "run02" / "cam0").glob("*.png"))
+    for f in frames[1:]:                       # run02: a standing vehicle
+        shutil.copy(frames[0], f)
+    (sim / "campaign.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
+    store = tmp_path / "store"
+    r = run_cli("campaign", "run", sim / "campaign.yaml", store=store)
+    assert r.exit_code == 2, r.output
+    st = Store(store)
+    camp = spec["campaign"]
+    for name in ("run01", "run03"):
+        assert [s.status for s in st.stages(camp, name)] == ["complete"] * 5, name
+    assert st.manifest(camp, "run02", "track", missing_ok=True) is None
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+    assert len(errors) == 1 and f"campaign {camp}: 1 of 3 runs failed" in errors[0], r.output
+    listed = [ln.split(None, 2) for ln in r.output.splitlines() if ln.startswith("  run0")]
+    assert [(x[0], x[1]) for x in listed] == [("run02", "track")], r.output
+    assert "no usable sample" in listed[0][2]
+    assert "run02:\n    ingest       Completed\n    track        Failed" in r.output, r.output
+    # its inputs were accepted, so the spec keeps run02 and the user reruns it alone
+    assert [x["name"] for x in st.load_spec(camp)["runs"]] == ["run01", "run02", "run03"]
+    r = run_cli("run", camp, "run02", store=store)
+    assert r.exit_code == 2 and "no usable sample" in r.output
 
 
 def test_rig_command_prints_the_thesis_example(tmp_path):

@@ -205,7 +205,7 @@ def model_reliability(cal: "Calibration", *, limit_px: float = LIMIT_PX, step_px
     values = dict(zip(INTRINSIC_NAMES, [K[0, 0], K[1, 1], K[0, 2], K[1, 2], *dist]))
     reducing = {n: _conditional_worst(cov, J, i) for i, n in enumerate(INTRINSIC_NAMES) if n in cv["std"]}
     cause = min(reducing, key=lambda n: reducing[n]) if reducing else None
-    signif = {n: (abs(values[n]) / cv["std"][n] if cv["std"][n] > 0 else float("inf"))
+    signif = {n: (float(abs(values[n]) / cv["std"][n]) if cv["std"][n] > 0 else float("inf"))
               for n in ("k1", "k2", "p1", "p2", "k3") if n in cv["std"]}
     warnings = []
     where = _where(grid[k], size)

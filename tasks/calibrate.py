@@ -67,6 +67,7 @@ def calibrate(ctx) -> dict:
     rig, p = ctx.spec, ctx.params
     _write_mount(ctx)
     cal = rig.get("calibration")
+    warnings: list[str] = []
     if cal and "images" in cal:
         from dicvd.calib.mono import MonoParams, calibrate_mono_images
         from dicvd.calib.stereo import StereoParams, calibrate_stereo_images
@@ -94,6 +95,10 @@ def calibrate(ctx) -> dict:
                                        source=rig["file"])
         source = (f"{rig['file']} (K and dist as given in the rig file)" if cam.K is not None else
                   f"{rig['file']} (nominal K from lens and pixel size; distortion unknown)")
+        if cam.K is None:
+            warnings.append(f"left: not calibrated: K is the nominal one from {rig['file']}'s focal length and pixel "
+                            "size and the distortion is taken as 0, so positions away from the image centre are off "
+                            "by the lens' distortion; add rig.calibration (target images or a calibration file)")
     else:
         return {"source": "none", "note": "no rig.calibration in the spec: measurements that need "
                                           "intrinsics will refuse to run"}
@@ -116,7 +121,7 @@ def calibrate(ctx) -> dict:
                "n_views": len(getattr(result, "view_names", ())),
                "skipped_views": list(getattr(result, "skipped_views", ())),
                "excluded_views": list(getattr(result, "excluded_views", ())),
-               "warnings": list(quality.get("warnings", []))}
+               "warnings": warnings + list(quality.get("warnings", []))}
     if stereo:
         summary["baseline_mm"] = float(result.baseline_mm)
         summary["epipolar"] = quality.get("epipolar", {})

@@ -234,6 +234,22 @@ def test_poorly_determined_k3_is_flagged_and_shown(prefect, tiny, store_root):
     assert "k3 0 (fixed)" in out and "left: k3 = " not in out
 
 
+def test_nominal_k_from_the_rig_file_is_flagged(prefect, tiny, store_root):
+    """A rig file without K (the README's example): the measurements use the lens' nominal K and no
+    distortion, which the user is told after the campaign run and by show."""
+    import yaml
+    folder, _ = tiny
+    (folder / "rig.yaml").write_text(yaml.safe_dump(_readme_rig_example()))
+    spec = spec_dict(folder)
+    spec["rig"] = {"file": "rig.yaml"}
+    r = run_cli("campaign", "run", write_spec(folder, spec), store=store_root)
+    assert r.exit_code == 0, r.output
+    assert "calibrate WARNING: left: not calibrated: K is the nominal one" in r.output, r.output
+    out = run_cli("show", "tiny", "_rig", "calibrate", store=store_root).output
+    assert "rig.yaml (nominal K from lens and pixel size; distortion unknown) (mono)" in out, out
+    assert "fx 533.33   fy 533.33   cx 319.50   cy 239.50  (px)" in out and "left: not calibrated" in out
+
+
 def test_show_ingest_prints_the_sync(prefect, tiny, store_root):
     """Issue 11: missing and extra trigger pulses were only in sync.json; show ingest prints the sync readably."""
     import json

@@ -306,11 +306,14 @@ def test_full_disk_is_one_line_naming_stage_and_store(prefect, tmp_path, small_f
     versions = store.run_dir("tiny", "run01") / "stages" / ".versions"
     assert len(list(versions.glob("ingest-*"))) == 1, "the partial write was left behind"
     if mode == "filesystem":
-        # completely full: the campaign spec, written before any stage, fails too -- one line as well
+        # completely full: storing a changed spec (after processing; the stages are cached) fails -- one line too
+        from tests.recorded import spec_dict
+        changed = spec_dict(tmp_path)
+        changed["description"] = "edited after the first run"
         _fill(small_fs, 0)
-        r = run_cli("campaign", "run", spec, store=root)
+        r = run_cli("campaign", "run", write_spec(tmp_path, changed), store=root)
         assert r.exit_code == 2 and len(error_lines(r.output)) == 1, r.output
-        assert "Traceback" not in r.output and "No space left on device writing" in error_lines(r.output)[0]
+        assert "Traceback" not in r.output and "No space left on device" in error_lines(r.output)[0]
         assert not list(store.campaign_dir("tiny").glob(".spec.json.tmp-*")), "half-written spec left"
         (small_fs / "filler").unlink()
     else:

@@ -13,6 +13,7 @@ Examples
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from pathlib import Path
 
@@ -21,7 +22,7 @@ import yaml
 from dicvd.errors import DicvdError
 from dicvd.ingest.units import QUANTITY as UNIT_DIMENSION
 from dicvd.ingest.units import UNITS
-from dicvd.ingest.daq import TriggerParams
+from dicvd.ingest.daq import BAD_SAMPLES, TriggerParams
 from dicvd.ingest.reference import SyncParams
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
@@ -37,6 +38,7 @@ KNOWN_CHANNELS = {
 }
 SENSORS = ("correvit", "ins", "gps", "wheel", "wft", "profiler")
 MEASUREMENTS = ("sideslip", "slip_ratio", "terrain")
+SIDESLIP_METHODS = ("planar", "pose", "stereo")   # dicvd.sideslip.METHODS (not imported here: OpenCV)
 TARGET_TYPES = ("chessboard", "circles", "acircles")
 
 
@@ -69,12 +71,27 @@ class _Checker:
                            f"(no '/' or '..')")
         return value
 
-    def number(self, key, value, positive=False, allow_zero=True):
+    def number(self, key, value, positive=False, allow_zero=True, integer=False):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            self.fail(key, f"expected a number, got {value!r}")
+            self.fail(key, f"expected {'an integer' if integer else 'a number'}, got {value!r}")
+        try:
+            finite = math.isfinite(value)
+        except OverflowError:       # a YAML integer beyond any float
+            finite = False
+        if not finite:
+            self.fail(key, f"must be a finite number, got {value!r}")
+        if integer and value != int(value):
+            self.fail(key, f"expected an integer, got {value!r}")
         if positive and (value < 0 or (value == 0 and not allow_zero)):
             self.fail(key, f"must be {'> 0' if not allow_zero else '>= 0'}, got {value!r}")
         return float(value)
+
+    def text(self, key, value) -> str:
+        if value is None:
+            return ""
+        if isinstance(value, (dict, list)):
+            self.fail(key, f"expected a text, got a {type(value).__name__}")
+        return str(value)
 
     def path(self, key, value, kind="file"):
         if not isinstance(value, str) or not value:
@@ -87,7 +104,7 @@ class _Checker:
         return str(p)
 
     def unit(self, key, unit, channel_name=None):
-        if unit not in UNIT_DIMENSION:
+        if not isinstance(unit, str) or unit not in UNIT_DIMENSION:
             dim = KNOWN_CHANNELS.get(channel_name or "")
             options = sorted(UNITS[dim]) if dim else sorted(UNIT_DIMENSION)
             self.fail(key, f"unit {unit!r} is not one dicvd knows; use one of {options}")
@@ -135,9 +152,25 @@ def read_yaml(path, what: str):
     if not path.is_file():
         raise DicvdError(f"{what} {path} not found")
     try:
-        return yaml.safe_load(path.read_text())
+        text = path.read_bytes().decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise DicvdError(f"{what} {path} is not a text file (byte {e.start} is not UTF-8); "
+                         f"give the YAML file") from None
+    except OSError as e:
+        raise DicvdError(f"{what} {path} cannot be read ({e.strerror})") from None
+    if "\x00" in text:
+        raise DicvdError(f"{what} {path} is not a text file (it holds NUL bytes); give the YAML file")
+    return _yaml(text, f"{what} {path}")
+
+
+def _yaml(text: str, what: str):
+    """``text`` parsed as YAML (safe_load), or a DicvdError naming ``what``."""
+    try:
+        return yaml.safe_load(text)
     except yaml.YAMLError as e:
-        raise DicvdError(f"{what} {path} is not valid YAML ({e})") from None
+        raise DicvdError(f"{what} is not valid YAML ({' '.join(str(e).split())})") from None
+    except (RecursionError, ValueError, OverflowError) as e:  # deep nesting, odd scalars (e.g. dates)
+        raise DicvdError(f"{what} is not valid YAML ({type(e).__name__}: {e})") from None
 
 
 def validate_spec(raw, base: Path, source: str = "campaign spec") -> dict:
@@ -145,8 +178,10 @@ def validate_spec(raw, base: Path, source: str = "campaign spec") -> dict:
     top = c.mapping("", raw, {"campaign", "rig", "runs", "defaults", "store", "description"},
                     required=("campaign", "runs"))
     spec = {"campaign": c.name("campaign", top["campaign"], "campaign"),
-            "description": str(top.get("description", "")), "base": str(base),
+            "description": c.text("description", top.get("description")), "base": str(base),
             "store": top.get("store")}
+    if spec["store"] is not None and (not isinstance(spec["store"], str) or not spec["store"]):
+        c.fail("store", f"expected the store's path (or fsspec URL), got {spec['store']!r}")
     spec["rig"] = _rig(c, top.get("rig", {}))
     spec["defaults"] = _stage_params(c, "defaults", top.get("defaults", {}))
     runs = top["runs"]
@@ -227,10 +262,15 @@ def _frames(c: _Checker, key, frames) -> dict:
 
 
 def _daq(c: _Checker, key, daq) -> dict:
-    d = c.mapping(key, daq, {"file", "time", "trigger", "channels"}, required=("file", "time"))
+    d = c.mapping(key, daq, {"file", "time", "trigger", "channels", "bad_samples"}, required=("file", "time"))
     out = {"file": c.path(f"{key}.file", d["file"]),
            "time": c.channel(f"{key}.time", d["time"], dimension="time"),
            "channels": c.channels(f"{key}.channels", d.get("channels", {}))}
+    if "bad_samples" in d:
+        if d["bad_samples"] not in BAD_SAMPLES:
+            c.fail(f"{key}.bad_samples", f"{d['bad_samples']!r}; use one of {list(BAD_SAMPLES)} (refuse a file with "
+                                         "empty, infinite or absurd samples, or leave those rows out)")
+        out["bad_samples"] = d["bad_samples"]
     if Path(out["file"]).suffix.lower() not in (".csv", ".parquet", ".mf4", ".mdf", ".tdms"):
         c.fail(f"{key}.file", f"{Path(out['file']).name}: DAQ files must be .csv, .parquet, .mf4 or .tdms")
     if "trigger" in d:
@@ -272,6 +312,42 @@ def _stage_params(c: _Checker, key, value) -> dict:
     return {s: dict(p) for s, p in value.items()}
 
 
+def _measurement(c: _Checker, key, name, value) -> dict:
+    value = {} if value is None else value
+    if name != "sideslip":
+        return dict(c.mapping(key, value, set(value) if isinstance(value, dict) else set()))
+    m = c.mapping(key, value, {"methods", "segments"})
+    out = {}
+    if "methods" in m:
+        methods = m["methods"]
+        if not isinstance(methods, list) or not methods:
+            c.fail(f"{key}.methods", f"expected a list of methods from {list(SIDESLIP_METHODS)}, got {methods!r}")
+        for i, x in enumerate(methods):
+            if x not in SIDESLIP_METHODS:
+                c.fail(f"{key}.methods[{i}]", f"{x!r} unknown; use {list(SIDESLIP_METHODS)}")
+        if len(set(methods)) != len(methods):
+            c.fail(f"{key}.methods", f"each method once, got {methods}")
+        out["methods"] = list(methods)
+    if "segments" in m:
+        segs = m["segments"]
+        if not isinstance(segs, list):
+            c.fail(f"{key}.segments", f"expected a list of {{setpoint_deg, t_start_s, t_end_s}}, got {segs!r}")
+        out["segments"] = []
+        for i, sg in enumerate(segs):
+            k = f"{key}.segments[{i}]"
+            sg = c.mapping(k, sg, {"name", "setpoint_deg", "t_start_s", "t_end_s"},
+                           required=("setpoint_deg", "t_start_s", "t_end_s"))
+            seg = {f: c.number(f"{k}.{f}", sg[f]) for f in ("setpoint_deg", "t_start_s", "t_end_s")}
+            if not seg["t_end_s"] > seg["t_start_s"]:
+                c.fail(f"{k}.t_end_s", f"must be after t_start_s ({seg['t_start_s']:g}), got {seg['t_end_s']:g}")
+            if "name" in sg:
+                if not isinstance(sg["name"], str):
+                    c.fail(f"{k}.name", f"expected a text, got {sg['name']!r}")
+                seg["name"] = sg["name"]
+            out["segments"].append(seg)
+    return out
+
+
 def _run(c: _Checker, key, run, rig) -> dict:
     r = c.mapping(key, run, {"name", "frames", "fps", "daq", "reference", "measurements", "params",
                              "notes", "truth"},
@@ -279,7 +355,7 @@ def _run(c: _Checker, key, run, rig) -> dict:
     out = {"name": c.name(f"{key}.name", r["name"], "run"),
            "frames": _frames(c, f"{key}.frames", r["frames"]),
            "fps": c.number(f"{key}.fps", r["fps"], True, False) if "fps" in r else None,
-           "notes": str(r.get("notes", ""))}
+           "notes": c.text(f"{key}.notes", r.get("notes"))}
     if "daq" in r:
         out["daq"] = _daq(c, f"{key}.daq", r["daq"])
     out["reference"] = _reference(c, f"{key}.reference", r.get("reference", {}))
@@ -287,20 +363,39 @@ def _run(c: _Checker, key, run, rig) -> dict:
         out["truth"] = c.path(f"{key}.truth", r["truth"])
     meas = r.get("measurements", {})
     c.mapping(f"{key}.measurements", meas, set(MEASUREMENTS))
-    out["measurements"] = {m: dict(v or {}) for m, v in meas.items()}
+    out["measurements"] = {m: _measurement(c, f"{key}.measurements.{m}", m, v) for m, v in meas.items()}
     out["params"] = _stage_params(c, f"{key}.params", r.get("params", {}))
     if "right" in out["frames"] and "stereo_baseline_mm" not in rig and "calibration" not in rig:
         c.fail(f"{key}.frames.right", "a stereo run needs rig.stereo_baseline_mm or a rig calibration")
     return out
 
 
+_SET_EXAMPLE = "e.g. report.max_channels=3 or 'estimate.pose={threshold_px: 0.8}'"
+_SET_KEY = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*\.[A-Za-z_][A-Za-z0-9_]*$")
+
+
 def parse_set(items) -> dict:
-    """``['track.max_corners=300', ...]`` -> {'track': {'max_corners': 300}} (values parsed as YAML)."""
+    """``['report.max_channels=3', ...]`` -> {'report': {'max_channels': 3}} (values parsed as YAML).
+
+    Only the syntax is checked here; the stage, the parameter and the value are checked against
+    the stage's parameters (tasks.stage.merged_params).
+
+    Examples
+    --------
+    >>> parse_set(["report.max_channels=3", "estimate.pose={threshold_px: 0.8}"])
+    {'report': {'max_channels': 3}, 'estimate': {'pose': {'threshold_px': 0.8}}}
+    """
     out: dict = {}
     for item in items or ():
-        if "=" not in item or "." not in item.split("=", 1)[0]:
-            raise DicvdError(f"--set {item!r}: write it as stage.param=value, e.g. track.max_corners=300")
-        key, value = item.split("=", 1)
+        key = item.split("=", 1)[0].strip()
+        if "=" not in item or not _SET_KEY.match(key):
+            raise DicvdError(f"--set {item!r}: write it as stage.param=value, {_SET_EXAMPLE}")
+        value = item.split("=", 1)[1]
         stage, param = key.split(".", 1)
-        out.setdefault(stage, {})[param] = yaml.safe_load(value)
+        if not value.strip():
+            raise DicvdError(f"--set {item!r}: no value after '='; {_SET_EXAMPLE}")
+        parsed = _yaml(value, f"--set {key}: value {value!r}")
+        if param in out.get(stage, {}):
+            raise DicvdError(f"--set {key}: given twice ({out[stage][param]!r} and {parsed!r}); give it once")
+        out.setdefault(stage, {})[param] = parsed
     return out

@@ -112,7 +112,7 @@ def campaign_from_spec(spec_path: str, store_root: str | None = None, sets: dict
 
     spec = load_spec(spec_path)
     for r in spec["runs"]:
-        merged_params(spec, r, sets)
+        merged_params(spec, r, sets, sizes=True)
     store = Store(store_root or spec.get("store") or default_root())
     try:
         out = campaign_flow(str(store.root), spec, sets=sets, force=force, runs=runs)

@@ -115,7 +115,7 @@ def _sets(spec: dict, sets: tuple[str, ...]) -> dict:
     parsed = parse_set(sets)
     merged_params(spec, None, parsed)
     for r in spec["runs"]:
-        merged_params(spec, r, parsed)
+        merged_params(spec, r, parsed, sizes=True)   # and the buffers they size, from a frame header
     return parsed
 
 
@@ -124,7 +124,9 @@ def _sets(spec: dict, sets: tuple[str, ...]) -> dict:
 @click.argument("run")
 @click.option("--stage", "stage_name", default=None, help="Start at this stage (upstream stages are read from the store).")
 @click.option("--force", is_flag=True, help="Recompute the stage (or all stages) and everything downstream.")
-@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a stage parameter.")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
+              help="Override a stage parameter (VALUE is YAML), e.g. report.max_channels=3 or "
+                   "'track.pose={sampling: {min_motion_px: 40}}'.")
 @click.pass_obj
 def run_cmd(obj, campaign, run, stage_name, force, sets):
     """Process RUN of CAMPAIGN (whose spec was processed before with `dicvd campaign run`)."""
@@ -175,7 +177,9 @@ def _echo_calibration_warnings(store, campaign: str) -> None:
 @click.argument("spec_path", metavar="SPEC.yaml", type=click.Path())
 @click.option("--run", "runs", multiple=True, help="Only these runs (repeatable).")
 @click.option("--force", "force", multiple=True, metavar="STAGE", help="Recompute STAGE and downstream (repeatable; 'all' for every stage).")
-@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE", help="Override a stage parameter for every run.")
+@click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
+              help="Override a stage parameter for every run (VALUE is YAML), e.g. ingest.chunk_frames=32 "
+                   "or 'estimate.pose={threshold_px: 0.8}'.")
 @click.pass_obj
 def campaign_run(obj, spec_path, runs, force, sets):
     """Validate SPEC.yaml, then process its rig and runs."""

@@ -16,11 +16,21 @@ from __future__ import annotations
 
 from prefect import flow
 
+from dicvd.errors import DicvdError
 from tasks import register_all
 from storage.store import RIG_RUN, Store
 from tasks.stage import StageRunner, merged_params
 
 register_all()
+
+
+def find_run(spec: dict, run: str) -> dict:
+    """The run's section of the spec, or a DicvdError listing the campaign's runs."""
+    run_spec = next((r for r in spec.get("runs", []) if r.get("name") == run), None)
+    if run_spec is None:
+        raise DicvdError(f"campaign {spec.get('campaign')!r} has no run {run!r}; "
+                         f"runs: {[r.get('name') for r in spec.get('runs', [])]}")
+    return run_spec
 
 
 def rig_runner(store: Store, spec: dict, sets, force, start_at, rerun) -> StageRunner:
@@ -39,7 +49,7 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
     ``calibration`` (and ``rerun``) come from the campaign flow, which calibrates the rig once.
     """
     store = Store(store_root)
-    run_spec = next(r for r in spec["runs"] if r["name"] == run)
+    run_spec = find_run(spec, run)
     done = set(rerun or ())
     states = {}
     if calibration is None:
@@ -68,5 +78,7 @@ def run_stored(campaign: str, run: str, store_root: str | None = None, sets: dic
     """Deployment entry point: one run of a campaign whose spec is already in the store."""
     from storage.store import default_root
     store = Store(store_root or default_root())
-    return run_flow(str(store.root), store.load_spec(campaign), run, sets=sets, force=force,
-                    start_at=start_at)
+    spec = store.load_spec(campaign)
+    # an unknown run, a bad parameter or a buffer too large is refused before any stage
+    merged_params(spec, find_run(spec, run), sets, sizes=True)
+    return run_flow(str(store.root), spec, run, sets=sets, force=force, start_at=start_at)

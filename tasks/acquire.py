@@ -15,6 +15,7 @@ import time
 import uuid
 from dataclasses import dataclass
 
+from dicvd.params import coerce_fields, param
 from storage.store import Store
 from tasks.stage import ProgressBars, library_versions, stage
 
@@ -23,8 +24,11 @@ from tasks.stage import ProgressBars, library_versions, stage
 class AcquireParams:
     """Recorded in the manifest; set on the `dicvd acquire` command line."""
 
-    chunk_frames: int = 16
-    compressor: str = "none"   # ≥300 MB/s sustained needs no compression on these machines
+    chunk_frames: int = param(16, ge=1, le=4096, per="frame")
+    compressor: str = param("none", choices=("none", "lz4", "zstd"))  # ≥300 MB/s sustained needs none
+
+    def __post_init__(self):
+        coerce_fields(self)
 
 
 @stage("acquire", version="1", params=AcquireParams, external=True)

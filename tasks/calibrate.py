@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from dicvd.errors import DicvdError
+from dicvd.params import coerce_fields, param
 from tasks.stage import stage
 
 
@@ -14,15 +15,19 @@ from tasks.stage import stage
 class CalibrateParams:
     """OpenCV calibration options (dicvd.calib.MonoParams / StereoParams)."""
 
-    k3: bool = False
-    fix_aspect_ratio: bool = False
-    zero_tangent: bool = False
-    min_views: int = 4
-    exclude_outliers: bool = True
-    refine_intrinsics: bool = False
-    alpha: float = 0.0
+    k3: bool = param(False)
+    fix_aspect_ratio: bool = param(False)
+    zero_tangent: bool = param(False)
+    min_views: int = param(4, ge=3, le=10_000)
+    exclude_outliers: bool = param(True)
+    refine_intrinsics: bool = param(False)
+    #: rectification scaling (cv2.stereoRectify): 0 only valid pixels, 1 all source pixels, -1 OpenCV's default
+    alpha: float = param(0.0, ge=-1, le=1)
     #: passes of fronto-parallel point refinement (Datta et al. 2009); 0 is OpenCV's plain procedure
-    refine_passes: int = 2
+    refine_passes: int = param(2, ge=0, le=10)
+
+    def __post_init__(self):
+        coerce_fields(self)
 
 
 def _write_mount(ctx) -> dict:

@@ -12,14 +12,18 @@ import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from dicvd.params import coerce_fields, param
 from tasks.stage import stage
 
 
 @dataclass(frozen=True)
 class IngestParams:
-    chunk_frames: int = 16          # frames per zarr chunk (and per write)
-    compressor: str = "lz4"         # lz4 | zstd | none
-    workers: int = 2                # image decoding threads
+    chunk_frames: int = param(16, ge=1, le=4096, per="frame")   # frames per zarr chunk (and per write)
+    compressor: str = param("lz4", choices=("lz4", "zstd", "none"))
+    workers: int = param(2, ge=1, le=64)                         # image decoding threads
+
+    def __post_init__(self):
+        coerce_fields(self)
 
 
 def _sources(run: dict) -> list[Path]:
@@ -28,6 +32,40 @@ def _sources(run: dict) -> list[Path]:
         out.append(Path(run["daq"]["file"]))
     out += [Path(s["file"]) for s in run.get("reference", {}).values()]
     return out
+
+
+def _frame_sizes(run: dict) -> dict | None:
+    """``{"frame": (bytes, what)}`` of the run's largest frame, from one header per camera, for the
+    memory estimate of ``chunk_frames`` before any work; None when a source cannot be read here
+    (the stage itself then names the bad file)."""
+    import os
+    from dicvd.errors import DicvdError
+    from dicvd.ingest.images import IMAGE_SUFFIXES, read_header
+    best = None
+    for cam, src in run.get("frames", {}).items():
+        try:
+            if "images" in src:
+                with os.scandir(src["images"]) as it:   # any image: a camera's frames share one size
+                    first = next((e.path for e in it if e.is_file() and not e.name.startswith(".")
+                                  and Path(e.name).suffix.lower() in IMAGE_SUFFIXES), None)
+                if first is None:
+                    continue
+                h = read_header(first)
+                hw, itemsize, dtype = (h.height_px, h.width_px), h.dtype.itemsize, str(h.dtype)
+            elif "video" in src:
+                import cv2
+                cap = cv2.VideoCapture(str(src["video"]))
+                hw = (int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)), int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)))
+                cap.release()
+                itemsize, dtype = 1, "uint8"
+            else:
+                continue
+        except (DicvdError, OSError):
+            continue
+        n = hw[0] * hw[1] * itemsize
+        if best is None or n > best[0]:
+            best = (n, f"{hw[1]}x{hw[0]} {dtype} (frames.{cam})")
+    return {"frame": best} if best else None
 
 
 @dataclass(frozen=True)
@@ -43,7 +81,7 @@ class _Linked:
     mb_per_s: float = float("nan")
 
 
-@stage("ingest", version="1", params=IngestParams, sources=_sources,
+@stage("ingest", version="1", params=IngestParams, sources=_sources, sizes=_frame_sizes,
        spec_keys=("frames", "fps", "daq", "reference"), optional=("acquire",))
 def ingest(ctx) -> dict:
     from dicvd.ingest.daq import read_daq, sync_frames
@@ -56,6 +94,9 @@ def ingest(ctx) -> dict:
     live = "acquire" in ctx.inputs
     # 1. read and validate every input before writing anything
     daq = read_daq(run["daq"], what="daq") if "daq" in run else None
+    if daq is not None and daq.dropped:   # accepted by daq.bad_samples: drop; said on the console too
+        import sys
+        print(f"  {ctx.run}: daq: {daq.n_dropped} rows dropped ({daq.dropped})", file=sys.stderr, flush=True)
     refs = read_references(run.get("reference", {}), daq)
     if live:   # frames recorded by `dicvd acquire`: sync on their frame ids and camera clock
         acquired = FrameStore(ctx.input_dir("acquire") / "frames.zarr")
@@ -99,5 +140,6 @@ def ingest(ctx) -> dict:
                               "mb_per_s": round(s.mb_per_s, 1)} for cam, s in summaries.items()},
             "daq_channels": list(daq.table.columns) if daq is not None else [],
             "daq_rate_hz": daq.sample_rate_hz if daq is not None else None,
+            **({"daq_dropped": f"{daq.n_dropped} rows: {daq.dropped}"} if daq is not None and daq.dropped else {}),
             "reference": {s: {"rows": len(r.table), "offset_s": r.sync.offset_s} for s, r in refs.items()},
             "sync": sync_info and sync_info["report"], "sync_ok": sync_info and sync_info["ok"]}

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 
 from dicvd.report import Section, channels_figure, frame_timing_figure, html_report
 from dicvd.errors import DicvdError
+from dicvd.params import coerce_fields, param
 from storage.frames import FrameStore, frame_times_s
 from storage.tables import read_table
 from tasks.stage import stage
@@ -15,7 +16,10 @@ from tasks.stage import stage
 
 @dataclass(frozen=True)
 class ReportParams:
-    max_channels: int = 6           # DAQ channels plotted
+    max_channels: int = param(6, ge=1, le=64)      # DAQ channels plotted
+
+    def __post_init__(self):
+        coerce_fields(self)
 
 
 def _stage_section(name: str, ref: dict, manifest: dict) -> Section:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dicvd.errors import DicvdError
+from dicvd.params import ParamError, coerce_fields, param
 from tasks.stage import stage
 
 
@@ -44,15 +45,29 @@ def _load_rig(ctx):
     return cal, mount
 
 
+_TRACKING = ("track", "sampling")
+
+
+def _per_method(method: str, cls: str, stage: str):
+    """A mapping of one method's settings: its tracking ones for the track stage, the rest for estimate."""
+    where = "estimate" if stage == "track" else "track"
+    return param(factory=dict, nested=f"dicvd.sideslip:{cls}",
+                 **({"only": _TRACKING} if stage == "track" else {"exclude": _TRACKING}),
+                 hint=f"{'estimator' if stage == 'track' else 'tracking'} settings go under {where}.{method}")
+
+
 @dataclass(frozen=True)
 class TrackStageParams:
     """Tracking settings per method, over the method's own defaults (planar samples at 10 px of
     flow, pose and stereo at 60 px): ``--set 'track.pose={sampling: {min_motion_px: 40}}'``.
     Methods whose tracking settings are equal are tracked once."""
 
-    planar: dict = field(default_factory=dict)
-    pose: dict = field(default_factory=dict)
-    stereo: dict = field(default_factory=dict)
+    planar: dict = _per_method("planar", "PlanarParams", "track")
+    pose: dict = _per_method("pose", "PoseParams", "track")
+    stereo: dict = _per_method("stereo", "StereoParams", "track")
+
+    def __post_init__(self):
+        coerce_fields(self)
 
 
 @dataclass(frozen=True)
@@ -60,20 +75,35 @@ class EstimateStageParams:
     """Estimator settings per method (``--set 'estimate.pose={threshold_px: 0.8}'``) and the
     zero-slip segment [offset_t0_s, offset_t1_s] for the offset calibration (NaN: none)."""
 
-    planar: dict = field(default_factory=dict)
-    pose: dict = field(default_factory=dict)
-    stereo: dict = field(default_factory=dict)
-    offset_t0_s: float = float("nan")
-    offset_t1_s: float = float("nan")
+    planar: dict = _per_method("planar", "PlanarParams", "estimate")
+    pose: dict = _per_method("pose", "PoseParams", "estimate")
+    stereo: dict = _per_method("stereo", "StereoParams", "estimate")
+    # DAQ times: any finite time (Parquet timestamps give seconds since 1970)
+    offset_t0_s: float = param(float("nan"), ge=-1e12, le=1e12, nan="no offset calibration")
+    offset_t1_s: float = param(float("nan"), ge=-1e12, le=1e12, nan="no offset calibration")
+
+    def __post_init__(self):
+        coerce_fields(self)
+        given = [k for k in ("offset_t0_s", "offset_t1_s") if np.isfinite(getattr(self, k))]
+        if len(given) == 1:
+            missing = ({"offset_t0_s", "offset_t1_s"} - set(given)).pop()
+            raise ParamError((missing,), f"missing: {given[0]} is given, the zero-slip segment needs both "
+                                         "ends", prefix="EstimateStageParams.")
+        if given and not self.offset_t1_s > self.offset_t0_s:
+            raise ParamError(("offset_t1_s",), f"must be after offset_t0_s ({self.offset_t0_s:g} s), got "
+                                               f"{self.offset_t1_s:g}", prefix="EstimateStageParams.")
 
 
 @dataclass(frozen=True)
 class CompareStageParams:
-    estimate_lag: bool = True          # find each reference's lag by cross-correlation
-    max_lag_s: float = 0.1
-    correvit_lag_s: float = 0.0
-    ins_lag_s: float = 0.0
-    segment_margin_s: float = 0.05     # set-point segments from truth: trimmed at both ends
+    estimate_lag: bool = param(True)                     # find each reference's lag by cross-correlation
+    max_lag_s: float = param(0.1, gt=0, le=10)           # lags searched: within +- this
+    correvit_lag_s: float = param(0.0, ge=-10, le=10)
+    ins_lag_s: float = param(0.0, ge=-10, le=10)
+    segment_margin_s: float = param(0.05, ge=0, le=60)   # set-point segments from truth: trimmed at both ends
+
+    def __post_init__(self):
+        coerce_fields(self)
 
 
 def methods_for(run: dict) -> list[str]:

@@ -36,6 +36,7 @@ from prefect import task
 from prefect.context import TaskRunContext
 
 from dicvd.errors import DicvdError
+from dicvd.params import ParamError, check_memory
 from storage.fingerprint import canonical, hash_json, stage_fingerprint, stat_fingerprint
 from storage.store import Store, recompute_command
 
@@ -76,6 +77,7 @@ class StageDef:
     spec_keys: tuple[str, ...] = ()  # parts of the run's (or rig's) spec that shape the output
     optional: tuple[str, ...] = ()   # inputs some runs have (acquire for live runs, compare for reports)
     resolved: Callable[[Any, dict], Any] | None = None  # the library settings the params resolve to
+    sizes: Callable[[dict], dict | None] | None = None   # run spec -> {"frame": (bytes, what)}: buffer estimates
     task: Any = field(default=None, compare=False)
 
 
@@ -83,13 +85,13 @@ REGISTRY: dict[str, StageDef] = {}
 
 
 def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False,
-          external=False, spec_keys=(), optional=(), resolved=None):
+          external=False, spec_keys=(), optional=(), resolved=None, sizes=None):
     """Register a stage function (decorator)."""
     def register(fn):
         t = task(name=name, cache_key_fn=_cache_key, persist_result=True, result_serializer="json",
                  task_run_name=f"{name}-{{run}}", retries=0)(_execute)
         REGISTRY[name] = StageDef(name, str(version), fn, params, tuple(upstream), sources,
-                                  campaign_level, external, tuple(spec_keys), tuple(optional), resolved, t)
+                                  campaign_level, external, tuple(spec_keys), tuple(optional), resolved, sizes, t)
         return fn
     return register
 
@@ -196,31 +198,72 @@ def library_versions() -> dict[str, str]:
     return out
 
 
-def parse_params(sdef: StageDef, values: dict) -> Any:
-    """Build a stage's parameter dataclass, refusing unknown keys with the valid ones listed."""
+def parse_params(sdef: StageDef, values: dict, sizes: dict | None = None) -> Any:
+    """Build a stage's parameter dataclass, checking every value against its rule.
+
+    Unknown keys are refused with the valid ones listed, a bad value with its path from the stage
+    (``ingest.chunk_frames: must be an integer >= 1, got 0``, ``estimate.pose: unknown field 'x'``).
+    ``sizes`` (``{"frame": (bytes, what)}``) also checks the buffers the parameters size
+    (:func:`dicvd.params.check_memory`).
+    """
+    if not isinstance(values, dict):
+        raise DicvdError(f"parameters of stage {sdef.name!r}: expected a mapping {{param: value}}, got {values!r}")
     fields = {f.name: f for f in dataclasses.fields(sdef.params)}
-    unknown = set(values) - set(fields)
+    unknown = sorted(set(map(str, values)) - set(fields))
     if unknown:
-        raise DicvdError(f"stage {sdef.name!r} has no parameter {sorted(unknown)[0]!r}; "
-                         f"its parameters are {sorted(fields)}")
-    return sdef.params(**values)
+        import difflib
+        near = difflib.get_close_matches(unknown[0], list(fields), n=1, cutoff=0.6)
+        raise DicvdError(f"stage {sdef.name!r} has no parameter {unknown[0]!r}"
+                         f"{f'; did you mean {near[0]!r}' if near else ''}; its parameters are {sorted(fields)}")
+    try:
+        p = sdef.params(**values)
+        if sizes:
+            check_memory(p, sizes)
+    except ParamError as e:
+        raise ParamError((sdef.name,) + e.path, e.reason) from None
+    return p
 
 
-def merged_params(spec: dict, run_spec: dict | None, sets: dict | None) -> dict:
+def merged_params(spec: dict, run_spec: dict | None, sets: dict | None, sizes: bool = False) -> dict:
     """Stage parameters for one run: campaign ``defaults`` < the run's ``params`` < ``--set``.
 
-    Every stage and key is checked against the registry, so a typo fails before any work.
+    Every stage and key is checked against the registry and every value against its rule, so a
+    typo or an out-of-range value fails before any work, naming where it was given (``--set``,
+    ``defaults``, ``runs[2].params``). ``sizes``: also estimate the memory of the buffers the
+    parameters size, from the run's sources (a frame header per camera).
     """
+    run_key = "run params"
+    if run_spec is not None:
+        i = next((k for k, r in enumerate(spec.get("runs", [])) if r.get("name") == run_spec.get("name")), None)
+        run_key = f"runs[{i}].params" if i is not None else f"run {run_spec.get('name')!r} params"
+    layers = (("defaults", spec.get("defaults") or {}), (run_key, (run_spec or {}).get("params") or {}),
+              ("--set", sets or {}))
     merged: dict = {}
-    for layer in (spec.get("defaults", {}), (run_spec or {}).get("params", {}), sets or {}):
+    given_in: dict = {}
+    for where, layer in layers:
         for stage_name, params in layer.items():
+            if not isinstance(params, dict):
+                raise DicvdError(f"{where}: {stage_name}: expected a mapping {{param: value}}, got {params!r}")
             merged.setdefault(stage_name, {}).update(params)
+            given_in.update({(stage_name, k): where for k in params})
     for stage_name, params in merged.items():
         if stage_name not in REGISTRY:
             raise DicvdError(f"parameters given for stage {stage_name!r}, which does not exist; "
                              f"stages are {sorted(REGISTRY)}")
-        parse_params(REGISTRY[stage_name], params)
+        sdef = REGISTRY[stage_name]
+        try:
+            parse_params(sdef, params, _sizes(sdef, run_spec) if sizes and run_spec is not None else None)
+        except ParamError as e:
+            where = given_in.get(tuple(e.path[:2]), "")
+            raise ParamError(e.path, e.reason, prefix="--set " if where == "--set" else
+                             f"{where}." if where else "") from None
     return merged
+
+
+def _sizes(sdef: StageDef, run_spec: dict) -> dict | None:
+    if sdef.sizes is None:
+        return None
+    return sdef.sizes(run_spec)
 
 
 def downstream_of(names) -> set[str]:

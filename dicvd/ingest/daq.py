@@ -86,7 +86,8 @@ def available_channels(path) -> list[str]:
 
 
 def read_channels(path, time_channel: str, channels: Sequence[str], base_channel: str | None = None,
-                  what: str = "daq") -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, str]]:
+                  what: str = "daq", skipped_rows: list | None = None
+                  ) -> tuple[np.ndarray, dict[str, np.ndarray], dict[str, str]]:
     """Read a time channel and data channels onto one time base, as logged (no unit conversion).
 
     Parameters
@@ -97,6 +98,9 @@ def read_channels(path, time_channel: str, channels: Sequence[str], base_channel
     base_channel : for MDF/TDMS, the channel whose raster is the time base when ``time_channel``
         is a master / waveform time (default the first of ``channels``).
     what : spec key for messages, e.g. ``runs[0].daq``.
+    skipped_rows : CSV rows with more or fewer fields than the header (ragged rows) are refused,
+        naming the first; given a list, they are left out and appended to it as
+        ``(line number, text)`` instead (the caller reports them).
 
     Returns
     -------
@@ -115,7 +119,14 @@ def read_channels(path, time_channel: str, channels: Sequence[str], base_channel
     channels = list(dict.fromkeys(channels))  # a channel may be mapped twice (trigger and data)
     try:
         if kind in (".csv", ".parquet"):
-            t, data, units = _read_columns(path, kind, time_channel, channels, what)
+            ragged: list = []
+            t, data, units = _read_columns(path, kind, time_channel, channels, what, ragged)
+            if ragged and skipped_rows is None:
+                line, text = ragged[0]
+                raise DicvdError(f"{what}.file: {path.name}: {len(ragged)} ragged row(s) (more or fewer fields "
+                                 f"than the header), first at line {line}: {text[:60]!r}; fix the file")
+            if skipped_rows is not None:
+                skipped_rows.extend(ragged)
         elif kind in (".mf4", ".mdf"):
             t, data, units = _read_mdf(path, time_channel, channels, base_channel, what)
         elif kind == ".tdms":
@@ -162,7 +173,7 @@ def _numeric(path, what, name, values) -> np.ndarray:
     return conv
 
 
-def _read_columns(path, kind, time_channel, channels, what):
+def _read_columns(path, kind, time_channel, channels, what, ragged: list):
     available = available_channels(path)
     wanted = [time_channel, *channels]
     for name, key in zip(wanted, ["time.channel"] + ["channels"] * len(channels)):
@@ -170,10 +181,15 @@ def _read_columns(path, kind, time_channel, channels, what):
             _missing(path, what, key, name, available)
     cols = list(dict.fromkeys(wanted))
     if kind == ".csv":
-        try:
-            df = pd.read_csv(path, usecols=cols, engine="pyarrow")
-        except Exception:  # the pyarrow parser is strict about ragged rows; pandas' C parser says where
-            df = pd.read_csv(path, usecols=cols)
+        import pyarrow.csv as pacsv
+
+        def invalid_row(row):  # a ragged row: reported by the caller, never read as NaN-padded
+            ragged.append((row.number, row.text))
+            return "skip"
+        # one thread, so pyarrow knows each ragged row's line number
+        df = pacsv.read_csv(path, read_options=pacsv.ReadOptions(use_threads=False),
+                            parse_options=pacsv.ParseOptions(invalid_row_handler=invalid_row),
+                            convert_options=pacsv.ConvertOptions(include_columns=cols)).to_pandas()
     else:
         df = pd.read_parquet(path, columns=cols)
     t = _numeric(path, what, time_channel, df[time_channel].to_numpy())
@@ -424,6 +440,8 @@ class DaqLog:
     trigger: TriggerParams | None = None
     time_channel: str = ""
     time_unit: str = "s"
+    dropped: str = ""           # the bad samples dropped (``bad_samples: drop``), or ""
+    n_dropped: int = 0          # rows dropped
 
     @property
     def sample_rate_hz(self) -> float:
@@ -469,20 +487,69 @@ def convert_channels(path, data: dict, file_units: dict, cmap: dict, what: str) 
     return cols, units
 
 
+#: what a DAQ spec may do with bad samples: refuse the file (default) or drop those rows
+BAD_SAMPLES = ("refuse", "drop")
+#: a logged value this large is a corrupt cell or a float sentinel (3.4e38, 9.9e37, 1e300), not a
+#: measurement: no channel these tests log (V, rpm, m/s, deg, N, mm) comes within 1e12 of it
+MAX_ABS_SAMPLE = 1e15
+
+
+def bad_samples(data: Mapping[str, np.ndarray], trigger: str | None, ragged=()) -> tuple[np.ndarray, str]:
+    """Rows holding bad samples, and a report of them ("" if none).
+
+    Bad: in the trigger channel any empty (NaN) or infinite value (an edge could be lost or made
+    there); in every channel an infinite value or one beyond :data:`MAX_ABS_SAMPLE`. An empty cell
+    of a data channel is a missing value and stays NaN. ``ragged`` rows (already left out by the
+    reader) are counted in the report.
+
+    Examples
+    --------
+    >>> bad, why = bad_samples({"trig": np.array([0.0, np.nan, 5.0, np.inf]), "v": np.array([1, 2, 1e300, 4])}, "trig")
+    >>> bad.tolist(), why
+    ([False, True, True, True], "3 bad samples: channel 'trig': 1 empty (row 1), 1 infinite (row 3); channel 'v': 1 beyond 1e+15 (row 2: 1e+300)")
+    """
+    n = len(next(iter(data.values()))) if data else 0
+    bad = np.zeros(n, bool)
+    parts = []
+    for name, v in data.items():
+        v = np.asarray(v, np.float64)
+        kinds = [("empty", np.isnan(v) if name == trigger else np.zeros(n, bool)),
+                 ("infinite", np.isinf(v)),
+                 (f"beyond {MAX_ABS_SAMPLE:g}", np.isfinite(v) & (np.abs(v) > MAX_ABS_SAMPLE))]
+        said = []
+        for label, mask in kinds:
+            rows = np.flatnonzero(mask)
+            if len(rows):
+                first = f"row {rows[0]}" + (f": {v[rows[0]]:g}" if label.startswith("beyond") else "")
+                said.append(f"{len(rows)} {label} ({'first at ' if len(rows) > 1 else ''}{first})")
+                bad |= mask
+        if said:
+            parts.append(f"channel {name!r}: " + ", ".join(said))
+    if len(ragged):
+        line, text = ragged[0]
+        parts.append(f"{len(ragged)} ragged row(s) with more or fewer fields than the header "
+                     f"(first at line {line}: {text[:40]!r})")
+    count = int(bad.sum()) + len(ragged)
+    return bad, (f"{count} bad sample{'s' if count != 1 else ''}: " + "; ".join(parts)) if parts else ""
+
+
 def read_daq(daq: Mapping, base_dir=None, what: str = "daq") -> DaqLog:
     """Read a DAQ log described by the spec's ``daq`` mapping; validate everything first.
 
     Parameters
     ----------
     daq : ``{file, time: {channel, unit}, trigger: {channel, threshold, hysteresis, debounce_s},
-        channels: {name: {channel, unit}}}``; ``trigger`` and ``channels`` are optional.
+        channels: {name: {channel, unit}}, bad_samples: refuse|drop}``; ``trigger``, ``channels``
+        and ``bad_samples`` are optional. Bad samples (:func:`bad_samples`) refuse the file with
+        their count and where they are, unless ``bad_samples: drop``: then their rows are left out
+        and the report is in ``DaqLog.dropped``.
     base_dir : folder relative file paths are resolved against (the spec's folder).
     what : spec key for messages (``runs[0].daq``).
 
     Raises
     ------
     DicvdError : file missing/unreadable, unknown channel (listing the available ones), unit
-        unknown, time not strictly increasing, or no trigger edges.
+        unknown, time not strictly increasing, bad samples, or no trigger edges.
 
     Examples
     --------
@@ -504,9 +571,24 @@ def read_daq(daq: Mapping, base_dir=None, what: str = "daq") -> DaqLog:
         raise DicvdError(f"{what}.time.unit: {tunit!r} is not a time unit; use s, ms, us or ns")
     trig = TriggerParams.from_spec(daq["trigger"]) if daq.get("trigger") else None
     cmap = channel_map(daq.get("channels"), what)
+    policy = daq.get("bad_samples", "refuse")
+    if policy not in BAD_SAMPLES:
+        raise DicvdError(f"{what}.bad_samples: {policy!r}; use one of {list(BAD_SAMPLES)}")
     raw = ([trig.channel] if trig else []) + [c for c, _ in cmap.values()]
+    ragged: list = []
     t, data, file_units = read_channels(path, tspec["channel"], raw,
-                                        base_channel=trig.channel if trig else None, what=what)
+                                        base_channel=trig.channel if trig else None, what=what,
+                                        skipped_rows=ragged)
+    bad, report = bad_samples(data, trig.channel if trig else None, ragged)
+    dropped = ""
+    if report:
+        if policy != "drop":
+            raise DicvdError(f"{what}: {path.name}: {report}; fix the file, or accept them with "
+                             f"{what}.bad_samples: drop (those rows are left out of the run)")
+        dropped = report
+        t, data = t[~bad], {k: v[~bad] for k, v in data.items()}
+        if len(t) == 0:
+            raise DicvdError(f"{what}: {path.name}: every row is bad ({report})")
     t_s, _ = to_canonical(t, tunit)
     check_time(t_s, path, what, tspec["channel"])
     cols, units = convert_channels(path, data, file_units, cmap, what)
@@ -528,7 +610,8 @@ def read_daq(daq: Mapping, base_dir=None, what: str = "daq") -> DaqLog:
     table.update(cols)
     units_all.update(units)
     return DaqLog(table=pd.DataFrame(table), edges_s=edges, units=units_all, file=path, trigger=trig,
-                  time_channel=str(tspec["channel"]), time_unit=tunit)
+                  time_channel=str(tspec["channel"]), time_unit=tunit, dropped=dropped,
+                  n_dropped=int(bad.sum()) + len(ragged))
 
 
 def daq_signal(daq: DaqLog, name: str, what: str = "sync.daq_channel") -> tuple[np.ndarray, np.ndarray, str]:

@@ -1,109 +1,88 @@
-"""Plain-value construction of the side-slip parameter dataclasses.
+"""Plain-value construction and checked ranges of the side-slip parameter dataclasses.
 
 Every parameter dataclass of :mod:`dicvd.sideslip` calls :func:`coerce_fields` in its
 ``__post_init__``, so it can be built from the plain values a command line or a YAML/JSON
 manifest gives (``--set estimate.threshold_px=0.8`` arrives as the string ``"0.8"`` or the
 int ``1``): each field is converted to the type of its default (float, int, bool, str), nested
-parameter dataclasses (``track``, ``sampling``) accept a mapping of their fields, and a value
-that cannot be converted raises :class:`~dicvd.errors.DicvdError` naming the field.
+parameter dataclasses (``track``, ``sampling``) accept a mapping of their fields, and every
+field is checked against its rule in :data:`RULES`; a value that cannot be converted or is out
+of range raises :class:`~dicvd.params.ParamError` (a DicvdError) naming the field. The mechanism
+is :func:`dicvd.params.coerce_fields`, the one every stage's parameters use; the rules of these
+classes live in this table rather than beside each field so the estimator modules stay readable.
 
 Example
 -------
->>> from dataclasses import dataclass
->>> @dataclass(frozen=True)
-... class P:
-...     a: float = 1.0
-...     n: int = 3
-...     on: bool = True
-...     def __post_init__(self):
-...         coerce_fields(self)
->>> P(a="2.5", n=4.0, on="false")
-P(a=2.5, n=4, on=False)
->>> P(n=2.5)
+>>> from dicvd.sideslip.track import TrackParams
+>>> TrackParams(max_features="100", min_features=50.0).max_features
+100
+>>> TrackParams(win_size_px=0)
 Traceback (most recent call last):
 ...
-dicvd.errors.DicvdError: P.n: expected an integer, got 2.5
+dicvd.params.ParamError: TrackParams.win_size_px: must be an odd integer >= 5, got 0 (valid: an odd integer in [5, 201])
 """
 
 from __future__ import annotations
 
-import dataclasses
-from collections.abc import Mapping
+from dicvd.params import Rule as R
+from dicvd.params import coerce_fields as _coerce_fields
 
-import numpy as np
+__all__ = ["RULES", "coerce_fields"]
 
-from dicvd.errors import DicvdError
+_COUNT = R(ge=1, le=100_000)            # features, tracks, inliers, keypoints
+_SEED = R(ge=0, le=2**32 - 1)
+_ANGLE = R(gt=0, le=180)
+_REL_TOL = R(gt=0, le=10)               # relative tolerances (0.3 = 30 %)
+_PX = R(gt=0, le=1000)
+_LEVELS = R(ge=0, le=10)                # image pyramid levels
+_FRACTION = R(ge=0, le=1)
+_FLAG = R()                             # booleans: true or false, nothing to bound
 
-__all__ = ["coerce_fields"]
-
-_TRUE = {"true", "yes", "on", "1"}
-_FALSE = {"false", "no", "off", "0"}
-
-
-def _default_of(f: dataclasses.Field):
-    if f.default is not dataclasses.MISSING:
-        return f.default
-    if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
-        return f.default_factory()  # type: ignore[misc]
-    return None
-
-
-def _as_number(value, where: str, what: str):
-    """``value`` as an int or float (a numeric string is parsed); never a bool."""
-    v = value
-    if isinstance(v, str):
-        try:
-            v = float(v.strip())
-        except ValueError:
-            raise DicvdError(f"{where}: expected {what}, got {value!r}") from None
-    if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
-        raise DicvdError(f"{where}: expected {what}, got {value!r}")
-    return v
-
-
-def _coerce(where: str, value, default):
-    if default is None:
-        return value
-    if isinstance(default, bool):
-        if isinstance(value, (bool, np.bool_)):
-            return bool(value)
-        if isinstance(value, (int, np.integer)) and value in (0, 1):
-            return bool(value)
-        if isinstance(value, str) and value.strip().lower() in _TRUE | _FALSE:
-            return value.strip().lower() in _TRUE
-        raise DicvdError(f"{where}: expected true or false, got {value!r}")
-    if isinstance(default, int):
-        v = _as_number(value, where, "an integer")
-        if not np.isfinite(v) or float(v) != int(v):
-            raise DicvdError(f"{where}: expected an integer, got {value!r}")
-        return int(v)
-    if isinstance(default, float):
-        return float(_as_number(value, where, "a number"))
-    if isinstance(default, str):
-        if not isinstance(value, str):
-            raise DicvdError(f"{where}: expected a string, got {value!r}")
-        return value
-    if dataclasses.is_dataclass(default):
-        cls = type(default)
-        if isinstance(value, cls):
-            return value
-        if isinstance(value, Mapping):
-            names = {f.name for f in dataclasses.fields(cls)}
-            unknown = sorted(set(value) - names)
-            if unknown:
-                raise DicvdError(f"{where}: unknown field(s) {unknown}; {cls.__name__} has {sorted(names)}")
-            return cls(**value)
-        raise DicvdError(f"{where}: expected a {cls.__name__} or a mapping of its fields, got {value!r}")
-    if isinstance(default, tuple) and isinstance(value, list):
-        return tuple(value)
-    return value
+#: {class name: {field: Rule}}; tests/test_params.py checks every field of every class has one
+RULES: dict[str, dict[str, R]] = {
+    "TrackParams": {
+        "max_features": _COUNT, "min_features": _COUNT, "detector": R(choices=("fast", "gftt")),
+        "fast_threshold": R(ge=1, le=255), "gftt_quality": R(gt=0, le=1), "min_distance_px": R(ge=0, le=1000),
+        "border_px": R(ge=0, le=1000), "win_size_px": R(ge=5, le=201, odd=True), "max_level": _LEVELS,
+        "max_level_cold": _LEVELS, "retry_fraction": _FRACTION, "lk_iters": R(ge=1, le=1000),
+        "lk_eps": R(gt=0, le=10), "max_lk_error": R(gt=0, le=65535), "lk_error_factor": R(gt=0, le=1000),
+        "forward_backward": _FLAG, "fb_max_px": R(gt=0, le=100), "min_tracks": _COUNT, "sift_fallback": _FLAG,
+        "sift_features": _COUNT, "sift_ratio": R(gt=0, le=1), "sift_downscale": R(ge=1, le=16),
+        "consistency": _FLAG, "consistency_angle_deg": _ANGLE, "consistency_magnitude_tol": _REL_TOL,
+        "consistency_min_px": R(ge=0, le=100), "stereo_win_size_px": R(ge=5, le=201, odd=True, or_zero=True),
+        "stereo_max_level": _LEVELS, "stereo_epipolar_max_px": R(gt=0, le=100),
+        "stereo_err_factor": R(gt=0, le=100), "stereo_err_quantile": R(gt=0, le=1),
+        "stereo_err_min_n": _COUNT, "stereo_carry_mm": R(ge=0, le=1000), "stereo_refine_iters": R(ge=0, le=100),
+        "stereo_level0_px": R(ge=0, le=100),
+    },
+    "SamplingParams": {
+        "min_motion_px": R(gt=0, le=10_000), "max_hold_s": R(gt=0, le=3600), "predict": _FLAG,
+        "skip_margin": _FRACTION, "max_skip_s": R(ge=0, le=3600), "min_contrast_dn": R(ge=0, le=65535),
+        "max_anisotropy": _FRACTION,
+    },
+    "PlanarParams": {
+        "angle_tol_deg": _ANGLE, "magnitude_tol": _REL_TOL, "min_px_tol": R(ge=0, le=100),
+        "n_hypotheses": R(ge=1, le=1_000_000), "min_inliers": _COUNT, "seed": _SEED, "track": R(), "sampling": R(),
+    },
+    "PoseParams": {
+        "method": R(choices=("magsac", "usac", "usac_accurate", "ransac", "lmeds")),
+        "threshold_px": R(gt=0, le=100), "prob": R(gt=0, lt=1), "max_iters": R(ge=1, le=1_000_000),
+        "prefilter": _FLAG, "prefilter_angle_deg": _ANGLE, "prefilter_magnitude_tol": _REL_TOL,
+        "min_inliers": R(ge=5, le=100_000), "max_depth": R(gt=0, le=1e9), "lever_arm": _FLAG,
+        "max_normal_deg": R(ge=0, le=90), "seed": _SEED, "track": R(), "sampling": R(),
+    },
+    "StereoParams": {
+        "threshold_mm": R(gt=0, le=1000), "n_hypotheses": R(ge=1, le=1_000_000), "refine_iters": R(ge=0, le=100),
+        "min_inliers": R(ge=3, le=100_000), "robust_mm": R(ge=0, le=1000), "rate_window_s": R(ge=0, le=60),
+        "seed": _SEED, "track": R(), "sampling": R(),
+    },
+    "CompareParams": {
+        "estimate_lag": _FLAG, "max_lag_s": R(gt=0, le=10), "correvit_lag_s": R(ge=-10, le=10),
+        "ins_lag_s": R(ge=-10, le=10),
+    },
+}
 
 
 def coerce_fields(obj) -> None:
-    """Convert the fields of the frozen dataclass ``obj`` in place to the types of their defaults."""
-    name = type(obj).__name__
-    for f in dataclasses.fields(obj):
-        v = getattr(obj, f.name)
-        new = _coerce(f"{name}.{f.name}", v, _default_of(f))
-        if new is not v:
-            object.__setattr__(obj, f.name, new)
+    """Convert the fields of the frozen dataclass ``obj`` in place to the types of their defaults
+    and check them against :data:`RULES` (see :func:`dicvd.params.coerce_fields`)."""
+    _coerce_fields(obj, RULES.get(type(obj).__name__))

@@ -128,7 +128,7 @@ def test_params_from_plain_values():
     assert ss.CompareParams(estimate_lag="no").estimate_lag is False
     with pytest.raises(DicvdError, match="PlanarParams.n_hypotheses"):
         ss.PlanarParams(n_hypotheses="many")
-    with pytest.raises(DicvdError, match="PoseParams: method"):
+    with pytest.raises(DicvdError, match="PoseParams.method: must be one of"):
         ss.PoseParams(method="eight_point")
     with pytest.raises(DicvdError, match="unknown field"):
         ss.PlanarParams(track={"max_feature": 3})

@@ -25,6 +25,8 @@ runs:
       file: run01/daq.csv          # .csv, .parquet, .mf4 (ASAM MDF4) or .tdms (NI)
       time: {channel: time_s, unit: s}
       trigger: {channel: trigger_V, threshold: 2.5, hysteresis: 0.5}   # one rising edge per frame
+      bad_samples: refuse          # empty/infinite/absurd trigger cells, ragged rows: refuse the log (default),
+                                   # or drop: leave those rows out (the count is printed and kept in the summary)
       channels:                    # name in dicvd: {channel in the file, its unit}
         wheel_speed: {channel: wheel_rpm, unit: rpm}
     reference:                     # reference sensors, each from its own file and clock

@@ -55,6 +55,11 @@ class FrameStoreConfig:
     chunk_frames: int = 16
     compressor: str = "lz4"
 
+    def __post_init__(self):  # 0 would make FrameWriter.append loop forever
+        n = self.chunk_frames
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+            raise DicvdError(f"chunk_frames must be an integer >= 1, got {n!r}")
+
 
 class FrameWriter:
     """Append frames of one camera to a frame store, in whole chunks.

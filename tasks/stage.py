@@ -266,6 +266,61 @@ def _sizes(sdef: StageDef, run_spec: dict) -> dict | None:
     return sdef.sizes(run_spec)
 
 
+def _doc_default(v) -> str:
+    if dataclasses.is_dataclass(v):   # a nested class: what differs from its own defaults
+        base = type(v)()
+        diff = [f"{f.name}={_doc_default(getattr(v, f.name))}" for f in dataclasses.fields(v)
+                if getattr(v, f.name) != getattr(base, f.name)]
+        return f"{type(v).__name__}({', '.join(diff)})"
+    return "NaN" if isinstance(v, float) and v != v else "{}" if v == {} else json.dumps(v) if isinstance(v, str) \
+        else str(v).lower() if isinstance(v, bool) else str(v)
+
+
+def _doc_rows(cls, prefix: str, rules=None) -> tuple[list[str], list]:
+    """Markdown rows ``| key | default | accepted |`` of one parameter class, and its nested classes."""
+    from dicvd.params import BUFFER_LIMIT_BYTES, _default_of, _nested_class, describe, rule_of
+    rows, nested = [], []
+    for f in dataclasses.fields(cls):
+        default, r = _default_of(f), rule_of(f, rules)
+        text = describe(r, default)
+        if r is not None and r.nested:
+            inner = _nested_class(r)
+            keys = list(r.only) if r.only is not None else [
+                g.name for g in dataclasses.fields(inner) if g.name not in r.exclude]
+            text = f"a mapping of {inner.__name__} fields: {', '.join(keys)}"
+            nested.append(inner)
+        elif dataclasses.is_dataclass(default):
+            nested.append(type(default))
+        if r is not None and r.per:
+            text += f"; x bytes per {r.per} <= {BUFFER_LIMIT_BYTES / 2**30:g} GiB"
+        rows.append(f"| `{prefix}{f.name}` | {_doc_default(default)} | {text} |")
+    return rows, nested
+
+
+def parameter_table(nested: bool = False) -> str:
+    """The stage parameters with their defaults and accepted values, as a markdown table (the
+    README's); ``nested``: also one table per side-slip class the mappings hold (docs/parameters.md)."""
+    from dicvd.sideslip.params import RULES
+    head = ["| parameter | default | accepted |", "|---|---|---|"]
+    rows, inner = [], []
+    for name in sorted(REGISTRY):
+        r, n = _doc_rows(REGISTRY[name].params, f"{name}.")
+        rows += r
+        inner += n
+    out = "\n".join(head + rows) + "\n"
+    if nested:
+        seen, todo = [], list(inner)
+        while todo:
+            cls = todo.pop(0)
+            if cls in seen:
+                continue
+            seen.append(cls)
+            r, n = _doc_rows(cls, "", RULES.get(cls.__name__))
+            todo += n
+            out += f"\n### {cls.__name__} ({cls.__module__})\n\n" + "\n".join(head + r) + "\n"
+    return out
+
+
 def downstream_of(names) -> set[str]:
     """``names`` and every registered stage that depends on them, transitively."""
     out = set(names)

@@ -305,6 +305,10 @@ def check_time(t, path, what: str = "daq", channel: str = "time") -> None:
     if len(bad):
         raise DicvdError(f"{what}.time.channel: {name}: time channel {channel!r} has a missing or "
                          f"non-finite value at row {bad[0]}; fix the log")
+    bad = np.flatnonzero(np.abs(t) > MAX_ABS_SAMPLE)    # seconds: 30 million years
+    if len(bad):
+        raise DicvdError(f"{what}.time.channel: {name}: time channel {channel!r} has an absurd value at row "
+                         f"{bad[0]} ({t[bad[0]]:g} s); fix the log or its time unit")
     back = np.flatnonzero(np.diff(t) <= 0)
     if len(back):
         k = back[0] + 1

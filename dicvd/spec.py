@@ -388,6 +388,11 @@ def parse_set(items) -> dict:
     out: dict = {}
     for item in items or ():
         key = item.split("=", 1)[0].strip()
+        if "=" in item and key.count(".") > 1 and _SET_KEY.match(".".join(key.split(".")[:2])):
+            stage, param, *rest = key.split(".")
+            value = item.split("=", 1)[1]
+            nested = "{" + ": {".join(rest) + f": {value}" + "}" * len(rest)
+            raise DicvdError(f"--set {item!r}: nested settings are a mapping: --set '{stage}.{param}={nested}'")
         if "=" not in item or not _SET_KEY.match(key):
             raise DicvdError(f"--set {item!r}: write it as stage.param=value, {_SET_EXAMPLE}")
         value = item.split("=", 1)[1]

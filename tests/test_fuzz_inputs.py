@@ -24,9 +24,9 @@ from dicvd.ingest.daq import MAX_ABS_SAMPLE, read_daq
 from dicvd.spec import load_spec, parse_set, validate_spec
 from tests.recorded import make_run, spec_dict
 
-FAST = settings(max_examples=60, deadline=timedelta(seconds=3),
+FAST = settings(max_examples=60, deadline=timedelta(seconds=3), database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-SLOW = settings(max_examples=15, deadline=timedelta(seconds=5),
+SLOW = settings(max_examples=15, deadline=timedelta(seconds=5), database=None,
                 suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
 
 

@@ -71,6 +71,8 @@ SET_CASES = [
     ("report.max_channels=[1", "--set report.max_channels: value '[1' is not valid YAML"),
     ("report.max_channels=", "no value after '='"),
     ("report=3", "write it as stage.param=value"),
+    ("track.pose.sampling.min_motion_px=40",
+     "nested settings are a mapping: --set 'track.pose={sampling: {min_motion_px: 40}}'"),
 ]
 
 

@@ -48,8 +48,8 @@ import numpy as np
 
 from dicvd.errors import DicvdError
 
-__all__ = ["BUFFER_LIMIT_BYTES", "ParamError", "Rule", "check_memory", "coerce_fields", "describe", "param",
-           "rule_of"]
+__all__ = ["BUFFER_LIMIT_BYTES", "ParamError", "Rule", "check_memory", "coerce_fields", "default_of", "describe",
+           "nested_class", "param", "rule_of"]
 
 #: the largest buffer one parameter may size (a chunk of frames held in memory per camera).
 #: 1 GiB is ~3400 frames of 640x480 8-bit, 200x the default chunk, and a few % of these machines' RAM.
@@ -120,7 +120,8 @@ def rule_of(f: dataclasses.Field, rules: Mapping | None = None) -> Rule | None:
     return f.metadata.get("rule") or (rules or {}).get(f.name)
 
 
-def _default_of(f: dataclasses.Field):
+def default_of(f: dataclasses.Field):
+    """A field's default value (its factory called), or None without one."""
     if f.default is not dataclasses.MISSING:
         return f.default
     if f.default_factory is not dataclasses.MISSING:  # type: ignore[misc]
@@ -201,14 +202,17 @@ def _check_range(v, r: Rule | None, default, given) -> None:
 
 def _known_keys(value: Mapping, names, cls_name: str, r: Rule | None) -> None:
     for k in value:
+        if r is not None and k in r.exclude:
+            raise ParamError((), f"{k!r} is not set here: {r.hint}")
         if not isinstance(k, str) or k not in names:
             near = difflib.get_close_matches(str(k), list(names), n=1, cutoff=0.6)
             hint = f"; did you mean {near[0]!r}" if near else ""
-            extra = f" ({r.hint})" if r and r.hint else ""
+            extra = f" ({r.hint})" if r and r.hint and r.only is not None else ""
             raise ParamError((), f"unknown field {k!r}{hint}; the fields here are {sorted(names)}{extra}")
 
 
-def _nested_class(r: Rule):
+def nested_class(r: Rule):
+    """The dataclass a ``nested`` rule names (imported on first use: the side-slip modules load OpenCV)."""
     module, name = r.nested.split(":")
     return getattr(importlib.import_module(module), name)
 
@@ -254,7 +258,7 @@ def _coerce(value, default, r: Rule | None):
             return cls(**value)
         raise ParamError((), f"expected a mapping of {cls.__name__} fields, got {value!r}")
     if r is not None and r.nested:
-        cls = _nested_class(r)
+        cls = nested_class(r)
         if not isinstance(value, Mapping):
             raise ParamError((), f"expected a mapping of {cls.__name__} fields, e.g. "
                                  f"{{{(r.only or ('...',))[0]}: ...}}, got {value!r}")
@@ -279,7 +283,7 @@ def coerce_fields(obj, rules: Mapping[str, Rule] | None = None) -> None:
     for f in dataclasses.fields(obj):
         v = getattr(obj, f.name)
         try:
-            new = _coerce(v, _default_of(f), rule_of(f, rules))
+            new = _coerce(v, default_of(f), rule_of(f, rules))
         except ParamError as e:
             raise e.under(f.name, prefix=f"{name}.") from None
         except DicvdError as e:     # a nested class's own cross-field check
@@ -305,4 +309,4 @@ def check_memory(obj, sizes: Mapping[str, tuple[int, str]], limit_bytes: int = B
             most = max(1, limit_bytes // max(item_bytes, 1))
             raise ParamError((f.name,), f"{n} {r.per}s of {what} need {need / 2**30:.1f} GiB in one buffer, "
                                         f"above the limit of {limit_bytes / 2**30:.1f} GiB; use at most {most} "
-                                        f"(default {_default_of(f)})", prefix=f"{type(obj).__name__}.")
+                                        f"(default {default_of(f)})", prefix=f"{type(obj).__name__}.")

@@ -50,10 +50,10 @@ _TRACKING = ("track", "sampling")
 
 def _per_method(method: str, cls: str, stage: str):
     """A mapping of one method's settings: its tracking ones for the track stage, the rest for estimate."""
-    where = "estimate" if stage == "track" else "track"
+    hint = (f"estimator settings go under estimate.{method}" if stage == "track" else
+            f"tracking settings belong to the track stage (--set 'track.{method}={{sampling: {{...}}}}')")
     return param(factory=dict, nested=f"dicvd.sideslip:{cls}",
-                 **({"only": _TRACKING} if stage == "track" else {"exclude": _TRACKING}),
-                 hint=f"{'estimator' if stage == 'track' else 'tracking'} settings go under {where}.{method}")
+                 **({"only": _TRACKING} if stage == "track" else {"exclude": _TRACKING}), hint=hint)
 
 
 @dataclass(frozen=True)

@@ -278,13 +278,13 @@ def _doc_default(v) -> str:
 
 def _doc_rows(cls, prefix: str, rules=None) -> tuple[list[str], list]:
     """Markdown rows ``| key | default | accepted |`` of one parameter class, and its nested classes."""
-    from dicvd.params import BUFFER_LIMIT_BYTES, _default_of, _nested_class, describe, rule_of
+    from dicvd.params import BUFFER_LIMIT_BYTES, default_of, nested_class, describe, rule_of
     rows, nested = [], []
     for f in dataclasses.fields(cls):
-        default, r = _default_of(f), rule_of(f, rules)
+        default, r = default_of(f), rule_of(f, rules)
         text = describe(r, default)
         if r is not None and r.nested:
-            inner = _nested_class(r)
+            inner = nested_class(r)
             keys = list(r.only) if r.only is not None else [
                 g.name for g in dataclasses.fields(inner) if g.name not in r.exclude]
             text = f"a mapping of {inner.__name__} fields: {', '.join(keys)}"

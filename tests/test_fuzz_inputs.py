@@ -159,11 +159,11 @@ def test_any_set_text_is_parsed_or_refused(registry, items):
 def _leaf_fields(cls, rules_of, depth=0):
     """(path, default, rule) of the plain-valued fields of a stage's parameter class, through
     the nested mappings (``track.pose.sampling.min_motion_px``)."""
-    from dicvd.params import _default_of, _nested_class, rule_of
+    from dicvd.params import default_of, nested_class, rule_of
     for f in dataclasses.fields(cls):
-        default, r = _default_of(f), rule_of(f, rules_of(cls))
+        default, r = default_of(f), rule_of(f, rules_of(cls))
         if r is not None and r.nested:
-            inner = _nested_class(r)
+            inner = nested_class(r)
             keep = set(r.only) if r.only is not None else {g.name for g in dataclasses.fields(inner)} - set(r.exclude)
             for path, d, rr in _leaf_fields(inner, rules_of, depth + 1):
                 if path[0] in keep:
@@ -226,7 +226,7 @@ yaml_values = (st.integers(min_value=-10**6, max_value=10**6).map(str)
 @given(data=st.data())
 def test_any_value_for_any_stage_parameter_is_in_range_or_refused(registry, data):
     """A value for any parameter at any depth: refused, or accepted within the field's rule."""
-    from dicvd.params import _nested_class, rule_of
+    from dicvd.params import nested_class, rule_of
     from tasks.stage import parse_params
     stage = data.draw(st.sampled_from(sorted(registry)), label="stage")
     sdef = registry[stage]
@@ -246,7 +246,7 @@ def test_any_value_for_any_stage_parameter_is_in_range_or_refused(registry, data
         got = getattr(p, path[0])
     else:    # a nested mapping is kept as given: the method's class built from it holds the value
         outer = next(f for f in dataclasses.fields(sdef.params) if f.name == path[0])
-        got = _get(_nested_class(rule_of(outer))(**getattr(p, path[0])), path[1:])
+        got = _get(nested_class(rule_of(outer))(**getattr(p, path[0])), path[1:])
     assert _within(got, default, r), (stage, path, text, got)
 
 

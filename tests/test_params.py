@@ -59,7 +59,9 @@ SET_CASES = [
     # nested method settings, at every depth (issue 17)
     ("estimate.pose={bogus: 1}", "estimate.pose: unknown field 'bogus'"),
     ("estimate.pose={threshold_px: -1}", "estimate.pose.threshold_px: must be a number > 0, got -1"),
-    ("estimate.pose={track: {max_features: 90}}", "estimate.pose: unknown field 'track'"),
+    ("estimate.pose={track: {max_features: 90}}",
+     "estimate.pose: 'track' is not set here: tracking settings belong to the track stage "
+     "(--set 'track.pose={sampling: {...}}')"),
     ("track.pose={threshold_px: 1}", "track.pose: unknown field 'threshold_px'"),
     ("track.pose={sampling: {min_motion: 3}}",
      "track.pose.sampling: unknown field 'min_motion'; did you mean 'min_motion_px'"),
@@ -87,7 +89,7 @@ def test_bad_set_refused_before_any_work(tiny, store_root, item, says):
 def test_nested_unknown_key_lists_the_valid_ones(tiny, store_root):
     folder, spec = tiny
     msg = refused(store_root, "campaign", "run", spec, "--set", "estimate.pose={bogus: 1}")
-    assert "threshold_px" in msg and "min_inliers" in msg and "(tracking settings go under track.pose)" in msg
+    assert "threshold_px" in msg and "min_inliers" in msg
     msg = refused(store_root, "campaign", "run", spec, "--set", "track.pose={sampling: {bogus: 1}}")
     assert "min_motion_px" in msg and "max_hold_s" in msg
 
@@ -201,7 +203,7 @@ def test_unknown_run_for_the_run_deployment_is_named(tiny, store_root):
 
 def _classes():
     """Every registered stage's parameter class and the nested classes its fields hold."""
-    from dicvd.params import _nested_class, rule_of
+    from dicvd.params import nested_class, rule_of
     from tasks import register_all
     from tasks.stage import REGISTRY
     register_all()
@@ -217,7 +219,7 @@ def _classes():
             if dataclasses.is_dataclass(default):
                 todo.append((f"{where}.{f.name}", type(default)))
             elif r is not None and r.nested:
-                todo.append((f"{where}.{f.name}", _nested_class(r)))
+                todo.append((f"{where}.{f.name}", nested_class(r)))
     return seen
 
 

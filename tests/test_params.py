@@ -331,9 +331,10 @@ def test_daq_bad_samples_refused_with_their_count(prefect, tiny, store_root, edi
     r = run_cli("campaign", "run", spec, store=store_root)
     assert r.exit_code == 2, r.output
     assert "Traceback" not in r.output
-    err = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
-    assert len(err) == 1 and "daq: daq.csv: 1 bad sample: " in err[0] and says in err[0], r.output
-    assert "daq.bad_samples: drop" in err[0]
+    # the campaign's list of failed runs names the run, the stage and the bad samples
+    line = next(ln for ln in r.output.splitlines() if "daq: daq.csv: 1 bad sample: " in ln)
+    assert line.split()[:2] == ["run01", "ingest"] and says in line, r.output
+    assert "daq.bad_samples: drop" in line
     store = Store(store_root)
     assert store.manifest("tiny", "run01", "ingest", missing_ok=True) is None
 

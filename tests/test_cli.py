@@ -454,3 +454,23 @@ def test_changed_channel_map_in_the_spec_reruns_ingest(prefect, tiny, store_root
     assert r.exit_code == 0 and "ingest       Completed" in r.output, r.output
     daq = read_table(Store(store_root).run_dir("tiny", "run01") / "daq.parquet")
     np.testing.assert_allclose(daq["wheel_speed_deg_s"], 300 * 180 / np.pi)
+
+
+def test_show_formats_a_stereo_calibration():
+    """show's calibrate text for a stereo rig (OpenCV's 13 real pairs): both cameras, the stereo figures."""
+    import json
+    from dicvd.calib import StereoParams, TargetSpec, calibrate_stereo_images, stereo_quality_report
+    from flows.show import format_calibrate
+    from tests.helpers import SHARED_DATA
+    src = SHARED_DATA / "opencv-stereo-chessboard"
+    if not src.is_dir():
+        pytest.skip(f"real data not found at {src}")
+    st = calibrate_stereo_images(sorted(src.glob("left*.jpg")), sorted(src.glob("right*.jpg")),
+                                 TargetSpec("chessboard", 9, 6, 25.0), StereoParams())
+    q = json.loads(json.dumps(stereo_quality_report(st), default=float))
+    text = "\n".join(format_calibrate(json.loads(json.dumps(st.to_dict())), q, None,
+                                      {"source": "target images", "kind": "stereo", "warnings": q["warnings"]}))
+    assert "camera left: 640 x 480 px" in text and "camera right: 640 x 480 px" in text
+    assert f"stereo: baseline {st.baseline_mm:.2f} mm" in text and "epipolar error mean" in text
+    assert text.count("model error (1 sigma") == 2
+    assert "left: image corners not covered" in text and "right: image corners not covered" in text

@@ -174,7 +174,11 @@ def quality_report(cal: "Calibration", *, camera: str = "camera") -> dict:
         warnings.append(f"{camera}: outlier views {outliers} (per-view RMS well above the median "
                         f"{float(np.median(pve)):.3f} px); check them or set calibrate.exclude_outliers: true")
     if cov["message"]:
-        warnings.append(f"{camera}: {cov['message']}")
+        # The covariance says how far parameter noise moves the model there, not whether the
+        # distortion polynomial holds beyond the points at all (a lens it does not fit): say both.
+        extra = (f" Parameter noise alone puts the model's error there at {rel['image_std_px']:.2f} px (1 sigma); "
+                 "whether the distortion model holds beyond the points is not known." if rel is not None else "")
+        warnings.append(f"{camera}: {cov['message']}{extra}")
     if rel is not None:
         warnings += rel["warnings"]
     return {

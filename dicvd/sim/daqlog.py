@@ -6,6 +6,11 @@ frame's trigger (rising edge of a 0/5 V TTL pulse) falls exactly on a DAQ sample
 sample at or above the threshold *is* the frame time. For tests of the synchronisation stage,
 pulses can be dropped from the record (``missing_pulses``: the camera still took the frame,
 the DAQ lost the pulse) or spurious ones added (``extra_pulses_s``: a glitch, no frame).
+A run can be recorded in bursts (``frame_times_s(..., bursts=5, burst_gap_s=0.5)``): runs of
+consecutive frames with gaps between them, as rigs whose camera buffer is emptied between bursts
+or whose trigger is gated record them; the DAQ then logs one edge per recorded frame and nothing
+in the gaps. :func:`camera_clock` gives the camera's own frame ids and timestamps for such runs
+(ids and timestamps show the gaps; the camera clock may have an offset and a drift).
 
 Writers: CSV (pandas, shortest round-trip floats), ASAM MDF4 (asammdf; the master channel is
 ``time``) and NI TDMS (nptdms; group ``daq``, a ``time_s`` channel beside the others). Every
@@ -43,6 +48,8 @@ __all__ = [
     "write_daq_tdms",
     "read_daq_log",
     "rising_edges_s",
+    "burst_slices",
+    "camera_clock",
     "record_window_s",
     "FIXED_FILE_DATE",
     "TRIGGER_CHANNEL",
@@ -89,24 +96,71 @@ class DaqLog:
         return pd.DataFrame({"time_s": self.time_s, **{k: v for k, v in self.channels.items()}})
 
 
-def frame_times_s(n_frames: int, fps: float, rate_hz: float, t0_s: float = 0.0) -> np.ndarray:
+def frame_times_s(n_frames: int, fps: float, rate_hz: float, t0_s: float = 0.0, bursts: int = 1,
+                  burst_gap_s: float = 0.0) -> np.ndarray:
     """Trigger times of ``n_frames`` frames at ``fps``, on the DAQ sample grid.
 
     The DAQ can only switch its output on a sample, so each nominal time ``t0 + k / fps`` is
     rounded to the nearest ``i / rate_hz`` (exactly periodic when ``rate_hz / fps`` is an integer).
+    With ``bursts > 1`` the frames come in that many bursts of consecutive frames
+    (:func:`burst_slices`), each burst ``burst_gap_s`` later than it would be in a continuous run.
 
     Examples
     --------
     >>> frame_times_s(3, 200.0, 10000.0).tolist()
     [0.0, 0.005, 0.01]
+    >>> frame_times_s(4, 100.0, 1000.0, bursts=2, burst_gap_s=0.5).tolist()
+    [0.0, 0.01, 0.52, 0.53]
     """
     if int(n_frames) != n_frames or n_frames < 2:
         raise DicvdError(f"frame_times_s: n_frames must be an integer >= 2, got {n_frames!r}")
     if not np.isfinite(fps) or fps <= 0:
         raise DicvdError(f"frame_times_s: fps must be > 0, got {fps!r}")
     _check_rate(rate_hz, fps)
-    idx = np.round((t0_s + np.arange(int(n_frames)) / fps) * rate_hz).astype(np.int64)
+    k = np.arange(int(n_frames))
+    shift = np.zeros(k.size)
+    for b, sl in enumerate(burst_slices(int(n_frames), bursts)):
+        shift[sl] = b * float(burst_gap_s)
+    if bursts > 1 and not (np.isfinite(burst_gap_s) and burst_gap_s > 0):
+        raise DicvdError(f"frame_times_s: burst_gap_s must be > 0 with bursts, got {burst_gap_s!r}")
+    idx = np.round((t0_s + k / fps + shift) * rate_hz).astype(np.int64)
     return idx / rate_hz
+
+
+def burst_slices(n_frames: int, bursts: int) -> list[slice]:
+    """The frames of each burst: ``bursts`` runs of consecutive frames, as equal as possible.
+
+    Examples
+    --------
+    >>> burst_slices(7, 3)
+    [slice(0, 3, None), slice(3, 5, None), slice(5, 7, None)]
+    """
+    if int(bursts) != bursts or not 1 <= bursts <= n_frames // 2:
+        raise DicvdError(f"bursts must be an integer from 1 to n_frames / 2 ({n_frames // 2}; two "
+                         f"frames a burst at least), got {bursts!r}")
+    edges = np.cumsum([0] + [len(a) for a in np.array_split(np.arange(n_frames), int(bursts))])
+    return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def camera_clock(frame_times: np.ndarray, fps: float, *, first_id: int = 1, offset_s: float = 0.0,
+                 drift_ppm: float = 0.0, resolution_ns: int = 1000) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's own frame ids and timestamps (ns) of frames triggered at ``frame_times`` (DAQ s).
+
+    The camera counts every frame period (so a gap between bursts shows in the ids) and its clock
+    reads ``offset_s + t_daq * (1 + drift_ppm 1e-6)`` (positive drift: the camera clock runs
+    fast), quantised to ``resolution_ns``.
+
+    Examples
+    --------
+    >>> ids, t_ns = camera_clock(np.array([0.0, 0.01, 0.52]), 100.0, offset_s=2.0, drift_ppm=100.0)
+    >>> ids.tolist(), t_ns.tolist()
+    ([1, 2, 53], [2000000000, 2010001000, 2520052000])
+    """
+    ft = np.asarray(frame_times, dtype=float)
+    ids = int(first_id) + np.round((ft - ft[0]) * fps).astype(np.int64)
+    t = (float(offset_s) + ft * (1.0 + float(drift_ppm) * 1e-6)) * 1e9
+    q = int(resolution_ns)
+    return ids, (np.round(t / q).astype(np.int64) * q)
 
 
 def _check_rate(rate_hz: float, fps: float) -> None:

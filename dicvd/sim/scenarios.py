@@ -13,6 +13,8 @@ Layout (paths relative to ``out_dir``)::
     calib/left/sim000.png    chessboard views (scenario ``calibration`` or ``calib_views > 0``)
     calib/right/...          stereo rigs only
     run01/cam0/000000.png    frames of the left (or only) camera, 8-bit PNG (16-bit: bit_depth=16)
+    run01/cam0/frames.csv    camera_meta=csv: each image's camera frame id and timestamp (us)
+                             (camera_meta=names: in the file names, 000000_id000001_t0000020000.png)
     run01/cam1/...           right camera of a stereo rig
     run01/cam0.avi           instead of the folder when video=true (FFV1, lossless, 8-bit)
     run01/daq.csv            DAQ log: time_s, trigger_V (0/5 V TTL per frame), analog channels
@@ -99,6 +101,12 @@ class RunParams:
     ``missing_pulses`` are frame indices whose trigger pulse is left out of the DAQ record (the
     frame is still written); ``extra_pulses_s`` are DAQ times of spurious pulses (no frame).
     ``daq_format`` picks the file campaign.yaml points at (csv, mf4 and tdms are all written).
+    ``bursts > 1`` records the run in that many bursts of consecutive frames, ``burst_gap_s`` apart
+    (the DAQ logs one edge per recorded frame, none in the gaps). ``camera_meta`` writes the
+    camera's frame ids and timestamps with the images (``csv``: cam0/frames.csv; ``names``: in the
+    file names) and puts them in the spec's ``frames.<cam>.timestamps``; the camera clock reads
+    ``camera_clock_offset_s + t_daq (1 + camera_clock_drift_ppm 1e-6)``
+    (:func:`dicvd.sim.daqlog.camera_clock`).
     """
 
     n_frames: int = 200
@@ -123,6 +131,11 @@ class RunParams:
     missing_pulses: tuple = ()
     extra_pulses_s: tuple = ()
     daq_format: str = "csv"
+    bursts: int = 1
+    burst_gap_s: float = 0.5
+    camera_meta: str = "none"
+    camera_clock_offset_s: float = 0.0
+    camera_clock_drift_ppm: float = 0.0
     calib_views: int = 0
     target_cols: int = 9
     target_rows: int = 6
@@ -170,6 +183,17 @@ class RunParams:
         bad = [i for i in self.missing_pulses if not 0 <= int(i) < self.n_frames]
         if bad:
             raise _bad("missing_pulses", f"{bad} are not frame indices 0..{self.n_frames - 1}")
+        if int(self.bursts) != self.bursts or not 1 <= self.bursts <= self.n_frames // 2:
+            raise _bad("bursts", f"must be an integer from 1 to n_frames / 2 ({self.n_frames // 2}), "
+                                 f"got {self.bursts!r}")
+        if self.bursts > 1 and not (np.isfinite(self.burst_gap_s) and self.burst_gap_s > 0):
+            raise _bad("burst_gap_s", f"must be > 0, got {self.burst_gap_s!r}")
+        if self.camera_meta not in ("none", "csv", "names"):
+            raise _bad("camera_meta", f"must be none, csv or names, got {self.camera_meta!r}")
+        if self.camera_meta != "none" and self.video:
+            raise _bad("camera_meta", "frame ids and timestamps are written beside image folders; use video=false")
+        if not np.isfinite(self.camera_clock_offset_s) or abs(self.camera_clock_drift_ppm) >= 1e5:
+            raise _bad("camera_clock_offset_s/camera_clock_drift_ppm", "must be finite, the drift below 1e5 ppm")
         if self.calib_views < 0 or (0 < self.calib_views < 4):
             raise _bad("calib_views", f"must be 0 (none) or >= 4 views, got {self.calib_views!r}")
         if self.target_cols < 2 or self.target_rows < 2:
@@ -181,7 +205,7 @@ class RunParams:
 
     @property
     def duration_s(self) -> float:
-        return (self.n_frames - 1) / self.fps
+        return (self.n_frames - 1) / self.fps + (self.bursts - 1) * self.burst_gap_s
 
 
 @dataclass(frozen=True)
@@ -464,8 +488,12 @@ def _n_blur(p: RunParams, speed_m_s: float, cam: Camera, height_mm: float) -> in
 class _Writer:
     """Images of one camera: a PNG folder or an FFV1 AVI."""
 
-    def __init__(self, run_dir: Path, cam_name: str, p: RunParams, size_wh: tuple[int, int]):
+    def __init__(self, run_dir: Path, cam_name: str, p: RunParams, size_wh: tuple[int, int],
+                 clock: tuple[np.ndarray, np.ndarray] | None = None):
         self.video = p.video
+        self.meta = p.camera_meta if clock is not None else "none"
+        self.clock = clock  # (frame ids, timestamps in ns) of every frame
+        self.files: list[str] = []
         if p.video:
             self.rel = f"{cam_name}.avi"
             self.w = cv2.VideoWriter(str(run_dir / self.rel), cv2.VideoWriter_fourcc(*VIDEO_FOURCC), float(p.fps),
@@ -478,20 +506,39 @@ class _Writer:
             self.dir.mkdir(parents=True, exist_ok=True)
         self.k = 0
 
+    def _name(self) -> str:
+        if self.meta == "names":
+            fid, t_ns = self.clock[0][self.k], self.clock[1][self.k]
+            return f"{self.k:06d}_id{fid:06d}_t{t_ns // 1000:010d}.png"
+        return f"{self.k:06d}.png"
+
     def write(self, img: np.ndarray) -> None:
         if self.video:
             self.w.write(img)
         else:
-            if not cv2.imwrite(str(self.dir / f"{self.k:06d}.png"), img):
-                raise DicvdError(f"could not write {self.dir / f'{self.k:06d}.png'}")
+            name = self._name()
+            if not cv2.imwrite(str(self.dir / name), img):
+                raise DicvdError(f"could not write {self.dir / name}")
+            self.files.append(name)
         self.k += 1
 
     def close(self) -> None:
         if self.video:
             self.w.release()
+        elif self.meta == "csv":
+            _write_csv(pd.DataFrame({"file": self.files, "frame_id": self.clock[0][:self.k],
+                                     "timestamp_us": self.clock[1][:self.k] // 1000}), self.dir / "frames.csv")
 
     def spec(self, run: str) -> dict:
-        return {"video": f"{run}/{self.rel}"} if self.video else {"images": f"{run}/{self.rel}"}
+        if self.video:
+            return {"video": f"{run}/{self.rel}"}
+        out = {"images": f"{run}/{self.rel}"}
+        if self.meta == "csv":
+            out["timestamps"] = {"file": f"{run}/{self.rel}/frames.csv", "frame_id": "frame_id",
+                                 "time": {"channel": "timestamp_us", "unit": "us"}}
+        elif self.meta == "names":
+            out["timestamps"] = {"names": r"_id(?P<frame_id>\d+)_t(?P<time>\d+)", "unit": "us"}
+        return out
 
 
 def _write_csv(df: pd.DataFrame, path: Path) -> None:
@@ -587,7 +634,14 @@ def _truth_pose_columns(tr: mo.Trajectory) -> dict:
 
 def _frame_times(p: RunParams) -> np.ndarray:
     # The DAQ starts at t = 0 and the first trigger comes 20 ms later (pre-trigger record).
-    return daqlog.frame_times_s(p.n_frames, p.fps, p.daq_rate_hz, t0_s=0.02)
+    return daqlog.frame_times_s(p.n_frames, p.fps, p.daq_rate_hz, t0_s=0.02, bursts=p.bursts,
+                                burst_gap_s=p.burst_gap_s)
+
+
+def _camera_clock(p: RunParams, ft: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    if p.camera_meta == "none":
+        return None
+    return daqlog.camera_clock(ft, p.fps, offset_s=p.camera_clock_offset_s, drift_ppm=p.camera_clock_drift_ppm)
 
 
 def _daq_log(p: RunParams, ft: np.ndarray, seed: int, analog=None) -> daqlog.DaqLog:
@@ -610,9 +664,10 @@ def _render_ground_frames(p: RunParams, run_dir: Path, motion: mo.Motion, ft: np
     offs = exp_s * ((np.arange(n_sub) + 0.5) / n_sub - 0.5) if n_sub > 1 else np.zeros(1)
     t_all = (ft[:, None] + offs[None, :]).ravel()
     poses = mo.camera_poses(motion.sample(t_all), mount)
-    writers = [_Writer(run_dir, "cam0", p, (cam.width_px, cam.height_px))]
+    clock = _camera_clock(p, ft)
+    writers = [_Writer(run_dir, "cam0", p, (cam.width_px, cam.height_px), clock)]
     if rig is not None:
-        writers.append(_Writer(run_dir, "cam1", p, (cam.width_px, cam.height_px)))
+        writers.append(_Writer(run_dir, "cam1", p, (cam.width_px, cam.height_px), clock))
     try:
         for k in range(ft.size):
             sub = poses[k * n_sub:(k + 1) * n_sub]
@@ -821,7 +876,7 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
     road_all = mo.cumulative_integral(v_road.value, t_all) * 1000.0
     road_tex = _texture(p.texture if p.texture != "auto" else "asphalt", "flat", seed)
     tread_tex = None  # the renderer's tread, seeded below from the scenario seed
-    w = _Writer(run_dir, "cam0", p, (cam.width_px, cam.height_px))
+    w = _Writer(run_dir, "cam0", p, (cam.width_px, cam.height_px), _camera_clock(p, ft))
     rows = np.empty(ft.size)
     try:
         for k in range(ft.size):

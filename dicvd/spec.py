@@ -210,6 +210,16 @@ def _rig(c: _Checker, rig) -> dict:
         else:
             imgs = c.mapping("rig.calibration.images", cal["images"], {"left", "right"},
                              required=("left",))
+            folders, patterns = {}, {}
+            for cam, v in imgs.items():
+                k = f"rig.calibration.images.{cam}"
+                if isinstance(v, dict):   # {images: FOLDER, pattern: GLOB}: one camera of a shared folder
+                    c.mapping(k, v, {"images", "pattern"}, required=("images",))
+                    folders[cam] = c.path(f"{k}.images", v["images"], "folder")
+                    if "pattern" in v:
+                        patterns[cam] = _glob(c, f"{k}.pattern", v["pattern"])
+                else:
+                    folders[cam] = c.path(k, v, "folder")
             tgt = c.mapping("rig.calibration.target", cal.get("target"),
                             {"type", "cols", "rows", "square_mm", "spacing_mm"},
                             required=("type", "cols", "rows"))
@@ -219,7 +229,7 @@ def _rig(c: _Checker, rig) -> dict:
             if size_key not in tgt:
                 c.fail("rig.calibration.target", "give the target's square_mm (or spacing_mm for circles)")
             out["calibration"] = {
-                "images": {k: c.path(f"rig.calibration.images.{k}", v, "folder") for k, v in imgs.items()},
+                "images": folders, **({"patterns": patterns} if patterns else {}),
                 "target": {"type": tgt["type"],
                            "cols": int(c.number("rig.calibration.target.cols", tgt["cols"], True, False)),
                            "rows": int(c.number("rig.calibration.target.rows", tgt["rows"], True, False)),
@@ -246,18 +256,77 @@ def _frames(c: _Checker, key, frames) -> dict:
     out = {}
     for cam, src in frames.items():
         k = f"{key}.{cam}"
-        c.mapping(k, src, {"images", "video", "camera"})
-        if len(src) != 1:
+        c.mapping(k, src, {"images", "video", "camera", "pattern", "timestamps"})
+        kinds = [x for x in ("images", "video", "camera") if x in src]
+        if len(kinds) != 1:
             c.fail(k, "give exactly one of images: FOLDER, video: FILE or camera: ID")
-        kind, value = next(iter(src.items()))
+        kind = kinds[0]
+        value = src[kind]
+        if kind != "images" and ({"pattern", "timestamps"} & set(src)):
+            c.fail(k, f"{sorted({'pattern', 'timestamps'} & set(src))} go with images: FOLDER, not {kind}:")
         if kind == "images":
             out[cam] = {"images": c.path(f"{k}.images", value, "folder")}
+            if "pattern" in src:
+                out[cam]["pattern"] = _glob(c, f"{k}.pattern", src["pattern"])
+            if "timestamps" in src:
+                out[cam]["timestamps"] = _timestamps(c, f"{k}.timestamps", src["timestamps"])
         elif kind == "video":
             out[cam] = {"video": c.path(f"{k}.video", value)}
         else:
             if not isinstance(value, str) or not value:
                 c.fail(f"{k}.camera", f"expected a GenICam device id, got {value!r}")
             out[cam] = {"camera": value}
+    return out
+
+
+def _glob(c: _Checker, key, value) -> str:
+    if not isinstance(value, str) or not value or "/" in value:
+        c.fail(key, f"expected a file-name pattern such as 'left*.png' (no folder), got {value!r}")
+    return value
+
+
+def _timestamps(c: _Checker, key, ts) -> dict:
+    """An image folder's camera frame ids and timestamps: a frames CSV or the file names."""
+    c.mapping(key, ts, {"file", "time", "frame_id", "image", "names", "unit"})
+    if ("file" in ts) == ("names" in ts):
+        c.fail(key, "give either file: (a frames CSV with the camera's frame ids / timestamps) or "
+                    "names: (a regex over the file names with groups (?P<time>...), (?P<frame_id>...))")
+    if "file" in ts:
+        if "unit" in ts:
+            c.fail(f"{key}.unit", "with a frames CSV the unit goes in time: {channel: COLUMN, unit: us}")
+        out = {"file": c.path(f"{key}.file", ts["file"])}
+        if "time" in ts:
+            out["time"] = c.channel(f"{key}.time", ts["time"], dimension="time")
+        for col in ("frame_id", "image"):
+            if col in ts:
+                if not isinstance(ts[col], str) or not ts[col]:
+                    c.fail(f"{key}.{col}", f"expected a column name, got {ts[col]!r}")
+                out[col] = ts[col]
+        if "time" not in out and "frame_id" not in out:
+            c.fail(key, "give time: {channel, unit} and/or frame_id: COLUMN of the frames CSV")
+        return out
+    extra = {"time", "frame_id", "image"} & set(ts)
+    if extra:
+        c.fail(f"{key}.{sorted(extra)[0]}", "with names: the regex groups (?P<time>...) and "
+                                             "(?P<frame_id>...) say where the numbers are")
+    try:
+        rx = re.compile(ts["names"]) if isinstance(ts["names"], str) else None
+    except re.error as e:
+        c.fail(f"{key}.names", f"{ts['names']!r} is not a valid regex ({e})")
+    if rx is None:
+        c.fail(f"{key}.names", f"expected a regex, got {ts['names']!r}")
+    groups = set(rx.groupindex)
+    if not groups & {"time", "frame_id"} and rx.groups != 1:
+        c.fail(f"{key}.names", f"{ts['names']!r} needs named groups (?P<time>...) and/or (?P<frame_id>...) "
+                               "(or one plain group: the time)")
+    out = {"names": ts["names"]}
+    if "time" in groups or not groups:
+        if "unit" not in ts:
+            c.fail(f"{key}.unit", "missing; give the unit of the time in the file names (s, ms, us, ns)")
+        c.unit(f"{key}.unit", ts["unit"])
+        if UNIT_DIMENSION[ts["unit"]] != "time":
+            c.fail(f"{key}.unit", f"{ts['unit']!r} is not a time unit; use one of {sorted(UNITS['time'])}")
+        out["unit"] = ts["unit"]
     return out
 
 

@@ -45,9 +45,10 @@ def _write_mount(ctx) -> dict:
     return doc
 
 
-def _images(folder: str) -> list[Path]:
-    from dicvd.ingest.images import IMAGE_SUFFIXES, list_images
-    return list_images(folder, IMAGE_SUFFIXES + (".jpg", ".jpeg"), key="rig.calibration.images")
+def _images(cal: dict, cam: str) -> list[Path]:
+    from dicvd.ingest.images import IMAGE_SUFFIXES, list_camera_images
+    return list_camera_images(cal["images"][cam], IMAGE_SUFFIXES + (".jpg", ".jpeg"),
+                              key=f"rig.calibration.images.{cam}", pattern=cal.get("patterns", {}).get(cam))
 
 
 def _sources(rig: dict) -> list[Path]:
@@ -81,9 +82,9 @@ def calibrate(ctx) -> dict:
         mono = MonoParams(k3=p.k3, fix_aspect_ratio=p.fix_aspect_ratio, zero_tangent=p.zero_tangent,
                           min_views=p.min_views, exclude_outliers=p.exclude_outliers,
                           refine_passes=p.refine_passes)
-        left = _images(cal["images"]["left"])
+        left = _images(cal, "left")
         if "right" in cal["images"]:
-            result = calibrate_stereo_images(left, _images(cal["images"]["right"]), target, StereoParams(
+            result = calibrate_stereo_images(left, _images(cal, "right"), target, StereoParams(
                 mono=mono, refine_intrinsics=p.refine_intrinsics, alpha=p.alpha))
         else:
             result = calibrate_mono_images(left, target, mono, camera="left")

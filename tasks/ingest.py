@@ -2,13 +2,18 @@
 
 Outputs: ``frames.zarr`` (one array per camera, with the DAQ time of each frame when a trigger is
 logged), ``daq.parquet`` and ``reference/<sensor>.parquet`` on the DAQ time base, and
-``sync.json`` (trigger edges against frames: missing and extra pulses by frame index).
+``sync.json`` (trigger edges against frames: missing and extra pulses by frame index, bursts,
+the camera clock's offset and drift against the DAQ, warnings).
 Everything is read and validated before the first frame is written; the stage directory is only
-published when all of it is complete.
+published when all of it is complete. A sync that cannot be trusted (frames the DAQ log does not
+place: see dicvd.ingest.daq.match_frames) refuses the run before anything is written, with the
+reason and what to do; what the user must know about a trusted sync (missing and extra pulses,
+bursts paired in order, ...) is printed on the console and kept in sync.json.
 """
 from __future__ import annotations
 
 import json
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -27,7 +32,11 @@ class IngestParams:
 
 
 def _sources(run: dict) -> list[Path]:
-    out = [Path(next(iter(src.values()))) for src in run["frames"].values() if "camera" not in src]
+    out = []
+    for src in run["frames"].values():
+        out += [Path(src[k]) for k in ("images", "video") if k in src]
+        if "file" in src.get("timestamps", {}):
+            out.append(Path(src["timestamps"]["file"]))
     if "daq" in run:
         out.append(Path(run["daq"]["file"]))
     out += [Path(s["file"]) for s in run.get("reference", {}).values()]
@@ -81,7 +90,28 @@ class _Linked:
     mb_per_s: float = float("nan")
 
 
-@stage("ingest", version="1", params=IngestParams, sources=_sources, sizes=_frame_sizes,
+def _refuse(run: str, daq_file, sync, infos) -> str:
+    """The message of a run whose frames cannot be matched to the DAQ trigger: what and what to do."""
+    todo = []
+    if sync.duplicate_frames:
+        names = []
+        info = next(iter(infos.values()), None) if infos else None
+        if info is not None and info.files:
+            names = [info.files[i].name for i in sync.duplicate_frames[:3]]
+        todo.append("remove the duplicated frames" + (f" ({', '.join(names)})" if names else "")
+                    + " or correct their frame ids")
+    if sync.method != "camera timestamps":
+        todo.append("give the frames' camera timestamps and frame ids (runs[].frames.<camera>.timestamps: "
+                    "a frames CSV or numbers in the file names)")
+    todo.append("check daq.trigger (channel, threshold, hysteresis) and runs[].fps against the log")
+    return (f"{run}: the frames cannot be matched to the trigger edges of {daq_file}: "
+            + " ".join(w.rstrip(".") + "." for w in sync.warnings)
+            + f" ({sync.report()}). Nothing was stored; to fix it, " + "; or ".join(todo) + ".")
+
+
+# v2: bursts matched (camera clock or pairing in order), an untrustworthy sync refuses the run,
+# frame ids / camera timestamps of image folders stored, sync.json with bursts, clock and warnings
+@stage("ingest", version="2", params=IngestParams, sources=_sources, sizes=_frame_sizes,
        spec_keys=("frames", "fps", "daq", "reference"), optional=("acquire",))
 def ingest(ctx) -> dict:
     from dicvd.ingest.daq import read_daq, sync_frames
@@ -103,13 +133,18 @@ def ingest(ctx) -> dict:
         metas = {cam: acquired.meta(cam) for cam in acquired.cameras}
         n_by_cam = {cam: acquired.n_frames(cam) for cam in acquired.cameras}
     else:
-        infos = {cam: probe_source(src, what=f"frames.{cam}") for cam, src in run["frames"].items()}
-        metas, n_by_cam = {}, {cam: i.n_frames for cam, i in infos.items()}
+        infos = {cam: probe_source(src, what=f"{ctx.run}.frames.{cam}") for cam, src in run["frames"].items()}
+        metas = {cam: i.meta() for cam, i in infos.items() if i.meta() is not None}
+        n_by_cam = {cam: i.n_frames for cam, i in infos.items()}
     sync, t_daq = None, None
     if daq is not None and daq.trigger is not None:
         cam0 = next(iter(n_by_cam))
-        sync = sync_frames(daq, meta=metas.get(cam0), n_frames=None if live else n_by_cam[cam0],
-                           fps=run.get("fps"))
+        sync = sync_frames(daq, meta=metas.get(cam0), n_frames=n_by_cam[cam0], fps=run.get("fps"))
+        if not sync.trustworthy:
+            from dicvd.errors import DicvdError
+            raise DicvdError(_refuse(ctx.run, daq.file, sync, None if live else infos))
+        for w in sync.warnings:   # said on the console, not only in sync.json
+            print(f"  {ctx.run:<14} ingest      WARNING: {w}", file=sys.stderr, flush=True)
         t_daq = {cam: sync.t_daq_s for cam in n_by_cam}
     # 2. write
     if live:
@@ -129,11 +164,7 @@ def ingest(ctx) -> dict:
                     meta={"file": str(ref.file), "sync": asdict(ref.sync)})
     sync_info = None
     if sync is not None:
-        sync_info = {"ok": sync.ok, "report": sync.report(), "method": sync.method,
-                     "missing_pulse_frames": list(sync.missing_pulse_frames),
-                     "extra_pulse_after_frame": list(sync.extra_pulse_after_frame),
-                     "ambiguous_frames": list(sync.ambiguous_frames),
-                     "period_s": sync.period_s, "residual_rms_s": sync.residual_rms_s}
+        sync_info = sync.to_dict()
         (ctx.out / "sync.json").write_text(json.dumps(sync_info, indent=2, default=float))
     return {"cameras": {cam: {"frames": s.n_frames, "source": s.source, "kind": s.kind,
                               "shape_hw": list(s.shape_hw), "dtype": s.dtype,
@@ -142,4 +173,9 @@ def ingest(ctx) -> dict:
             "daq_rate_hz": daq.sample_rate_hz if daq is not None else None,
             **({"daq_dropped": f"{daq.n_dropped} rows: {daq.dropped}"} if daq is not None and daq.dropped else {}),
             "reference": {s: {"rows": len(r.table), "offset_s": r.sync.offset_s} for s, r in refs.items()},
-            "sync": sync_info and sync_info["report"], "sync_ok": sync_info and sync_info["ok"]}
+            "sync": sync_info and sync_info["report"], "sync_ok": sync_info and sync_info["ok"],
+            "sync_trustworthy": sync_info and sync_info["trustworthy"],
+            "bursts": sync_info and len(sync_info["bursts"]),
+            "camera_clock_offset_s": sync_info and sync_info["camera_clock_offset_s"],
+            "camera_clock_drift_ppm": sync_info and sync_info["camera_clock_drift_ppm"],
+            "sync_warnings": sync_info["warnings"] if sync_info else []}

@@ -662,11 +662,24 @@ class MatchParams:
         the camera clock predicts it.
     max_lead_edges : edges before the first frame's edge that are searched when aligning (the
         DAQ may start logging pulses before the camera is armed).
+    max_lead_frames : frames before the first matched one that are searched when aligning; also
+        the most frames at either end of the run whose edge may be missing (their times are
+        extrapolated on the camera clock) before the sync is not trusted.
+    burst_gap_periods : a step of more than this many frame periods between consecutive frames
+        (or edges) separates two bursts of a recording.
+    max_bridge_frames : consecutive frames without an edge whose times are interpolated between
+        matched neighbours on a nominal clock (frame ids / fps); more are not trusted. With
+        camera timestamps any span is bridged.
+    max_residual : RMS of the matched edges about the camera-clock fit, in frame periods, above
+        which the camera clock and the DAQ disagree and the sync is not trusted.
     """
 
     tolerance: float = 0.3
     max_lead_edges: int = 8
     max_lead_frames: int = 4
+    burst_gap_periods: float = 3.0
+    max_bridge_frames: int = 4
+    max_residual: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -685,9 +698,24 @@ class FrameSync:
         within the tolerance, or frames at the ends of the run whose edge is missing, where a
         shift by one pulse cannot be ruled out).
     n_edges_before, n_edges_after : edges logged before the first / after the last frame.
-    method : ``camera timestamps`` or ``frame ids + nominal period``: what predicted the edges.
+    method : what predicted the edges: ``camera timestamps``, ``frame ids + nominal period``, or
+        ``pairing in order (edge count = frame count)`` when the camera clock could not place
+        the frames but the DAQ holds exactly one edge per frame in regular bursts.
     period_s : median frame period on the DAQ clock.
-    residual_rms_s : RMS of matched edge minus predicted time.
+    residual_rms_s : RMS of matched edge minus the fitted camera clock (one offset per burst
+        when paired in order).
+    bursts : ((first_frame, last_frame), ...): runs of consecutive frames, split where the DAQ
+        time between two frames exceeds ``burst_gap_periods`` periods.
+    trustworthy : False when some frame's DAQ time cannot be trusted (``untrusted_frames``,
+        the reasons in ``warnings``): the run must not be measured on as it is.
+    untrusted_frames : frames whose DAQ time is not backed by the log.
+    duplicate_frames : frames that repeat the previous frame's id (and camera timestamp): a copy
+        of one exposure, given its twin's time.
+    camera_clock_offset_s : DAQ time minus camera time at the first frame (None without camera
+        timestamps).
+    camera_clock_drift_ppm : how much faster the camera clock runs than the DAQ's, in parts per
+        million (None without camera timestamps).
+    warnings : what a user must know, one sentence each.
     """
 
     t_daq_s: np.ndarray
@@ -702,26 +730,74 @@ class FrameSync:
     method: str = ""
     period_s: float = float("nan")
     residual_rms_s: float = float("nan")
+    bursts: tuple = ()
+    trustworthy: bool = True
+    untrusted_frames: tuple = ()
+    duplicate_frames: tuple = ()
+    camera_clock_offset_s: float | None = None
+    camera_clock_drift_ppm: float | None = None
+    warnings: tuple = ()
 
     @property
     def ok(self) -> bool:
         """True when every frame has exactly one edge and no edge is unexplained."""
-        return not (self.missing_pulse_frames or self.extra_pulse_edges or self.ambiguous_frames)
+        return not (self.missing_pulse_frames or self.extra_pulse_edges or self.ambiguous_frames
+                    or self.duplicate_frames or not self.trustworthy)
 
     def report(self) -> str:
         """One line a user can act on."""
         parts = [f"{len(self.t_daq_s)} frames matched to trigger edges by {self.method}"]
+        if len(self.bursts) > 1:
+            parts.append(f"{len(self.bursts)} bursts")
         if self.missing_pulse_frames:
-            parts.append(f"missing pulses at frames {list(self.missing_pulse_frames)}")
+            parts.append(f"missing pulses at frames {_short(self.missing_pulse_frames)}")
         if self.extra_pulse_edges:
-            parts.append(f"extra pulses after frames {list(self.extra_pulse_after_frame)}")
+            parts.append(f"extra pulses after frames {_short(self.extra_pulse_after_frame)}")
         if self.dropped_frame_edges:
             parts.append(f"{len(self.dropped_frame_edges)} edges of dropped frames")
+        if self.duplicate_frames:
+            parts.append(f"duplicated frames {_short(self.duplicate_frames)}")
         if self.ambiguous_frames:
-            parts.append(f"ambiguous frames {list(self.ambiguous_frames)}")
+            parts.append(f"ambiguous frames {_short(self.ambiguous_frames)}")
         if self.n_edges_before or self.n_edges_after:
             parts.append(f"{self.n_edges_before} edges before / {self.n_edges_after} after the frames")
+        if self.camera_clock_drift_ppm is not None:
+            parts.append(f"camera clock {self.camera_clock_offset_s:+.6f} s, "
+                         f"{self.camera_clock_drift_ppm:+.1f} ppm against the DAQ")
+        if not self.trustworthy:
+            parts.append(f"NOT TRUSTWORTHY at frames {_short(self.untrusted_frames)}")
         return "; ".join(parts)
+
+    def to_dict(self) -> dict:
+        """The sync as JSON-ready values (``sync.json``)."""
+        return {"ok": self.ok, "trustworthy": self.trustworthy, "report": self.report(),
+                "method": self.method,
+                "missing_pulse_frames": list(self.missing_pulse_frames),
+                "extra_pulse_after_frame": list(self.extra_pulse_after_frame),
+                "extra_pulse_edges": list(self.extra_pulse_edges),
+                "dropped_frame_edges": list(self.dropped_frame_edges),
+                "ambiguous_frames": list(self.ambiguous_frames),
+                "duplicate_frames": list(self.duplicate_frames),
+                "untrusted_frames": list(self.untrusted_frames),
+                "n_edges_before": self.n_edges_before, "n_edges_after": self.n_edges_after,
+                "bursts": [list(b) for b in self.bursts],
+                "period_s": self.period_s, "residual_rms_s": self.residual_rms_s,
+                "camera_clock_offset_s": self.camera_clock_offset_s,
+                "camera_clock_drift_ppm": self.camera_clock_drift_ppm,
+                "warnings": list(self.warnings)}
+
+
+def _short(idx, n: int = 12) -> str:
+    """A list of frame indices for a message: ranges, the first few of a long list."""
+    idx = sorted(int(i) for i in idx)
+    runs = []
+    for i in idx:
+        if runs and i == runs[-1][1] + 1:
+            runs[-1][1] = i
+        else:
+            runs.append([i, i])
+    text = [f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:n]]
+    return "[" + ", ".join(text) + (f", ... ({len(idx)} in all)" if len(runs) > n else "") + "]"
 
 
 def unwrap_frame_ids(frame_id) -> np.ndarray:
@@ -751,18 +827,29 @@ def match_frames(edges_s, n_frames: int | None = None, frame_id=None, t_device_n
     clock: the device timestamps if given, else slot / ``fps`` (or the median edge interval).
     Walking through the frames, the next edge is predicted from the last matched edge plus the
     camera-clock interval (scaled by the running clock-rate ratio, so drift and a wrong nominal
-    fps do not accumulate); the edge nearest the prediction within ``tolerance`` periods is the
-    frame's. Frames without such an edge are missing pulses; edges left between matched ones are
-    extra pulses, unless they fall on dropped frame slots. The start is found by trying the first
-    few edges against the first few frames and keeping the best-scoring alignment, preferring the
-    first frame on the first edge (a periodic trigger cannot tell a missing first pulse from a
-    one-pulse shift; such frames are listed as ambiguous).
+    fps do not accumulate, and gaps between bursts that the camera clock shows are crossed);
+    the edge nearest the prediction within ``tolerance`` periods is the frame's. Frames without
+    such an edge are missing pulses; edges left between matched ones are extra pulses, unless
+    they fall on dropped frame slots. The start is found by trying the first few edges against
+    the first few frames and keeping the best-scoring alignment, preferring the first frame on
+    the first edge (a periodic trigger cannot tell a missing first pulse from a one-pulse shift;
+    such frames are listed as ambiguous).
+
+    When that walk cannot place every frame (the camera clock does not show the gaps of a run
+    recorded in bursts: image files without timestamps) and the log holds exactly as many edges
+    as there are frames, evenly spaced within each burst of edges (and, with camera timestamps,
+    spaced as the camera clock says), frames and edges are paired in order.
+
+    Frames whose time is not backed by the log are ``untrusted_frames`` and the sync is not
+    ``trustworthy``: an ambiguous edge inside the run, more than ``max_bridge_frames`` missing
+    pulses in a row on a nominal clock, more than ``max_lead_frames`` unmatched frames at an end,
+    a camera clock that disagrees with the DAQ, or a duplicated frame.
 
     Parameters
     ----------
     edges_s : trigger edge times on the DAQ clock.
     n_frames : number of frames (if no frame ids).
-    frame_id : camera frame ids (gaps are dropped frames), optional.
+    frame_id : camera frame ids (gaps are dropped frames, or gaps between bursts), optional.
     t_device_ns : camera timestamps, optional; zeros (unknown) are interpolated from frame ids.
     fps : nominal frame rate, used without camera timestamps.
 
@@ -772,26 +859,144 @@ def match_frames(edges_s, n_frames: int | None = None, frame_id=None, t_device_n
     >>> s = match_frames(np.delete(edges, 4), n_frames=10, fps=200.0)
     >>> s.missing_pulse_frames, round(float(s.t_daq_s[4]), 6)
     ((4,), 0.02)
+    >>> bursts = np.concatenate([np.arange(5) * 0.005, 1.0 + np.arange(5) * 0.005])
+    >>> s = match_frames(bursts, n_frames=10, fps=200.0)
+    >>> s.method, s.bursts, s.trustworthy
+    ('pairing in order (edge count = frame count)', ((0, 4), (5, 9)), True)
     """
     e = np.asarray(edges_s, np.float64)
     if frame_id is not None:
-        slots = unwrap_frame_ids(frame_id)
-        slots = slots - slots[0] if len(slots) else slots
-        n = len(slots)
+        n = len(frame_id)
     elif n_frames is not None:
         n = int(n_frames)
-        slots = np.arange(n, dtype=np.int64)
     elif t_device_ns is not None:
         n = len(t_device_ns)
-        slots = np.arange(n, dtype=np.int64)
     else:
         raise ValueError("give n_frames, frame_id or t_device_ns")
     if n == 0:
         raise DicvdError("no frames to match to trigger edges")
     if len(e) == 0:
         raise DicvdError("no trigger edges to match frames to; check daq.trigger")
-    c, method = _camera_clock(slots, t_device_ns, fps, e)
-    period = float(np.median(np.diff(c) / np.maximum(np.diff(slots), 1))) if n > 1 else (
+    t_dev = None if t_device_ns is None else np.asarray(t_device_ns, np.float64)
+    if t_dev is not None and len(t_dev) != n:
+        raise DicvdError(f"{len(t_dev)} camera timestamps for {n} frames")
+    warnings: list[str] = []
+    slots, dup, bad_order = _slots(frame_id, t_dev, n, warnings)
+    keep = np.flatnonzero(~dup)           # distinct exposures; duplicates take their twin's edge
+    c, method = _camera_clock(slots[keep], None if t_dev is None else t_dev[keep], fps, e)
+    sub = _match_walk(e, c, slots[keep], method, params)
+    if not sub["trusted"] and len(e) == len(keep):
+        paired = _pair_in_order(e, c, method, params)
+        if paired is not None:
+            sub = paired
+            warnings.append("the camera clock does not place the frames (no camera timestamps showing "
+                            "the gaps between bursts), so frames and edges were paired in order: the "
+                            "DAQ holds exactly one edge per frame, evenly spaced within each burst")
+    warnings += sub["warnings"]
+
+    # back to every frame: duplicates share their twin's edge and time
+    twin = np.maximum.accumulate(np.where(~dup, np.arange(n), 0))   # last distinct frame at or before
+    pos = np.searchsorted(keep, twin)
+    edge_of = sub["edge_of"][pos]
+    t_daq = sub["t_daq"][pos]
+    untrusted = set(int(keep[i]) for i in sub["untrusted"])
+    dups = np.flatnonzero(dup)
+    if len(dups):
+        untrusted.update(int(i) for i in dups)
+        warnings.append(f"frames {_short(dups)} repeat the frame id{' and camera timestamp' if t_dev is not None else ''} "
+                        "of the frame before them: copies of one exposure (or mislabelled frames); "
+                        "they were given their twin's time")
+    if bad_order:
+        untrusted.update(range(n))
+        warnings.append(f"frame ids go back at frames {_short(bad_order)} and no camera timestamps "
+                        "order the frames")
+    keep_of = lambda idx: tuple(int(keep[i]) for i in idx)  # noqa: E731
+    missing = keep_of(sub["missing"])
+    amb = keep_of(sub["ambiguous"])
+    period = sub["period"]
+    bursts = _bursts(t_daq, period * params.burst_gap_periods)
+    offset = drift = None
+    if method == "camera timestamps":
+        offset, drift = _clock_fit(t_dev[keep], e, sub["edge_of"])
+    if missing:
+        warnings.append(f"{len(missing)} frames have no trigger pulse in the DAQ log (frames "
+                        f"{_short(missing)}); their times are interpolated on the camera clock")
+    if sub["dropped"]:
+        warnings.append(f"{len(sub['dropped'])} frames were dropped by the camera (frame-id gaps whose "
+                        "trigger edges are in the log)")
+    if sub["extra"]:
+        warnings.append(f"{len(sub['extra'])} trigger pulses belong to no frame (after frames "
+                        f"{_short(keep_of(sub['extra_after']))}): glitches or double pulses")
+    return FrameSync(
+        t_daq_s=t_daq, edge_index=edge_of,
+        missing_pulse_frames=missing,
+        extra_pulse_edges=tuple(int(j) for j in sub["extra"]),
+        extra_pulse_after_frame=keep_of(sub["extra_after"]),
+        dropped_frame_edges=tuple(int(j) for j in sub["dropped"]),
+        ambiguous_frames=amb,
+        n_edges_before=sub["n_before"], n_edges_after=sub["n_after"],
+        method=sub["method"], period_s=period, residual_rms_s=sub["residual"],
+        bursts=bursts, trustworthy=not untrusted, untrusted_frames=tuple(sorted(untrusted)),
+        duplicate_frames=tuple(int(i) for i in dups),
+        camera_clock_offset_s=offset, camera_clock_drift_ppm=drift, warnings=tuple(warnings))
+
+
+def _slots(frame_id, t_dev, n, warnings):
+    """Frame slots (unwrapped ids from 0), duplicated frames, and frames where the ids go back.
+
+    A frame whose id repeats the previous one is a duplicate unless camera timestamps tell the
+    two apart; then (and when ids go back) the slots come from the timestamps instead.
+    """
+    if frame_id is None:
+        return np.arange(n, dtype=np.int64), np.zeros(n, bool), ()
+    slots = unwrap_frame_ids(frame_id)
+    slots = slots - slots[0]
+    step = np.diff(slots)
+    if np.all(step > 0):
+        return slots, np.zeros(n, bool), ()
+    stamped = t_dev is not None and np.all(t_dev > 0)
+    if stamped and np.all(np.diff(t_dev) > 0):
+        dt = np.diff(t_dev)
+        good = step == 1
+        period_ns = float(np.median(dt[good])) if good.any() else float(np.median(dt))
+        if np.all(dt > 0.5 * period_ns):   # distinct exposures: the ids are wrong, not the frames
+            bad = np.flatnonzero(step <= 0) + 1
+            warnings.append(f"frame ids repeat or go back at frames {_short(bad)}; the camera "
+                            "timestamps order those frames")
+            return (np.round((t_dev - t_dev[0]) / period_ns).astype(np.int64),
+                    np.zeros(n, bool), ())
+    dup = np.concatenate([[False], step == 0])
+    if stamped:   # same id but a later timestamp: not a copy (and then the ids are no use)
+        dup &= np.concatenate([[False], np.diff(t_dev) <= 0])
+    back = tuple(int(i) + 1 for i in np.flatnonzero(step < 0))
+    if back:
+        return np.arange(n, dtype=np.int64), np.zeros(n, bool), back
+    return slots, dup, ()
+
+
+def _camera_clock(slots, t_device_ns, fps, e):
+    """Camera-clock time (s) of each frame slot, and how it was obtained."""
+    if t_device_ns is not None:
+        t = np.asarray(t_device_ns, np.float64)
+        ok = t > 0
+        if ok.sum() >= 2 and np.all(np.diff(t[ok]) > 0) and np.all(np.diff(slots) > 0):
+            # placeholders for dropped frames carry no timestamp: interpolate along the ids
+            c = np.interp(slots, slots[ok], t[ok] - t[ok][0]) * 1e-9
+            return c - c[0], "camera timestamps"
+    if fps:
+        period = 1.0 / float(fps)
+    elif len(e) > 1:
+        period = float(np.median(np.diff(e)))
+    else:
+        period = 1.0
+    return slots * period, "frame ids + nominal period"
+
+
+def _match_walk(e, c, slots, method, params):
+    """Match by walking along the camera clock (see :func:`match_frames`); a dict of results."""
+    n = len(c)
+    steps = np.diff(slots)
+    period = float(np.median(np.diff(c)[steps > 0] / steps[steps > 0])) if n > 1 else (
         float(np.median(np.diff(e))) if len(e) > 1 else 1.0)
     tol = params.tolerance * period
 
@@ -848,37 +1053,91 @@ def match_frames(edges_s, n_frames: int | None = None, frame_id=None, t_device_n
                 extra.append(j)
                 # the frame just before this edge (frames without edges sit between a and b too)
                 extra_after.append(int(a + np.searchsorted(t_daq[a:b + 1], e[j]) - 1))
-    # frames outside the matched span have no edge evidence on one side: ambiguous
+
+    # what the log does not back
+    warnings, untrusted = [], set(int(i) for i in ambiguous)
+    if ambiguous:
+        warnings.append(f"frames {_short(ambiguous)} have two trigger edges within "
+                        f"{params.tolerance:g} periods of where the camera clock puts them")
     amb = set(int(i) for i in ambiguous)
-    amb.update(int(i) for i in missing if i < matched[0] or i > matched[-1])
+    ends = [int(i) for i in missing if i < matched[0] or i > matched[-1]]
+    amb.update(ends)   # no edge evidence on one side: a shift by one pulse cannot be ruled out
+    if len(ends) > 2 * params.max_lead_frames or any(
+            cnt > params.max_lead_frames for cnt in (matched[0], n - 1 - matched[-1])):
+        untrusted.update(ends)
+        warnings.append(f"frames {_short(ends)} at the ends of the run have no trigger edge: "
+                        "their times are extrapolated beyond the log")
+    elif ends:
+        warnings.append(f"frames {_short(ends)} at the ends of the run have no trigger edge: the whole "
+                        f"run may be shifted by one trigger period ({period * rate * 1e3:.3g} ms)")
+    if method != "camera timestamps":
+        inner = [i for i in missing if matched[0] < i < matched[-1]]
+        for run in np.split(np.asarray(inner, int), np.flatnonzero(np.diff(inner) > 1) + 1) if inner else []:
+            if len(run) > params.max_bridge_frames:
+                untrusted.update(int(i) for i in run)
+        if untrusted - amb - set(ends):
+            warnings.append(f"frames {_short(sorted(untrusted - amb - set(ends)))}: more than "
+                            f"{params.max_bridge_frames} frames in a row without a trigger edge; the "
+                            "nominal frame rate cannot place them")
     res = _residual(c, e, edge_of, rate)
-    return FrameSync(
-        t_daq_s=t_daq, edge_index=edge_of,
-        missing_pulse_frames=tuple(int(i) for i in missing),
-        extra_pulse_edges=tuple(int(j) for j in extra),
-        extra_pulse_after_frame=tuple(extra_after),
-        dropped_frame_edges=tuple(int(j) for j in dropped),
-        ambiguous_frames=tuple(sorted(amb)),
-        n_edges_before=int(first_e), n_edges_after=int(len(e) - 1 - last_e),
-        method=method, period_s=period * rate, residual_rms_s=res)
+    if len(matched) < max(2, n // 2):
+        untrusted.update(range(n))
+        warnings.append(f"only {len(matched)} of {n} frames matched a trigger edge")
+    elif res > params.max_residual * period * rate:
+        untrusted.update(range(n))
+        warnings.append(f"the camera clock and the DAQ disagree: matched edges scatter by {res * 1e3:.3g} ms "
+                        f"RMS about the clock fit (more than {params.max_residual:g} periods)")
+    return {"edge_of": edge_of, "t_daq": t_daq, "missing": missing, "ambiguous": sorted(amb),
+            "extra": extra, "extra_after": extra_after, "dropped": dropped,
+            "n_before": int(first_e), "n_after": int(len(e) - 1 - last_e), "method": method,
+            "period": period * rate, "residual": res, "untrusted": sorted(untrusted),
+            "trusted": not untrusted, "warnings": warnings}
 
 
-def _camera_clock(slots, t_device_ns, fps, e):
-    """Camera-clock time (s) of each frame slot, and how it was obtained."""
-    if t_device_ns is not None:
-        t = np.asarray(t_device_ns, np.float64)
-        ok = t > 0
-        if ok.sum() >= 2 and np.all(np.diff(t[ok]) > 0):
-            # placeholders for dropped frames carry no timestamp: interpolate along the ids
-            c = np.interp(slots, slots[ok], t[ok]) * 1e-9
-            return c - c[0], "camera timestamps"
-    if fps:
-        period = 1.0 / float(fps)
-    elif len(e) > 1:
-        period = float(np.median(np.diff(e)))
-    else:
-        period = 1.0
-    return slots * period, "frame ids + nominal period"
+def _pair_in_order(e, c, method, params):
+    """Frame k <-> edge k, when the edges are evenly spaced within each burst (None otherwise)."""
+    n = len(e)
+    if n < 2:
+        return None
+    d = np.diff(e)
+    p = float(np.median(d))
+    gap = d > params.burst_gap_periods * p
+    inside = d[~gap]
+    if len(inside) == 0 or np.max(np.abs(inside - p)) > params.tolerance * p:
+        return None   # a missing or extra pulse inside a burst: the counts agree by accident
+    dc = np.diff(c)
+    if method == "camera timestamps":
+        rate = float(np.median(inside / dc[~gap])) if np.all(dc[~gap] > 0) else np.nan
+        if not np.isfinite(rate) or np.max(np.abs(dc * rate - d)) > params.tolerance * p:
+            return None   # the camera clock says otherwise
+    groups = np.concatenate([[0], np.cumsum(gap)])
+    res = _residual(c, e, np.arange(n), groups=groups)
+    return {"edge_of": np.arange(n), "t_daq": e.copy(), "missing": np.empty(0, int), "ambiguous": [],
+            "extra": [], "extra_after": [], "dropped": [], "n_before": 0, "n_after": 0,
+            "method": "pairing in order (edge count = frame count)", "period": p, "residual": res,
+            "untrusted": [], "trusted": True, "warnings": []}
+
+
+def _bursts(t_daq, gap_s) -> tuple:
+    """(first, last) frame of each run of frames with no step longer than ``gap_s``."""
+    cut = np.flatnonzero(np.diff(t_daq) > gap_s) + 1
+    starts = np.concatenate([[0], cut])
+    ends = np.concatenate([cut - 1, [len(t_daq) - 1]])
+    return tuple((int(a), int(b)) for a, b in zip(starts, ends))
+
+
+def _clock_fit(t_dev_ns, e, edge_of):
+    """(offset_s, drift_ppm) of the camera clock against the DAQ from the matched frames."""
+    m = np.flatnonzero((edge_of >= 0) & (t_dev_ns > 0))
+    if len(m) < 2:
+        return None, None
+    x = (t_dev_ns[m] - t_dev_ns[m[0]]) * 1e-9      # camera seconds since the first matched frame
+    y = e[edge_of[m]]
+    slope, icpt = np.polyfit(x, y, 1)              # t_daq = icpt + slope * x
+    t0_cam_s = t_dev_ns[0] * 1e-9
+    # DAQ time of the first frame from the fit, minus its camera time
+    offset = icpt + slope * (t_dev_ns[0] - t_dev_ns[m[0]]) * 1e-9 - t0_cam_s
+    return float(offset), float((1.0 / slope - 1.0) * 1e6)
 
 
 def _track(c, slots, e, i0, j0, tol):
@@ -923,13 +1182,15 @@ def _track(c, slots, e, i0, j0, tol):
     return edge_of, ambiguous, rate
 
 
-def _residual(c, e, edge_of, rate=1.0):
+def _residual(c, e, edge_of, rate=1.0, groups=None):
     m = np.flatnonzero(edge_of >= 0)
     if len(m) < 2:
         return 0.0
     x, y = c[m], e[edge_of[m]]
-    # residual to the best straight clock mapping: jitter of the match, not the drift
-    A = np.column_stack([x, np.ones_like(x)])
+    # residual to the best straight clock mapping (one offset per group): jitter of the match,
+    # not the drift
+    g = np.zeros(len(m), int) if groups is None else np.asarray(groups)[m]
+    A = np.column_stack([x, (g[:, None] == np.unique(g)[None, :]).astype(float)])
     coef, *_ = np.linalg.lstsq(A, y, rcond=None)
     return float(np.sqrt(np.mean((y - A @ coef) ** 2)))
 
@@ -941,8 +1202,9 @@ def sync_frames(daq: DaqLog, meta: Mapping | None = None, n_frames: int | None =
     Parameters
     ----------
     daq : from :func:`read_daq` (with a trigger).
-    meta : frame metadata (``FrameStore.meta(camera)`` or the arrays written with the frames):
-        ``frame_id``, ``t_device_ns`` (zeros when unknown, as for image folders), ``status``.
+    meta : frame metadata (``FrameStore.meta(camera)``, the arrays written with the frames, or an
+        image folder's frame ids and timestamps from the spec): ``frame_id``, ``t_device_ns``
+        (zeros when unknown), ``status``.
     n_frames : number of frames when there is no metadata.
     fps : nominal frame rate (``runs[].fps``) used without camera timestamps.
 
@@ -953,6 +1215,9 @@ def sync_frames(daq: DaqLog, meta: Mapping | None = None, n_frames: int | None =
     if daq.trigger is None:
         raise DicvdError(f"{daq.file.name}: no trigger mapped; add daq.trigger: {{channel, threshold}}")
     if meta is not None:
-        return match_frames(daq.edges_s, frame_id=meta.get("frame_id"),
-                            t_device_ns=meta.get("t_device_ns"), fps=fps, params=params)
+        t_dev = meta.get("t_device_ns")
+        if t_dev is not None and not np.any(np.asarray(t_dev) > 0):
+            t_dev = None
+        return match_frames(daq.edges_s, frame_id=meta.get("frame_id"), t_device_ns=t_dev,
+                            n_frames=n_frames, fps=fps, params=params)
     return match_frames(daq.edges_s, n_frames=n_frames, fps=fps, params=params)

@@ -19,7 +19,16 @@ temporary directory that is discarded on error, so raising would be enough there
 makes the library safe on its own.)
 
 Colour images and videos are converted to grey (``cv2.cvtColor``; exact for grey content stored
-as BGR, as lossless video codecs do). Videos are 8-bit. Frame ids come from file / frame order.
+as BGR, as lossless video codecs do). Videos are 8-bit. Frame ids come from file / frame order,
+unless the source gives the camera's own ids and timestamps (``timestamps:`` a frames CSV beside
+the images or numbers in the file names, :func:`frame_clock`); those are stored as ``frame_id``
+and ``t_device_ns`` and let the ingest stage match the frames to the DAQ trigger by the camera
+clock (dicvd.ingest.daq.match_frames).
+
+A folder may hold the frames of several cameras (``left01.jpg``, ``right01.jpg``): a file
+pattern per camera (``{images: FOLDER, pattern: 'left*.jpg'}``) picks one camera's files; a
+folder whose files follow more than one naming pattern, or have more than one image size, is
+refused without one (:func:`list_camera_images`).
 
 Examples
 --------
@@ -31,13 +40,14 @@ Examples
 """
 from __future__ import annotations
 
+import fnmatch
 import re
 import shutil
 import struct
 import time
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable, Mapping
 
@@ -68,27 +78,95 @@ def natural_key(name: str):
     return [int(p) if p.isdigit() else p.lower() for p in re.split(r"(\d+)", name)]
 
 
-def list_images(folder, suffixes=IMAGE_SUFFIXES, key: str = "frames.images") -> list[Path]:
+def list_images(folder, suffixes=IMAGE_SUFFIXES, key: str = "frames.images",
+                pattern: str | None = None) -> list[Path]:
     """Image files of a folder (PNG, TIFF, BMP by default), sorted naturally; hidden files skipped.
 
     ``suffixes`` widens the set (calibration targets may be JPEG, frames never are: lossy);
-    ``key`` is the spec key named in the error.
+    ``key`` is the spec key named in the error; ``pattern`` (a glob such as ``left*.jpg``,
+    matched against the file names) keeps only one camera's files.
 
     Raises
     ------
-    DicvdError : folder missing, or no image file in it.
+    DicvdError : folder missing, or no image file in it (matching the pattern).
     """
     folder = Path(folder)
     if not folder.is_dir():
         raise DicvdError(f"{folder}: image folder not found")
     files = [p for p in folder.iterdir()
              if p.is_file() and not p.name.startswith(".") and p.suffix.lower() in suffixes]
+    if pattern is not None:
+        files = [p for p in files if fnmatch.fnmatchcase(p.name, pattern)]
     if not files:
         others = sorted(p.name for p in folder.iterdir())[:5]
-        raise DicvdError(f"{folder}: no images ({', '.join(suffixes)}) in the folder"
+        what = f"images ({', '.join(suffixes)})" + (f" matching {pattern!r}" if pattern else "")
+        raise DicvdError(f"{folder}: no {what} in the folder"
                          + (f"; it holds {others}" if others else " (it is empty)")
-                         + f"; point {key} at the folder with the images")
+                         + f"; point {key} at the folder with the images"
+                         + (" or correct the pattern" if pattern else ""))
     return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def name_pattern(name: str) -> str:
+    """A file name with each run of digits replaced by ``#``: the naming pattern of a series.
+
+    Examples
+    --------
+    >>> name_pattern("left01.jpg"), name_pattern("frame_10_t1500.png")
+    ('left#.jpg', 'frame_#_t#.png')
+    """
+    return re.sub(r"\d+", "#", name.lower())
+
+
+def _pattern_hint(folder, key, files) -> str:
+    """``key: {images: FOLDER, pattern: 'left*.jpg'}`` for the naming pattern of ``files[0]``."""
+    return f"{key}: {{images: {folder}, pattern: '{re.sub(r'[0-9]+', '*', files[0].name)}'}}"
+
+
+def list_camera_images(folder, suffixes=IMAGE_SUFFIXES, key: str = "frames.images",
+                       pattern: str | None = None) -> list[Path]:
+    """One camera's images: :func:`list_images`, refusing a folder that mixes cameras.
+
+    Without ``pattern``, the files must follow one naming pattern (digits aside:
+    ``left01.jpg`` and ``right01.jpg`` are two) and have one image size (read from the headers
+    with Pillow, which reads no pixels); a folder holding several cameras' frames is refused with
+    a message naming it and the ``pattern:`` to give. With a pattern the sizes are checked too.
+
+    Raises
+    ------
+    DicvdError naming the folder (and the odd file).
+
+    Examples
+    --------
+    >>> list_camera_images("calib", (".jpg",), "rig.calibration.images.left")  # doctest: +SKIP
+    Traceback (most recent call last):
+    DicvdError: calib: holds images named in 2 patterns ('left#.jpg': 13 files, 'right#.jpg': 13 files) ...
+    """
+    files = list_images(folder, suffixes, key, pattern)
+    groups: dict[str, list[Path]] = {}
+    for f in files:
+        groups.setdefault(name_pattern(f.name), []).append(f)
+    if len(groups) > 1 and pattern is None:
+        listed = ", ".join(f"{g!r}: {len(v)} files" for g, v in sorted(groups.items(), key=lambda x: -len(x[1]))[:4])
+        raise DicvdError(f"{folder}: holds images named in {len(groups)} patterns ({listed}): the frames "
+                         f"of more than one camera, or stray files? Give each camera's file pattern, e.g. "
+                         f"{_pattern_hint(folder, key, files)}, or remove the odd files")
+    sizes: dict[tuple, Path] = {}
+    from PIL import Image
+    for f in files:
+        try:
+            with Image.open(f) as im:
+                size = im.size
+        except Exception as e:  # noqa: BLE001 - the decoder names the problem; we name the file
+            raise DicvdError(f"{f}: unreadable image ({e}); replace or remove the file") from None
+        sizes.setdefault(size, f)
+        if len(sizes) > 1:
+            (w0, h0), f0 = next(iter(sizes.items()))
+            raise DicvdError(f"{folder}: holds images of more than one size ({f0.name} is {w0}x{h0}, "
+                             f"{f.name} is {size[0]}x{size[1]}): the frames of more than one camera? "
+                             f"Give each camera's file pattern, e.g. {_pattern_hint(folder, key, [f0])}, "
+                             "or remove the odd files")
+    return files
 
 
 @dataclass(frozen=True)
@@ -231,6 +309,8 @@ class SourceInfo:
 
     kind : ``images`` or ``video``; path : folder or video file; files : the images in order.
     fps : from the video container, None for image folders.
+    frame_id, t_device_ns : the camera's own frame ids and timestamps (ns) per frame, when the
+        source gives them (``timestamps:``, :func:`frame_clock`); None otherwise.
     """
 
     kind: str
@@ -240,25 +320,41 @@ class SourceInfo:
     dtype: np.dtype
     files: tuple = ()
     fps: float | None = None
+    frame_id: np.ndarray | None = field(default=None, compare=False)
+    t_device_ns: np.ndarray | None = field(default=None, compare=False)
+
+    def meta(self) -> dict | None:
+        """``{frame_id, t_device_ns}`` for :func:`dicvd.ingest.daq.sync_frames`, None without them."""
+        if self.frame_id is None and self.t_device_ns is None:
+            return None
+        n = self.n_frames
+        return {"frame_id": np.arange(n) if self.frame_id is None else self.frame_id,
+                "t_device_ns": np.zeros(n, np.int64) if self.t_device_ns is None else self.t_device_ns}
 
     @property
     def nbytes(self) -> int:
         return self.n_frames * self.shape_hw[0] * self.shape_hw[1] * np.dtype(self.dtype).itemsize
 
 
-def probe_images(folder) -> SourceInfo:
+def probe_images(folder, pattern: str | None = None, key: str = "frames.images") -> SourceInfo:
     """Validate an image folder (all headers, first image decoded) without writing anything.
+
+    ``pattern`` keeps one camera's files (see :func:`list_images`); without it a folder whose
+    files follow more than one naming pattern is refused (:func:`list_camera_images`).
 
     Raises
     ------
-    DicvdError naming the file: empty folder, unreadable/truncated file, mixed sizes or bit depths.
+    DicvdError naming the file: empty folder, unreadable/truncated file, mixed sizes or bit depths,
+    mixed name patterns.
 
     Examples
     --------
     >>> probe_images("run01/cam0").n_frames      # doctest: +SKIP
     400
     """
-    files = list_images(folder)
+    files = list_images(folder, key=key, pattern=pattern)
+    if pattern is None and len({name_pattern(f.name) for f in files}) > 1:
+        list_camera_images(folder, key=key)    # raises, naming the patterns
     first = _imread(files[0])
     h0 = read_header(files[0])
     ref = (h0.height_px, h0.width_px, h0.dtype)
@@ -269,12 +365,107 @@ def probe_images(folder) -> SourceInfo:
         h = read_header(p)
         if (h.height_px, h.width_px) != ref[:2]:
             raise DicvdError(f"{p}: image is {h.width_px}x{h.height_px} but {files[0].name} is "
-                             f"{ref[1]}x{ref[0]}; all frames of a camera must have one size "
-                             "(remove or re-save the odd file)")
+                             f"{ref[1]}x{ref[0]}; all frames of a camera must have one size: if "
+                             f"{Path(folder)} holds more than one camera's frames give each camera's "
+                             f"file pattern ({_pattern_hint(folder, key, [files[0]])}), else remove or "
+                             "re-save the odd file")
         if h.dtype != ref[2]:
             raise DicvdError(f"{p}: image is {h.bits}-bit but {files[0].name} is "
                              f"{8 * ref[2].itemsize}-bit; all frames of a camera must have one bit depth")
     return SourceInfo("images", Path(folder), len(files), ref[:2], ref[2], tuple(files))
+
+
+def frame_clock(files, spec: Mapping, base_dir=None, what: str = "frames.timestamps") -> dict:
+    """The camera's frame ids and timestamps of an image folder's files, from the spec's ``timestamps``.
+
+    ``spec`` is either a frames CSV, ``{file: CSV, time: {channel, unit}, frame_id: COLUMN,
+    image: COLUMN}`` (rows in file-name order, or matched to the files by the ``image`` column;
+    ``time`` and ``frame_id`` optional, one of them needed), or numbers in the file names,
+    ``{names: REGEX, unit: UNIT}`` with named groups ``time`` and/or ``frame_id``
+    (a regex with one plain group is the time, as :func:`timestamps_from_names`).
+
+    Returns
+    -------
+    {"frame_id": int64 array or None, "t_device_ns": int64 array or None}
+
+    Raises
+    ------
+    DicvdError naming the file, column or the file name that does not match.
+
+    Examples
+    --------
+    >>> frame_clock([Path("000000_id000007_t0001500.png")],
+    ...             {"names": r"_id(?P<frame_id>\\d+)_t(?P<time>\\d+)", "unit": "us"})
+    {'frame_id': array([7]), 't_device_ns': array([1500000])}
+    """
+    from dicvd.ingest.units import to_canonical
+
+    files = [Path(f) for f in files]
+    if "names" in spec:
+        rx = re.compile(spec["names"])
+        groups = set(rx.groupindex)
+        if not groups & {"time", "frame_id"}:
+            if rx.groups != 1:
+                raise DicvdError(f"{what}.names: {spec['names']!r} needs named groups (?P<time>...) "
+                                 "and/or (?P<frame_id>...), or a single group for the time")
+            return {"frame_id": None,
+                    "t_device_ns": timestamps_from_names(files, spec["names"], spec.get("unit", "ns"))}
+        ids, times = [], []
+        for f in files:
+            m = rx.search(f.name)
+            if not m:
+                raise DicvdError(f"{f}: file name does not match {what}.names {spec['names']!r}")
+            if "frame_id" in groups:
+                ids.append(int(m.group("frame_id")))
+            if "time" in groups:
+                times.append(float(m.group("time")))
+        t_ns = None
+        if times:
+            t_s, _ = to_canonical(np.asarray(times), spec.get("unit", "ns"), f"{what}.unit")
+            t_ns = np.round(np.asarray(t_s) * 1e9).astype(np.int64)
+        return {"frame_id": np.asarray(ids, np.int64) if ids else None, "t_device_ns": t_ns}
+    import pandas as pd
+    path = Path(spec["file"])
+    if base_dir is not None and not path.is_absolute():
+        path = Path(base_dir) / path
+    try:
+        df = pd.read_csv(path)
+    except FileNotFoundError:
+        raise DicvdError(f"{what}.file: {path}: file not found") from None
+    except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as e:
+        raise DicvdError(f"{what}.file: {path}: not a readable CSV ({e})") from None
+    cols = [spec.get("image"), spec.get("frame_id"), (spec.get("time") or {}).get("channel")]
+    for col, key in zip(cols, ("image", "frame_id", "time.channel")):
+        if col is not None and col not in df.columns:
+            raise DicvdError(f"{what}.{key}: {path.name} has no column {col!r}; its columns are "
+                             f"{[str(c) for c in df.columns]}")
+    if spec.get("image"):
+        rows = {Path(str(v)).name: k for k, v in enumerate(df[spec["image"]])}
+        lost = [f.name for f in files if f.name not in rows]
+        if lost:
+            raise DicvdError(f"{what}: {path.name} has no row for {len(lost)} of the {len(files)} images "
+                             f"({lost[:3]}); add them or remove the images")
+        df = df.iloc[[rows[f.name] for f in files]]
+    elif len(df) != len(files):
+        raise DicvdError(f"{what}: {path.name} has {len(df)} rows for {len(files)} images; give one row "
+                         "per image in file-name order, or an `image` column naming each row's file")
+    out = {"frame_id": None, "t_device_ns": None}
+    if spec.get("frame_id"):
+        ids = pd.to_numeric(df[spec["frame_id"]], errors="coerce").to_numpy(np.float64)
+        if not np.isfinite(ids).all() or (ids != np.round(ids)).any():
+            k = int(np.flatnonzero(~np.isfinite(ids) | (ids != np.round(ids)))[0])
+            raise DicvdError(f"{what}.frame_id: {path.name} row {k + 2}: {df[spec['frame_id']].iloc[k]!r} "
+                             "is not an integer frame id")
+        out["frame_id"] = ids.astype(np.int64)
+    if spec.get("time"):
+        raw = pd.to_numeric(df[spec["time"]["channel"]], errors="coerce").to_numpy(np.float64)
+        if not np.isfinite(raw).all():
+            k = int(np.flatnonzero(~np.isfinite(raw))[0])
+            raise DicvdError(f"{what}.time: {path.name} row {k + 2}: "
+                             f"{df[spec['time']['channel']].iloc[k]!r} is not a time")
+        t_s, _ = to_canonical(raw, spec["time"]["unit"], f"{what}.time.unit")
+        out["t_device_ns"] = np.round(np.asarray(t_s) * 1e9).astype(np.int64)
+    return out
 
 
 def probe_video(path, count: str = "auto") -> SourceInfo:
@@ -316,21 +507,29 @@ def probe_video(path, count: str = "auto") -> SourceInfo:
 
 
 def probe_source(source: Mapping, base_dir=None, what: str = "frames") -> SourceInfo:
-    """Validate one camera's source: ``{images: FOLDER}`` or ``{video: FILE}``."""
-    if not isinstance(source, Mapping) or len(source) != 1:
+    """Validate one camera's source: ``{images: FOLDER[, pattern: GLOB][, timestamps: ...]}`` or
+    ``{video: FILE}`` (``timestamps``: see :func:`frame_clock`)."""
+    kinds = [k for k in ("images", "video", "camera") if isinstance(source, Mapping) and k in source]
+    if not isinstance(source, Mapping) or len(kinds) != 1:
         raise DicvdError(f"{what}: give exactly one of images: FOLDER or video: FILE, got {source!r}")
-    kind, value = next(iter(source.items()))
+    extra = set(source) - {kinds[0]} - ({"pattern", "timestamps"} if kinds[0] == "images" else set())
+    if extra:
+        raise DicvdError(f"{what}: {sorted(extra)} not allowed with {kinds[0]}: (pattern and timestamps "
+                         "go with images: FOLDER)")
+    kind, value = kinds[0], source[kinds[0]]
     p = Path(value)
     if base_dir is not None and not p.is_absolute():
         p = Path(base_dir) / p
     if kind == "images":
-        return probe_images(p)
+        info = probe_images(p, source.get("pattern"), key=f"{what}.images")
+        if source.get("timestamps"):
+            clock = frame_clock(info.files, source["timestamps"], base_dir, f"{what}.timestamps")
+            info = replace(info, frame_id=clock["frame_id"], t_device_ns=clock["t_device_ns"])
+        return info
     if kind == "video":
         return probe_video(p)
-    if kind == "camera":
-        raise DicvdError(f"{what}: camera {value!r} is a live source; acquire it with "
-                         "dicvd.ingest.aravis.acquire (dicvd acquire), not from a recording")
-    raise DicvdError(f"{what}: unknown source {kind!r}; use images: FOLDER or video: FILE")
+    raise DicvdError(f"{what}: camera {value!r} is a live source; acquire it with "
+                     "dicvd.ingest.aravis.acquire (dicvd acquire), not from a recording")
 
 
 def timestamps_from_names(files, pattern: str, unit: str = "ns") -> np.ndarray:
@@ -518,7 +717,9 @@ def _write(cam, info, frames_path, config, progress, t_daq, t_sys, workers) -> I
             name = info.files[k] if info.kind == "images" else f"{info.path} frame {k}"
             raise DicvdError(f"{name}: decodes to {img.shape[1]}x{img.shape[0]} {img.dtype}, the "
                              f"camera's frames are {info.shape_hw[1]}x{info.shape_hw[0]} {info.dtype}")
-        meta = {"frame_id": np.array([k])}
+        meta = {"frame_id": np.array([k]) if info.frame_id is None else info.frame_id[k:k + 1]}
+        if info.t_device_ns is not None:
+            meta["t_device_ns"] = info.t_device_ns[k:k + 1]
         if t_daq is not None:
             meta["t_daq_s"] = np.asarray(t_daq[k:k + 1], np.float64)
         if t_sys is not None:

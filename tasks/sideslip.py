@@ -137,7 +137,8 @@ def _resolved_estimators(p, run: dict) -> dict:
     return {m: dataclasses.asdict(ss.method_params(m, dict(getattr(p, m)) or None)) for m in methods_for(run)}
 
 
-@stage("track", version="3", params=TrackStageParams, upstream=("ingest", "calibrate"),
+# v4: a frame predicted not to overlap the key frame (a gap between bursts) starts a new key frame
+@stage("track", version="4", params=TrackStageParams, upstream=("ingest", "calibrate"),
        spec_keys=("frames", "measurements"), resolved=_resolved_tracking)
 def track(ctx) -> dict:
     from storage.frames import FrameStore, frame_times_s

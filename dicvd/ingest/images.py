@@ -123,14 +123,68 @@ def _pattern_hint(folder, key, files) -> str:
     return f"{key}: {{images: {folder}, pattern: '{re.sub(r'[0-9]+', '*', files[0].name)}'}}"
 
 
+def name_groups(files) -> dict[str, list[Path]]:
+    """Files by naming pattern: one group per camera of a folder holding several.
+
+    Names are grouped by their pattern (:func:`name_pattern`: ``left#.jpg``, ``right#.jpg``);
+    within a pattern, a number taking 2 to 4 values while the other numbers repeat across them
+    (``cam0_1.png``, ``cam1_1.png``: the same frame numbers twice) is a camera number and splits
+    the group (``cam0_#.png``, ``cam1_#.png``). Keys are the patterns, values the files in order.
+
+    Examples
+    --------
+    >>> sorted(name_groups([Path(f"cam{c}_{i}.png") for c in (0, 1) for i in range(3)]))
+    ['cam0_#.png', 'cam1_#.png']
+    >>> sorted(name_groups([Path(f"f{i}_t{100 * i}.png") for i in range(5)]))
+    ['f#_t#.png']
+    """
+    by_sig: dict[str, list[Path]] = {}
+    for f in files:
+        by_sig.setdefault(name_pattern(Path(f).name), []).append(Path(f))
+    out: dict[str, list[Path]] = {}
+    for sig, fs in by_sig.items():
+        nums = [re.findall(r"[0-9]+", f.name) for f in fs]
+        split = None
+        # a camera number needs another number (the frame counter) beside it, >= 2 frames a camera
+        for pos in range(len(nums[0]) if len(fs) >= 4 and len(nums[0]) >= 2 else 0):
+            values = [v[pos] for v in nums]
+            rest = [tuple(v[:pos] + v[pos + 1:]) for v in nums]
+            if (2 <= len(set(values)) <= 4 and min(values.count(x) for x in set(values)) >= 2
+                    and len(set(rest)) < len(rest)):
+                split = pos
+                break
+        if split is None:
+            out[sig] = fs
+            continue
+        for f, v in zip(fs, nums):
+            parts = re.split(r"([0-9]+)", f.name.lower())
+            digits = [i for i, t in enumerate(parts) if t.isdigit()]
+            label = "".join(t if (i == digits[split] or not t.isdigit()) else "#" for i, t in enumerate(parts))
+            out.setdefault(label, []).append(f)
+    return out
+
+
+def _check_one_camera(folder, files, key) -> None:
+    """Refuse a folder whose files follow more than one naming pattern (several cameras)."""
+    groups = name_groups(files)
+    if len(groups) > 1:
+        ranked = sorted(groups.items(), key=lambda x: -len(x[1]))
+        listed = ", ".join(f"{g!r}: {len(v)} files" for g, v in ranked[:4])
+        glob = ranked[0][0].replace("#", "*")
+        raise DicvdError(f"{folder}: holds images named in {len(groups)} patterns ({listed}): the frames "
+                         f"of more than one camera, or stray files? Give each camera's file pattern, e.g. "
+                         f"{key}: {{images: {folder}, pattern: '{glob}'}}, or remove the odd files "
+                         "(a pattern such as '*.png' takes them all)")
+
+
 def list_camera_images(folder, suffixes=IMAGE_SUFFIXES, key: str = "frames.images",
                        pattern: str | None = None) -> list[Path]:
     """One camera's images: :func:`list_images`, refusing a folder that mixes cameras.
 
-    Without ``pattern``, the files must follow one naming pattern (digits aside:
-    ``left01.jpg`` and ``right01.jpg`` are two) and have one image size (read from the headers
-    with Pillow, which reads no pixels); a folder holding several cameras' frames is refused with
-    a message naming it and the ``pattern:`` to give. With a pattern the sizes are checked too.
+    Without ``pattern``, the files must follow one naming pattern (:func:`name_groups`:
+    ``left01.jpg`` and ``right01.jpg`` are two) and, always, have one image size (read from the
+    headers with Pillow, which decodes no pixels); a folder holding several cameras' frames is
+    refused with a message naming it and the ``pattern:`` to give.
 
     Raises
     ------
@@ -143,14 +197,8 @@ def list_camera_images(folder, suffixes=IMAGE_SUFFIXES, key: str = "frames.image
     DicvdError: calib: holds images named in 2 patterns ('left#.jpg': 13 files, 'right#.jpg': 13 files) ...
     """
     files = list_images(folder, suffixes, key, pattern)
-    groups: dict[str, list[Path]] = {}
-    for f in files:
-        groups.setdefault(name_pattern(f.name), []).append(f)
-    if len(groups) > 1 and pattern is None:
-        listed = ", ".join(f"{g!r}: {len(v)} files" for g, v in sorted(groups.items(), key=lambda x: -len(x[1]))[:4])
-        raise DicvdError(f"{folder}: holds images named in {len(groups)} patterns ({listed}): the frames "
-                         f"of more than one camera, or stray files? Give each camera's file pattern, e.g. "
-                         f"{_pattern_hint(folder, key, files)}, or remove the odd files")
+    if pattern is None:
+        _check_one_camera(folder, files, key)
     sizes: dict[tuple, Path] = {}
     from PIL import Image
     for f in files:
@@ -353,8 +401,8 @@ def probe_images(folder, pattern: str | None = None, key: str = "frames.images")
     400
     """
     files = list_images(folder, key=key, pattern=pattern)
-    if pattern is None and len({name_pattern(f.name) for f in files}) > 1:
-        list_camera_images(folder, key=key)    # raises, naming the patterns
+    if pattern is None:
+        _check_one_camera(folder, files, key)
     first = _imread(files[0])
     h0 = read_header(files[0])
     ref = (h0.height_px, h0.width_px, h0.dtype)

@@ -897,6 +897,13 @@ class KeyFrameTracker:
         shift = None
         if s.predict and self.v_px_s is not None:
             shift = self.v_px_s * dt
+            if abs(shift[0]) >= image.shape[1] or abs(shift[1]) >= image.shape[0]:
+                # a gap in the recording (bursts, dropped frames): the ground in view cannot
+                # overlap the key frame's, so any matches found are false; start afresh here
+                iv = Interval(self.frame_key, frame, self.t_key, t_s,
+                              reason=f"no overlap: {np.hypot(*shift):.0f} px of motion predicted in {dt:.3f} s")
+                self._set_key(image, right, t_s, frame)
+                return iv
             if np.hypot(*shift) < s.skip_margin * s.min_motion_px and dt < min(s.max_skip_s, s.max_hold_s):
                 return None  # cannot have moved far enough yet: not even tracked
         f0, t0 = self.frame_key, self.t_key

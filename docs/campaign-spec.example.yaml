@@ -7,6 +7,7 @@ rig:
     images:
       left: calib/left
       # right: calib/right         # stereo rig: same number of views, same order
+      # left: {images: calib, pattern: 'left*.jpg'}   # one folder for both cameras: a file pattern each
     target: {type: chessboard, cols: 9, rows: 6, square_mm: 25.0}   # inner corners; or circles/acircles
     # file: calib/rig_calibration.yaml   # ... OR a calibration file (dicvd or OpenCV intrinsics.yml)
   mount:                           # camera -> vehicle (vehicle frame: x forward, y left, z up)
@@ -20,6 +21,10 @@ runs:
     notes: 40 km/h, slip set points 0/2/5 deg
     frames:                        # per camera: {images: FOLDER} | {video: FILE} | {camera: GENICAM_ID}
       left: {images: run01/cam0}   # PNG/TIFF/BMP, 8 or 16 bit, sorted by name
+      # left: {images: run01/cams, pattern: 'cam0_*.png',   # only these files (a folder of several cameras)
+      #        timestamps: {file: run01/cams/frames.csv, frame_id: frame_id,   # the camera's frame ids and
+      #                     time: {channel: timestamp_us, unit: us}}}           # clock, a row per image ...
+      #        # timestamps: {names: '_id(?P<frame_id>\d+)_t(?P<time>\d+)', unit: us}   # ... or in the file names
     fps: 200.0                     # nominal frame rate (Hz)
     daq:
       file: run01/daq.csv          # .csv, .parquet, .mf4 (ASAM MDF4) or .tdms (NI)

@@ -125,7 +125,6 @@ def ingest(ctx) -> dict:
     # 1. read and validate every input before writing anything
     daq = read_daq(run["daq"], what="daq") if "daq" in run else None
     if daq is not None and daq.dropped:   # accepted by daq.bad_samples: drop; said on the console too
-        import sys
         print(f"  {ctx.run}: daq: {daq.n_dropped} rows dropped ({daq.dropped})", file=sys.stderr, flush=True)
     refs = read_references(run.get("reference", {}), daq)
     if live:   # frames recorded by `dicvd acquire`: sync on their frame ids and camera clock

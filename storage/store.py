@@ -274,6 +274,12 @@ class Store:
         out = []
         for name, dirs in sorted(by_stage.items()):
             sizes = {d: _tree_bytes(d) for d in dirs}
+            if not remove:   # report only (verify): take no lock, write nothing (a read-only store)
+                out += [{"stage": name, "path": d, "bytes": sizes[d], "removed": False,
+                         "why": "an interrupted acquisition (kept)" if name == "acquire" else
+                         "an interrupted write (or one in progress); the next run removes it if its "
+                         "writer is gone"} for d in dirs]
+                continue
             held = self._try_lock(campaign, run, name)
             if held is None:
                 who = self._owner(campaign, run, name)
@@ -282,11 +288,6 @@ class Store:
                 continue
             try:
                 for d in dirs:
-                    if not remove:
-                        out.append({"stage": name, "path": d, "bytes": sizes[d], "removed": False,
-                                    "why": "an interrupted write; the next run of this run removes it"
-                                    if name != "acquire" else "an interrupted acquisition (kept)"})
-                        continue
                     if name == "acquire":
                         out.append({"stage": name, "path": d, "bytes": sizes[d], "removed": False,
                                     "why": "an interrupted acquisition: recorded frames cannot be "
@@ -294,7 +295,7 @@ class Store:
                         continue
                     shutil.rmtree(d, ignore_errors=True)
                     out.append({"stage": name, "path": d, "bytes": sizes[d], "removed": not d.exists()})
-                for tmp in stages.glob(f".{name}.link-*") if remove else ():
+                for tmp in stages.glob(f".{name}.link-*"):
                     tmp.unlink(missing_ok=True)
             finally:
                 held.release()

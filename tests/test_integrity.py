@@ -212,6 +212,10 @@ def test_fully_cached_run_sweeps_dead_writers_debris_and_keeps_live_work(tiny):
     (dead / "frames.zarr" / "left" / "c" / "0" / "0").mkdir(parents=True)
     for i in range(2):
         (dead / "frames.zarr" / "left" / "c" / "0" / "0" / str(i)).write_bytes(os.urandom(1_000_000))
+    before = snapshot(root)
+    r = run_cli("verify", "tiny", store=root)          # reports it, removes and writes nothing
+    assert r.exit_code == 0 and f"debris: run01 {dead.name} (2.0 MB): an interrupted write" in r.output, r.output
+    assert snapshot(root) == before
     ctx = mp.get_context("spawn")
     started, release = ctx.Event(), ctx.Event()
     writer = ctx.Process(target=_hold_stage, args=(str(root), "tiny", "run01", "report", started, release))

@@ -128,13 +128,24 @@ def test_camera_clocks_and_pulses_on_the_console(prefect, tmp_path):
 
 def test_sync_not_trustworthy_refuses_the_run(prefect, tmp_path):
     """Bursts without camera timestamps and a pulse lost inside a burst: nothing can place the
-    frames, so the run is refused with the reason and the fix, and no ingest is stored."""
+    frames; and a frame stored twice (same id and timestamp in the frames CSV). Each run is
+    refused with the reason and the fix, and no ingest is stored."""
+    import shutil
     root = tmp_path / "sim"
-    spec = _campaign(root, {"lost": {**SMALL, "bursts": 4, "burst_gap_s": 0.3, "missing_pulses": [15]}}, "refused")
+    spec = _campaign(root, {"lost": {**SMALL, "bursts": 4, "burst_gap_s": 0.3, "missing_pulses": [15]},
+                            "dup": {**SMALL, "camera_meta": "csv", "camera_clock_offset_s": 20.0}}, "refused")
+    cams = root / "dup" / "dup" / "cam0"
+    rows = pd.read_csv(cams / "frames.csv")
+    rows.loc[21, ["frame_id", "timestamp_us"]] = rows.loc[20, ["frame_id", "timestamp_us"]].to_numpy()
+    rows.to_csv(cams / "frames.csv", index=False)
+    shutil.copy(cams / rows.loc[20, "file"], cams / rows.loc[21, "file"])
     store = tmp_path / "store"
     r = run_cli("campaign", "run", spec, store=store)
     assert r.exit_code != 0
     out = " ".join(r.output.split())
     assert "lost: the frames cannot be matched to the trigger edges of" in out and "daq.csv" in out
     assert "NOT TRUSTWORTHY" in out and "frames.<camera>.timestamps" in out
-    assert Store(store).manifest("refused", "lost", "ingest", missing_ok=True) is None
+    assert "dup: the frames cannot be matched" in out and "frames [21] repeat the frame id and camera timestamp" in out
+    assert f"remove the duplicated frames ({rows.loc[21, 'file']})" in out
+    for run in ("lost", "dup"):
+        assert Store(store).manifest("refused", run, "ingest", missing_ok=True) is None

@@ -128,3 +128,14 @@ def test_duplicated_frame_is_not_trusted(tmp_path, stamped):
     others = np.delete(np.arange(61), 31)
     assert np.max(np.abs(sync.t_daq_s[others] - ft)) <= HALF_SAMPLE + 1e-9
     assert any("repeat the frame id" in w for w in sync.warnings)
+
+
+@pytest.mark.parametrize("over,key", [({"bursts": 30, "n_frames": 40}, "bursts"),
+                                      ({"bursts": 2, "burst_gap_s": 0.0}, "burst_gap_s"),
+                                      ({"camera_meta": "exif"}, "camera_meta"),
+                                      ({"camera_meta": "csv", "video": True}, "camera_meta")])
+def test_scenario_burst_and_clock_options_checked(over, key):
+    from dicvd.errors import DicvdError
+    from dicvd.sim.scenarios import scenario_params
+    with pytest.raises(DicvdError, match=f"scenario parameter {key}"):
+        scenario_params("sideslip_flat", over)

@@ -27,11 +27,20 @@ mismatch, aborted) are stored with their partial data, flagged in ``status``
 resends...) are in the summary.
 
 Aravis is imported lazily (PyGObject, ``gi.require_version('Aravis', '0.8')``). Device ids are
-Aravis ids (``Aravis-Fake-GV01``, ``Basler-...``), an IP address, or ``Fake_1`` for Aravis'
-built-in fake camera (its interface is enabled on demand). Opening a GigE camera by id uses the
-host interface its discovery answer came in on; on a host with several interfaces a camera bound
-to loopback (``arv-fake-gv-camera-0.8 -i 127.0.0.1``) may answer through another one and then
-stream nowhere, so open it by address (``127.0.0.1``), which picks the interface by route.
+the Aravis ids ``dicvd acquire --list`` prints (``Aravis-Fake-GV01``, ``Basler-...``), a MAC
+address, an IP address, or ``Fake_1`` for Aravis' built-in fake camera (its interface is enabled
+on demand). A GigE Vision camera is not opened through ``Arv.Camera.new(id)``: Aravis sends its
+discovery broadcast from every host interface and keeps the interface whichever answer it took
+came in on, and a camera may answer through an interface it cannot stream to (the fake camera
+bound to 127.0.0.1 answers the 127.0.0.1 *and* the eth0 broadcast; opened through eth0 it sends
+its stream to eth0's address over loopback, where Aravis' packet socket on eth0 never sees it:
+no frame, no error). dicvd finds the camera's address by discovery and opens it through the
+host interface the kernel routes that address through (:func:`open_camera`), the one its
+packets come back on. Every acquisition has a start-up timeout (``startup_timeout_s``): a camera
+that sends no frame ends the acquisition with a message naming it and what was tried.
+
+Ctrl-C (SIGINT) never raises inside an acquisition: :func:`ctrl_c_stops` turns it into a stop
+request, so start-up, streaming, the final flush and the publish all run to a clean end.
 
 Examples
 --------
@@ -42,8 +51,12 @@ Examples
 """
 from __future__ import annotations
 
+import contextlib
 import heapq
+import ipaddress
 import queue
+import signal
+import socket
 import threading
 import time
 from dataclasses import dataclass
@@ -61,6 +74,10 @@ STATUS_CODE = {v: k for k, v in FRAME_STATUS.items()}
 # placeholder gaps larger than this are reported but not filled (a camera reset or a wrong unwrap
 # must not write millions of black frames)
 MAX_FILL_GAP = 100_000
+GVCP_PORT = 3956
+# shutdown waits for a thread as long as it makes progress, and gives up (reporting it) after
+# this long without any: a writer flushing a 1 GB backlog to a slow disk is not a hang
+STALL_S = 60.0
 
 
 def _aravis():
@@ -99,6 +116,10 @@ class CameraConfig:
     frame_retention_ms : GigE: how long an incomplete frame waits for missing packets (Aravis
         default 100 ms); None keeps Aravis' default.
     fill_dropped : store dropped frames as black placeholders with status ``missing``.
+    startup_timeout_s : every camera must deliver its first frame (complete or not) within this
+        long of the start of acquisition, else the acquisition stops with a message naming the
+        camera and what was tried. With ``trigger='hardware'`` the first pulse must come within
+        it: give a longer one to arm the camera well before the run. None waits for ever.
     """
 
     width_px: int | None = None
@@ -120,6 +141,7 @@ class CameraConfig:
     max_queue_mb: float = 1024.0
     frame_retention_ms: float | None = None
     fill_dropped: bool = True
+    startup_timeout_s: float | None = 10.0
 
 
 @dataclass(frozen=True)
@@ -132,6 +154,7 @@ class CameraInfo:
     serial: str
     address: str
     protocol: str
+    physical_id: str = ""
 
 
 @dataclass(frozen=True)
@@ -246,29 +269,131 @@ def list_cameras(fake: bool = False) -> list[CameraInfo]:
     for i in range(Aravis.get_n_devices()):
         out.append(CameraInfo(Aravis.get_device_id(i) or "", Aravis.get_device_vendor(i) or "",
                               Aravis.get_device_model(i) or "", Aravis.get_device_serial_nbr(i) or "",
-                              Aravis.get_device_address(i) or "", Aravis.get_device_protocol(i) or ""))
+                              Aravis.get_device_address(i) or "", Aravis.get_device_protocol(i) or "",
+                              Aravis.get_device_physical_id(i) or ""))
     return out
 
 
-def open_camera(device_id: str, config: CameraConfig = CameraConfig()):
+def host_interfaces() -> dict[str, list[str]]:
+    """IPv4 addresses of this host's network interfaces, ``{name: [address, ...]}`` (for messages)."""
+    try:
+        import psutil
+    except ImportError:  # names are a help in messages, not a need
+        return {}
+    return {name: [a.address for a in addrs if a.family == socket.AF_INET]
+            for name, addrs in psutil.net_if_addrs().items()}
+
+
+def route_source(address: str) -> str:
+    """The local address the kernel sends to ``address`` from: the host interface on its route.
+
+    A connected UDP socket sends nothing; ``getsockname`` gives the source address the routing
+    table picked. The camera's answers and stream come back to this interface.
+    """
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.connect((address, GVCP_PORT))
+        return s.getsockname()[0]
+
+
+def _interface_name(address: str, interfaces: dict[str, list[str]]) -> str:
+    return next((name for name, addrs in interfaces.items() if address in addrs), "?")
+
+
+def _is_ipv4(text: str) -> bool:
+    try:
+        return isinstance(ipaddress.ip_address(text), ipaddress.IPv4Address)
+    except ValueError:
+        return False
+
+
+def _open_device(Aravis, device_id: str, tried: list[str]):
+    """Open ``device_id`` (id, MAC, IP address or Fake_N) as an Aravis.Camera; append to ``tried``
+    what was attempted, for the messages of a failure or of a camera that sends nothing."""
+    from gi.repository import GLib
+    if device_id.startswith("Fake_"):
+        Aravis.enable_interface("Fake")
+        tried.append("Aravis' built-in Fake interface")
+        try:
+            return Aravis.Camera.new(device_id)
+        except GLib.Error as e:
+            tried.append(f"Fake interface: {e.message}")
+            raise _not_found(device_id, tried, []) from None
+    found: list[CameraInfo] = []
+    if _is_ipv4(device_id):
+        return _open_gv(Aravis, device_id, tried)
+    found = list_cameras()
+    match = [c for c in found if device_id in (c.device_id, c.physical_id, f"{c.vendor}-{c.serial}")]
+    if match:
+        c = match[0]
+        tried.append(f"discovery found {c.device_id!r} ({c.protocol}) at {c.address or '-'}")
+        if c.protocol == "GigEVision" and c.address:
+            return _open_gv(Aravis, c.address, tried)
+    else:
+        tried.append(f"discovery on all interfaces found {[c.device_id for c in found]}")
+    try:  # USB3 Vision, or an id only Aravis knows (a GigE user-defined name)
+        cam = Aravis.Camera.new(device_id)
+    except GLib.Error as e:
+        tried.append(f"Aravis open of {device_id!r}: {e.message}")
+        raise _not_found(device_id, tried, found) from None
+    tried.append(f"opened by Aravis as {device_id!r}")
+    if cam.is_gv_device():  # Aravis chose the interface: make sure it is the routed one
+        dev = cam.get_device()
+        address = dev.get_device_address().get_address().to_string()
+        chosen = dev.get_interface_address().get_address().to_string()
+        if chosen != route_source(address):
+            tried.append(f"Aravis chose host interface {chosen}, not the route to {address}: reopened")
+            del cam, dev
+            return _open_gv(Aravis, address, tried)
+    return cam
+
+
+def _open_gv(Aravis, address: str, tried: list[str]):
+    """Open the GigE Vision camera at ``address`` through the host interface routed to it."""
+    from gi.repository import Gio, GLib
+    interfaces = host_interfaces()
+    try:
+        local = route_source(address)
+    except OSError as e:
+        tried.append(f"no route to {address} ({e.strerror})")
+        raise _not_found(address, tried, []) from None
+    tried.append(f"GigE Vision at {address} through host interface {local} "
+                 f"({_interface_name(local, interfaces)}, the kernel's route to it)")
+    try:
+        dev = Aravis.GvDevice.new(Gio.InetAddress.new_from_string(local),
+                                  Gio.InetAddress.new_from_string(address))
+        return Aravis.Camera.new_with_device(dev)
+    except GLib.Error as e:
+        tried.append(f"{address}: {e.message}")
+        raise _not_found(address, tried, None) from None
+
+
+def _not_found(device_id, tried, found) -> DicvdError:
+    if found is None or not found:
+        try:
+            found = list_cameras()
+        except Exception:  # the message matters more than the listing
+            found = []
+    ids = [c.device_id for c in found]
+    return DicvdError(f"camera {device_id!r}: cannot open it; tried: {'; '.join(tried)}; cameras found: "
+                      f"{ids} (check the id with `dicvd acquire --list`, the cable/network, or that no "
+                      "other program holds it)")
+
+
+def open_camera(device_id: str, config: CameraConfig = CameraConfig(), tried: list[str] | None = None):
     """Open a camera and apply ``config``; returns (Aravis.Camera, settings read back).
+
+    ``tried`` (a list) receives what was attempted: discovery, the address and host interface.
 
     Raises
     ------
-    DicvdError naming the camera and setting: unknown device (listing the discovered ones), pixel
-    format or trigger source the device lacks, region or exposure out of bounds.
+    DicvdError naming the camera and setting: unknown device (with what was tried and the
+    discovered ones), pixel format or trigger source the device lacks, region or exposure out of
+    bounds.
     """
     Aravis = _aravis()
     from gi.repository import GLib
-
-    if device_id.startswith("Fake_"):
-        Aravis.enable_interface("Fake")
-    try:
-        cam = Aravis.Camera.new(device_id)
-    except GLib.Error as e:
-        ids = [c.device_id for c in list_cameras()]
-        raise DicvdError(f"camera {device_id!r}: cannot open it ({e.message}); cameras found: {ids}"
-                         " (check the id, the cable/network, or that no other program holds it)") from None
+    tried = [] if tried is None else tried
+    cam = _open_device(Aravis, device_id, tried)
     what = f"camera {device_id!r}"
     try:
         _configure(Aravis, cam, config, what)
@@ -454,7 +579,8 @@ class _Camera:
     def __init__(self, Aravis, name, device_id, cfg, frames_path, store_config, n_frames, on_frame=None):
         self.Aravis, self.name, self.device_id, self.cfg = Aravis, name, device_id, cfg
         self.on_frame = on_frame
-        self.cam, self.settings = open_camera(device_id, cfg)
+        self.tried: list[str] = []
+        self.cam, self.settings = open_camera(device_id, cfg, self.tried)
         x, y, w, h = self.settings["region"]
         self.shape_hw = (h, w)
         self.dtype = np.dtype(PIXEL_FORMATS[cfg.pixel_format])
@@ -471,6 +597,7 @@ class _Camera:
         self.unidentified = 0
         self.done = threading.Event()
         self.error: BaseException | None = None
+        self.closed = False
         ok = Aravis.BufferStatus
         self.ok_status = ok.SUCCESS
         self.status_code = {ok.SUCCESS: STATUS_CODE["ok"], ok.MISSING_PACKETS: STATUS_CODE["incomplete"],
@@ -562,10 +689,23 @@ class _Camera:
 
     # -- writer side --
     def write(self) -> None:
+        """Write queued frames until the end marker, then close the writer (the final flush):
+        here rather than in the main thread, so that shutdown waits for all of it with a bound."""
         try:
             self._write()
+            self.writer.close()
+            self.closed = True
         except BaseException as e:
             self.error = e
+
+    @property
+    def silent(self) -> bool:
+        """No buffer at all came from this camera yet (not even an incomplete one)."""
+        return self.received + self.unidentified == 0
+
+    def progress(self) -> int:
+        """A counter that moves while this camera's threads work (for the shutdown's stall watch)."""
+        return self.received + self.stored + self.placeholders + int(self.closed)
 
     def _write(self) -> None:
         writer = self.writer
@@ -683,6 +823,45 @@ def _camera_names(camera_ids) -> dict[str, str]:
     return dict(zip(names, ids))
 
 
+_stop_request: threading.Event | None = None  # the event of the active ctrl_c_stops
+
+
+@contextlib.contextmanager
+def ctrl_c_stops():
+    """While inside, Ctrl-C (SIGINT) sets the yielded Event instead of raising KeyboardInterrupt.
+
+    Why: Python raises KeyboardInterrupt in whatever Python code the main thread runs when the
+    signal is handled, and some of that code is run from C that swallows exceptions: during
+    ``import gi``, PyGObject imports its cairo module from ``_gi.register_foreign()`` and clears
+    any error, finalizers and callbacks drop theirs. A Ctrl-C landing there during start-up was
+    lost and the acquisition ran for ever; one landing in zarr or in ``Thread.start`` escaped
+    with the cameras streaming and the writers unclosed. A flag the acquisition loop polls can
+    be neither lost nor raised half-way through a write. Nested uses share one event (``record``
+    keeps Ctrl-C during its publish too). Outside the main thread, where Python handles no
+    signals, or when SIGINT is ignored (``nohup``), it only yields a fresh event.
+    """
+    global _stop_request
+    if _stop_request is not None:
+        yield _stop_request
+        return
+    event = threading.Event()
+    previous = signal.getsignal(signal.SIGINT)
+    if threading.current_thread() is not threading.main_thread() or previous is signal.SIG_IGN:
+        yield event
+        return
+
+    def request_stop(signum, frame):  # runs in the main thread between two bytecodes: only a flag
+        event.set()
+
+    signal.signal(signal.SIGINT, request_stop)
+    _stop_request = event
+    try:
+        yield event
+    finally:
+        _stop_request = None
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+
+
 def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float | None = None,
             config: CameraConfig = CameraConfig(), stop_event: threading.Event | None = None,
             progress: Callable[[str, int, int | None], None] | None = None,
@@ -697,7 +876,7 @@ def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float
     frames_path : the ``frames.zarr`` to write (created if missing; cameras must be new in it).
     n_frames : stop when every camera has delivered this many frames.
     seconds : stop after this long. With neither, run until ``stop_event`` or Ctrl-C.
-    config : camera and stream settings (:class:`CameraConfig`).
+    config : camera and stream settings (:class:`CameraConfig`), with the start-up timeout.
     stop_event : set it (from any thread) to stop; everything received is kept.
     progress : ``progress(camera, frames_received, n_frames)``, about 5 times a second.
     store_config : zarr chunking / compression.
@@ -707,12 +886,16 @@ def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float
 
     Returns
     -------
-    AcquisitionSummary; Ctrl-C returns one too (``stopped_by='interrupt'``) after a clean stop.
+    AcquisitionSummary. Ctrl-C at any moment (opening the cameras, before the first frame,
+    mid-stream, during the final flush) returns one too (``stopped_by='interrupt'``) after a
+    clean stop that keeps every frame received: see :func:`ctrl_c_stops`.
 
     Raises
     ------
-    DicvdError before writing anything for an unknown camera or an impossible setting; after a
-    clean stop (frames kept) if a grabber or writer thread failed.
+    DicvdError before writing anything for an unknown camera or an impossible setting (naming
+    what was tried); after a clean stop when a camera sent no frame within
+    ``config.startup_timeout_s`` (naming the camera, its address and host interface, what the
+    stream received), or when a grabber or writer thread failed (frames kept).
 
     Examples
     --------
@@ -720,11 +903,21 @@ def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float
     ...             config=CameraConfig(width_px=640, height_px=480, frame_rate_hz=300))  # doctest: +SKIP
     >>> print(s.report())                                                               # doctest: +SKIP
     """
+    with ctrl_c_stops() as interrupted:
+        return _acquire(camera_ids, Path(frames_path), n_frames, seconds, config, stop_event, progress,
+                        store_config, on_frame, interrupted)
+
+
+def _acquire(camera_ids, frames_path, n_frames, seconds, config, stop_event, progress, store_config,
+             on_frame, interrupted) -> AcquisitionSummary:
     Aravis = _aravis()
+    from gi.repository import GLib
     names = _camera_names(camera_ids)
     if n_frames is not None and n_frames <= 0:
         raise DicvdError(f"acquire: n_frames={n_frames}; give a positive number")
-    frames_path = Path(frames_path)
+    timeout_s = config.startup_timeout_s
+    if timeout_s is not None and not timeout_s > 0:
+        raise DicvdError(f"acquire: startup_timeout_s={timeout_s}; give a positive number of seconds")
     if frames_path.exists():
         import zarr
         clash = sorted(set(names) & set(zarr.open_group(str(frames_path), mode="r").array_keys()))
@@ -737,64 +930,107 @@ def acquire(camera_ids, frames_path, n_frames: int | None = None, seconds: float
                                attrs={"device_id": c.device_id, "settings": c.settings,
                                       "trigger": config.trigger})
     stop = threading.Event()
-    threads = []
     for c in cams:
-        threads.append(threading.Thread(target=c.write, name=f"dicvd-write-{c.name}", daemon=True))
-        threads.append(threading.Thread(target=c.grab, args=(stop,), name=f"dicvd-grab-{c.name}",
-                                        daemon=True))
-    stopped_by = "stop_event"
-    t0 = time.perf_counter()
-    for th in threads:
-        th.start()
-    # arm every camera before the first trigger, so a stereo pair sees the same pulses
-    for c in cams:
-        c.cam.start_acquisition()
+        c.write_thread = threading.Thread(target=c.write, name=f"dicvd-write-{c.name}", daemon=True)
+        c.grab_thread = threading.Thread(target=c.grab, args=(stop,), name=f"dicvd-grab-{c.name}",
+                                         daemon=True)
+    stopped_by = "interrupt"
     trigger_thread = None
-    if config.trigger == "software":
-        trigger_thread = threading.Thread(target=_software_trigger,
-                                          args=(cams, config.frame_rate_hz or 100.0, stop),
-                                          name="dicvd-soft-trigger", daemon=True)
-        trigger_thread.start()
     t_start = time.perf_counter()
-    last_progress = 0.0
     try:
-        while True:
-            if all(c.done.is_set() for c in cams):
-                stopped_by = "error" if any(c.error for c in cams) else "n_frames"
-                break
-            if stop_event is not None and stop_event.is_set():
-                stopped_by = "stop_event"
-                break
-            if seconds is not None and time.perf_counter() - t_start >= seconds:
-                stopped_by = "seconds"
-                break
-            if any(c.error for c in cams):
-                stopped_by = "error"
-                break
-            now = time.perf_counter()
-            if progress and now - last_progress > 0.2:
-                for c in cams:
-                    progress(c.name, c.received, n_frames)
-                last_progress = now
-            time.sleep(0.01)
-    except KeyboardInterrupt:
+        for c in cams:
+            c.write_thread.start()
+            c.grab_thread.start()
+        if not interrupted.is_set():  # a Ctrl-C while opening: stop before arming anything
+            # arm every camera before the first trigger, so a stereo pair sees the same pulses
+            for c in cams:
+                try:
+                    c.cam.start_acquisition()
+                except GLib.Error as e:
+                    raise DicvdError(f"camera {c.device_id!r}: cannot start acquisition ({e.message}); "
+                                     f"tried: {'; '.join(c.tried)}") from None
+            if config.trigger == "software":
+                trigger_thread = threading.Thread(target=_software_trigger,
+                                                  args=(cams, config.frame_rate_hz or 100.0, stop),
+                                                  name="dicvd-soft-trigger", daemon=True)
+                trigger_thread.start()
+            t_start = time.perf_counter()
+            stopped_by = _watch(cams, n_frames, seconds, timeout_s, stop_event, interrupted, progress,
+                                t_start)
+    except KeyboardInterrupt:  # only where ctrl_c_stops could not take SIGINT over
         stopped_by = "interrupt"
     finally:
         stop.set()
-        _shutdown(cams, threads, trigger_thread)
+        problems = _shutdown(cams, trigger_thread)
     duration = time.perf_counter() - t_start
     if progress:
         for c in cams:
             progress(c.name, c.received, n_frames)
-    errors = [f"{c.name}: {type(c.error).__name__}: {c.error}" for c in cams if c.error]
+    errors = [f"{c.name}: {type(c.error).__name__}: {c.error}" for c in cams if c.error] + problems
     n_bytes = sum(c.n_bytes for c in cams)
     summary = AcquisitionSummary(str(frames_path), {c.name: c.summary() for c in cams}, duration,
                                  n_bytes, n_bytes / 1e6 / duration if duration > 0 else 0.0,
                                  stopped_by, "; ".join(errors))
+    if stopped_by == "startup-timeout":
+        raise DicvdError(_startup_failure(cams, config, summary))
     if errors:
         raise DicvdError(f"acquire: stopped on an error ({summary.error}); "
                          f"{summary.frames_stored} frames kept in {frames_path}")
     return summary
+
+
+def _watch(cams, n_frames, seconds, timeout_s, stop_event, interrupted, progress, t_start) -> str:
+    """Wait for a stop condition; returns what stopped the acquisition."""
+    last_progress = 0.0
+    while True:
+        now = time.perf_counter()
+        if interrupted.is_set():
+            return "interrupt"
+        if all(c.done.is_set() for c in cams):
+            return "error" if any(c.error for c in cams) else "n_frames"
+        if stop_event is not None and stop_event.is_set():
+            return "stop_event"
+        if seconds is not None and now - t_start >= seconds:
+            return "seconds"
+        if any(c.error for c in cams):
+            return "error"
+        if timeout_s is not None and now - t_start >= timeout_s and any(c.silent for c in cams):
+            return "startup-timeout"
+        if progress and now - last_progress > 0.2:
+            for c in cams:
+                progress(c.name, c.received, n_frames)
+            last_progress = now
+        interrupted.wait(0.01)  # wakes at once on Ctrl-C
+
+
+def _startup_failure(cams, cfg: CameraConfig, summary: AcquisitionSummary) -> str:
+    """The message of a start-up timeout: which camera, where it was looked for, what arrived."""
+    interfaces = host_interfaces()
+    lines = []
+    for c in (c for c in cams if c.silent):
+        st = summary.cameras[c.name].stream_stats
+        packets = st.get("n_received_packets")
+        what = f"camera {c.device_id!r} ({c.name}) sent no frame within {cfg.startup_timeout_s:g} s"
+        if packets == 0:
+            what += ": not one stream packet arrived"
+        elif packets:
+            what += (f": {packets} stream packets arrived but completed no frame "
+                     f"({st.get('n_ignored_packets', 0)} ignored, {st.get('n_missing_packets', 0)} missing)")
+        tried = list(c.tried)
+        if c.cam.is_gv_device():
+            local = c.cam.get_device().get_interface_address().get_address().to_string()
+            port = c.stream.get_port() if hasattr(c.stream, "get_port") else "?"
+            tried.append(f"stream to {local}:{port} in packets of {c.settings.get('packet_size', '?')} B")
+        trigger = (f"hardware trigger on {cfg.trigger_source} ({cfg.trigger_activation}): the camera "
+                   "waits for a pulse there" if cfg.trigger == "hardware" else f"{cfg.trigger} trigger")
+        lines.append(f"{what}. Tried: {'; '.join(tried)}; {trigger}.")
+    hosts = ", ".join(f"{n} {'/'.join(a)}" for n, a in sorted(interfaces.items()) if a)
+    kept = summary.frames_stored
+    hint = ("check the trigger wiring and that the trigger runs" if cfg.trigger == "hardware" else
+            "check the cable/network (firewall, packet size) and that no other program streams from it")
+    return (" ".join(lines) + (f" Host interfaces: {hosts}." if hosts else "")
+            + f" Acquisition stopped; {hint}, or give a longer start-up timeout (--startup-timeout S)."
+            + (f" {kept} frames of the other cameras are in {summary.frames_path}." if kept else ""))
 
 
 def _software_trigger(cams, rate_hz, stop):
@@ -812,29 +1048,47 @@ def _software_trigger(cams, rate_hz, stop):
             t_next = time.perf_counter()
 
 
-def _shutdown(cams, threads, trigger_thread):
-    """Stop grabbers, stop acquisition, drain what Aravis holds, flush and close the writers."""
-    interrupted = None
-    for attempt in range(3):  # a second Ctrl-C during shutdown must not lose the frames
+def _shutdown(cams, trigger_thread) -> list[str]:
+    """Stop grabbers, stop acquisition, drain what Aravis holds, let the writers flush and close.
+
+    Every wait is bounded: a thread is waited for as long as it makes progress and reported
+    (never waited for for ever) after ``STALL_S`` without any. Returns the problems.
+    """
+    problems: list[str] = []
+    if trigger_thread is not None:
+        _join(trigger_thread, lambda: 0, problems, "the software trigger")
+    for c in cams:
+        if c.grab_thread.ident is not None:
+            _join(c.grab_thread, c.progress, problems, f"{c.name}: the grabber")
+    for c in cams:
         try:
-            if trigger_thread is not None:
-                trigger_thread.join()
-            for th in threads:
-                if th.name.startswith("dicvd-grab"):
-                    th.join()
-            for c in cams:
-                try:
-                    c.cam.stop_acquisition()
-                except Exception:
-                    pass
-                c.drain()
-                c.queue.put(None)
-            for th in threads:
-                th.join()
-            for c in cams:
-                c.writer.close()
-            break
-        except KeyboardInterrupt as e:
-            interrupted = e
-    if interrupted is not None and attempt == 2:
-        raise interrupted
+            c.cam.stop_acquisition()
+        except Exception:  # a camera that is gone: what was received is still written
+            pass
+        if not c.grab_thread.is_alive():  # the stream has one consumer at a time
+            c.drain()
+        c.queue.put(None)
+    for c in cams:
+        if c.write_thread.ident is None:  # never started: nothing queued, close here
+            c.writer.close()
+            c.closed = True
+        else:
+            _join(c.write_thread, c.progress, problems, f"{c.name}: the writer")
+            if not c.closed and not c.error:
+                problems.append(f"{c.name}: the writer did not finish; the last frames may be missing")
+    return problems
+
+
+def _join(thread: threading.Thread, progress: Callable[[], int], problems: list[str], what: str) -> None:
+    """Wait for ``thread`` while ``progress()`` moves; give up after STALL_S without progress."""
+    last, t_last = progress(), time.monotonic()
+    while True:
+        thread.join(timeout=0.2)
+        if not thread.is_alive():
+            return
+        now = progress()
+        if now != last:
+            last, t_last = now, time.monotonic()
+        elif time.monotonic() - t_last > STALL_S:
+            problems.append(f"{what} thread made no progress for {STALL_S:.0f} s and was left behind")
+            return

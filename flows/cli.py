@@ -483,19 +483,23 @@ def sim_cmd(scenario, out_dir, seed, sets):
 @click.option("--trigger", default="free", show_default=True, type=click.Choice(["free", "software", "hardware"]))
 @click.option("--trigger-source", default="Line0", show_default=True, help="Hardware trigger line.")
 @click.option("--compressor", default="none", show_default=True, type=click.Choice(["none", "lz4", "zstd"]))
+@click.option("--startup-timeout", "startup_timeout_s", type=float, default=10.0, show_default=True,
+              metavar="S", help="Stop with a message when a camera sends no frame within S seconds of the "
+              "start (with --trigger hardware: the first pulse must come within it).")
 @click.option("--list", "list_only", is_flag=True, help="List the cameras Aravis finds and exit.")
 @click.pass_obj
 def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, pixel_format, exposure_us,
-                gain_db, fps, trigger, trigger_source, compressor, list_only):
+                gain_db, fps, trigger, trigger_source, compressor, startup_timeout_s, list_only):
     """Record RUN of CAMPAIGN from live cameras into the store (Ctrl-C stops and keeps the frames).
 
     The run then processes like a recorded one: `dicvd run CAMPAIGN RUN`.
     """
-    from dicvd.ingest.aravis import CameraConfig, list_cameras
+    from dicvd.ingest.aravis import CameraConfig, ctrl_c_stops, list_cameras
     from storage.store import check_name
     if list_only:
         for c in list_cameras(fake=True):
             click.echo(f"{c.device_id:<32} {c.vendor} {c.model} serial {c.serial} {c.address} ({c.protocol})")
+        click.echo("open one with: dicvd acquire CAMPAIGN RUN --camera ID")
         return
     if not campaign or not run:
         raise DicvdError("acquire: give CAMPAIGN and RUN (or --list to see the cameras)")
@@ -510,11 +514,13 @@ def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, p
     spec = _live_spec(store, campaign, run, cameras, fps)
     ids = {cam: src["camera"] for cam, src in next(r for r in spec["runs"] if r["name"] == run)["frames"].items()}
     config = CameraConfig(width_px=width, height_px=height, pixel_format=pixel_format, exposure_us=exposure_us,
-                          gain_db=gain_db, frame_rate_hz=fps, trigger=trigger, trigger_source=trigger_source)
-    click.echo(f"acquiring {ids} into {store.run_dir(campaign, run)} ...")
-    summary = record(store, campaign, run, ids, config, n_frames=n_frames, seconds=seconds,
-                     params=AcquireParams(compressor=compressor))
-    store.save_spec(spec)
+                          gain_db=gain_db, frame_rate_hz=fps, trigger=trigger, trigger_source=trigger_source,
+                          startup_timeout_s=startup_timeout_s)
+    with ctrl_c_stops():  # from here to the saved spec, Ctrl-C stops the acquisition, never the bookkeeping
+        click.echo(f"acquiring {ids} into {store.run_dir(campaign, run)} (Ctrl-C stops and keeps the frames) ...")
+        summary = record(store, campaign, run, ids, config, n_frames=n_frames, seconds=seconds,
+                         params=AcquireParams(compressor=compressor))
+        store.save_spec(spec)
     click.echo(summary.report())
     if not summary.ok:
         click.echo("WARNING: frames were lost or incomplete; they are listed in the acquire stage's "
@@ -537,12 +543,14 @@ def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, p
 @click.option("--trigger", default="free", show_default=True, type=click.Choice(["free", "software", "hardware"]))
 @click.option("--method", "methods", multiple=True, type=click.Choice(["planar", "pose"]),
               help="Estimators to run live (default: planar and pose).")
+@click.option("--startup-timeout", "startup_timeout_s", type=float, default=10.0, show_default=True,
+              metavar="S", help="Stop with a message when the camera sends no frame within S seconds.")
 @click.pass_obj
 def live_cmd(obj, campaign, run, camera_id, rig_file, n_frames, seconds, width, height, exposure_us, fps,
-             trigger, methods):
+             trigger, methods, startup_timeout_s):
     """Record RUN from a live camera and print slip angle and speed as the frames arrive."""
     import threading
-    from dicvd.ingest.aravis import CameraConfig
+    from dicvd.ingest.aravis import CameraConfig, ctrl_c_stops
     from dicvd.sideslip.live import LiveSideslip, format_sample
     from storage.store import check_name
     check_name("campaign", campaign)
@@ -568,14 +576,15 @@ def live_cmd(obj, campaign, run, camera_id, rig_file, n_frames, seconds, width, 
                               name="dicvd-live", daemon=True)
     worker.start()
     config = CameraConfig(width_px=width, height_px=height, exposure_us=exposure_us, frame_rate_hz=fps,
-                          trigger=trigger)
-    try:
-        summary = record(store, campaign, run, {"left": camera_id}, config, n_frames=n_frames, seconds=seconds,
-                         progress=False, on_frame=on_frame)
-    finally:
-        stop.set()
-        worker.join(timeout=30)
-    store.save_spec(spec)
+                          trigger=trigger, startup_timeout_s=startup_timeout_s)
+    with ctrl_c_stops():  # a Ctrl-C up to the saved spec stops the acquisition, never the bookkeeping
+        try:
+            summary = record(store, campaign, run, {"left": camera_id}, config, n_frames=n_frames,
+                             seconds=seconds, progress=False, on_frame=on_frame)
+        finally:
+            stop.set()
+            worker.join(timeout=30)
+        store.save_spec(spec)
     click.echo(summary.report())
     click.echo(f"live estimates on {live.n_offered - live.n_skipped} of {live.n_offered} frames "
                f"({live.n_skipped} skipped while the estimators were busy; all frames recorded)")

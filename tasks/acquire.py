@@ -40,9 +40,13 @@ def record(store: Store, campaign: str, run: str, cameras: dict[str, str], confi
            seconds=None, params: AcquireParams = AcquireParams(), progress: bool = True, on_frame=None):
     """Acquire from ``cameras`` ({name: device id}) into the run's ``acquire`` stage.
 
-    Returns the AcquisitionSummary. Ctrl-C stops cleanly and keeps (publishes) what was acquired.
+    Returns the AcquisitionSummary. Ctrl-C at any moment stops cleanly and keeps (publishes) what
+    was acquired: it is a stop request for the whole of the acquisition *and* the publish, which
+    a KeyboardInterrupt would abort, deleting the frames. An acquisition that received no frame
+    (Ctrl-C before the first one) publishes nothing and raises DicvdError: the store is as it was.
     """
-    from dicvd.ingest.aravis import acquire
+    from dicvd.errors import DicvdError
+    from dicvd.ingest.aravis import acquire, ctrl_c_stops
     from storage.fingerprint import hash_json
     from storage.frames import FrameStoreConfig
 
@@ -53,19 +57,24 @@ def record(store: Store, campaign: str, run: str, cameras: dict[str, str], confi
                 "params": dataclasses.asdict(params), "inputs": {}, "settings": settings,
                 "libraries": library_versions()}
     bars = ProgressBars(f"{run}/acquire") if progress else None
-    with store.write_stage(campaign, run, "acquire", manifest) as out:
-        summary = acquire(cameras, out / "frames.zarr", n_frames=n_frames, seconds=seconds, config=config,
-                          progress=bars, store_config=FrameStoreConfig(params.chunk_frames, params.compressor),
-                          on_frame=on_frame)
-        doc = {"report": summary.report(), "ok": summary.ok, "stopped_by": summary.stopped_by,
-               "duration_s": summary.duration_s, "mb_per_s": summary.mb_per_s,
-               "cameras": {name: dataclasses.asdict(c) for name, c in summary.cameras.items()}}
-        (out / "acquisition.json").write_text(json.dumps(doc, indent=1, default=str))
-        (out / "summary.json").write_text(json.dumps(
-            {"frames": {n: c.frames_stored for n, c in summary.cameras.items()},
-             "dropped": {n: len(c.dropped_frame_ids) for n, c in summary.cameras.items()},
-             "incomplete": {n: len(c.incomplete_frame_ids) for n, c in summary.cameras.items()},
-             "stopped_by": summary.stopped_by, "ok": summary.ok}, indent=1))
-    if bars:
-        bars.close()
+    try:
+        with ctrl_c_stops(), store.write_stage(campaign, run, "acquire", manifest) as out:
+            summary = acquire(cameras, out / "frames.zarr", n_frames=n_frames, seconds=seconds, config=config,
+                              progress=bars, on_frame=on_frame,
+                              store_config=FrameStoreConfig(params.chunk_frames, params.compressor))
+            if summary.frames_received == 0:
+                raise DicvdError(f"acquire {campaign}/{run}: no frame received (stopped by "
+                                 f"{summary.stopped_by}); nothing recorded, the store is as it was")
+            doc = {"report": summary.report(), "ok": summary.ok, "stopped_by": summary.stopped_by,
+                   "duration_s": summary.duration_s, "mb_per_s": summary.mb_per_s,
+                   "cameras": {name: dataclasses.asdict(c) for name, c in summary.cameras.items()}}
+            (out / "acquisition.json").write_text(json.dumps(doc, indent=1, default=str))
+            (out / "summary.json").write_text(json.dumps(
+                {"frames": {n: c.frames_stored for n, c in summary.cameras.items()},
+                 "dropped": {n: len(c.dropped_frame_ids) for n, c in summary.cameras.items()},
+                 "incomplete": {n: len(c.incomplete_frame_ids) for n, c in summary.cameras.items()},
+                 "stopped_by": summary.stopped_by, "ok": summary.ok}, indent=1))
+    finally:
+        if bars:
+            bars.close()
     return summary

@@ -598,6 +598,7 @@ class _Camera:
         self.done = threading.Event()
         self.error: BaseException | None = None
         self.closed = False
+        self.armed = False
         ok = Aravis.BufferStatus
         self.ok_status = ok.SUCCESS
         self.status_code = {ok.SUCCESS: STATUS_CODE["ok"], ok.MISSING_PACKETS: STATUS_CODE["incomplete"],
@@ -940,11 +941,13 @@ def _acquire(camera_ids, frames_path, n_frames, seconds, config, stop_event, pro
     try:
         for c in cams:
             c.write_thread.start()
-            c.grab_thread.start()
-        if not interrupted.is_set():  # a Ctrl-C while opening: stop before arming anything
+        if not interrupted.is_set():  # a Ctrl-C while opening: stop before grabbing anything
+            for c in cams:
+                c.grab_thread.start()
             # arm every camera before the first trigger, so a stereo pair sees the same pulses
             for c in cams:
                 try:
+                    c.armed = True
                     c.cam.start_acquisition()
                 except GLib.Error as e:
                     raise DicvdError(f"camera {c.device_id!r}: cannot start acquisition ({e.message}); "
@@ -1065,7 +1068,7 @@ def _shutdown(cams, trigger_thread) -> list[str]:
             c.cam.stop_acquisition()
         except Exception:  # a camera that is gone: what was received is still written
             pass
-        if not c.grab_thread.is_alive():  # the stream has one consumer at a time
+        if c.armed and not c.grab_thread.is_alive():  # the stream has one consumer at a time
             c.drain()
         c.queue.put(None)
     for c in cams:

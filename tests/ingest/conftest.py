@@ -1,10 +1,12 @@
-"""Fixtures of the ingest tests: Aravis' fake GigE Vision camera on 127.0.0.1 as a subprocess."""
+"""Fixtures of the ingest tests: Aravis' fake GigE Vision camera on 127.0.0.1 as a subprocess, and
+busy processes that load every core (the loaded machine live acquisitions must cope with)."""
 from __future__ import annotations
 
 import os
 import shutil
 import signal
 import subprocess
+import sys
 import time
 
 import pytest
@@ -66,3 +68,17 @@ def fake_gv():
             except subprocess.TimeoutExpired:
                 os.kill(p.pid, signal.SIGKILL)
                 p.wait()
+
+
+@pytest.fixture
+def busy_cpus():
+    """Load every core with a busy process for the test's duration; stopped by PID afterwards.
+
+    Yields the number of busy processes.
+    """
+    n = os.cpu_count() or 2
+    procs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+    yield n
+    for p in procs:
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait()

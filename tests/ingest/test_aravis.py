@@ -5,16 +5,41 @@ flagged incomplete) or listed as dropped - no frame disappears silently.
 """
 from __future__ import annotations
 
-import _thread
+import json
+import os
+import signal
+import subprocess
+import sys
 import threading
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dicvd.errors import DicvdError
 from storage.frames import FRAME_STATUS, FrameStore
+from storage.store import Store
 
 VGA = dict(width_px=640, height_px=480)
+REPO = Path(__file__).resolve().parents[2]
+# generous bounds for a process on a loaded 2-core machine: a bound, not a speed requirement
+BOUND_S = 240
+
+
+def _env(**extra):
+    return {**os.environ, "PYTHONPATH": str(REPO), "PYTHONUNBUFFERED": "1", **extra}
+
+
+def _dicvd(*args, store, timeout_s=BOUND_S):
+    """Run the dicvd command as a user does (its own process); fail clearly if it does not end."""
+    cmd = [sys.executable, "-m", "flows.cli", "--store", str(store), *map(str, args)]
+    try:
+        return subprocess.run(cmd, env=_env(), stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                              timeout=timeout_s)
+    except subprocess.TimeoutExpired as e:
+        pytest.fail(f"`dicvd {' '.join(map(str, args))}` did not end within {timeout_s} s (a hang); "
+                    f"output so far: {e.stdout!r} {e.stderr!r}")
 
 
 def _check_accounting(summary, frames_path, camera="left"):
@@ -70,21 +95,146 @@ def test_fake_mono16_region(tmp_path, aravis):
     _check_accounting(s, tmp_path / "f.zarr", "cam")
 
 
-def test_stop_event_and_ctrl_c_keep_everything(tmp_path, aravis):
+def test_stop_event_and_ctrl_c_keep_everything(tmp_path, aravis, busy_cpus):
+    """Under load (every core busy): stop_event, and Ctrl-C (a real SIGINT) at every moment of an
+    acquisition -- importing Aravis, opening the camera, creating the store, before the first
+    frame, mid-stream, twice, during the final flush -- ends within a bound, cleanly, keeping every
+    frame received. The Ctrl-C runs are in their own process, as `dicvd acquire` is, so that a lost
+    Ctrl-C shows as a process that does not end (killed and reported), not a hung test session."""
     from dicvd.ingest.aravis import CameraConfig, acquire
     stop = threading.Event()
-    threading.Timer(0.8, stop.set).start()
-    s = acquire("Fake_1", tmp_path / "a.zarr", config=CameraConfig(**VGA, frame_rate_hz=200.0),
-                stop_event=stop)
-    assert s.stopped_by == "stop_event" and s.frames_received > 10
+    out: dict = {}
+    worker = threading.Thread(target=lambda: out.update(s=acquire(
+        "Fake_1", tmp_path / "a.zarr", config=CameraConfig(**VGA, frame_rate_hz=200.0), stop_event=stop)),
+        daemon=True)
+    worker.start()
+    time.sleep(0.8)
+    stop.set()
+    worker.join(BOUND_S)
+    assert not worker.is_alive(), f"acquire did not stop within {BOUND_S} s of stop_event being set"
+    s = out["s"]
+    assert s.stopped_by == "stop_event" and s.frames_received > 0
     ids, _, _ = _check_accounting(s, tmp_path / "a.zarr")
     assert len(ids) == s.frames_received  # a partial last chunk is flushed too
 
-    threading.Timer(0.8, _thread.interrupt_main).start()  # what Ctrl-C does
-    s = acquire("Fake_1", tmp_path / "b.zarr", config=CameraConfig(**VGA, frame_rate_hz=200.0))
-    assert s.stopped_by == "interrupt" and s.frames_received > 10
-    ids, _, _ = _check_accounting(s, tmp_path / "b.zarr")
-    assert len(ids) == s.frames_received
+    # one process for all moments (start-up costs seconds on a loaded machine); the first is the
+    # first `import gi` of the process, where a KeyboardInterrupt used to be swallowed
+    try:
+        r = subprocess.run([sys.executable, "-c", CTRL_C_CHILD, str(tmp_path), *CTRL_C_MOMENTS], env=_env(),
+                           capture_output=True, text=True, timeout=BOUND_S)
+    except subprocess.TimeoutExpired as e:
+        text = e.stdout.decode() if isinstance(e.stdout, bytes) else (e.stdout or "")
+        done = [json.loads(ln)["moment"] for ln in text.splitlines() if ln.startswith("{")]
+        lost = CTRL_C_MOMENTS[len(done)]
+        pytest.fail(f"Ctrl-C at {lost!r}: the acquisition did not end within {BOUND_S} s (the Ctrl-C was "
+                    f"lost); moments that ended: {done}; stderr: {e.stderr!r}")
+    assert r.returncode == 0 and "Traceback" not in r.stderr, (r.stdout, r.stderr)
+    results = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("{")]
+    assert [g["moment"] for g in results] == list(CTRL_C_MOMENTS), r.stdout
+    for got in results:
+        moment = got["moment"]
+        fs = FrameStore(tmp_path / f"{moment}.zarr")
+        meta = fs.meta("left")
+        real = meta["frame_id"][meta["status"] != 4]
+        assert fs.n_frames("left") == got["stored"] + got["placeholders"], got
+        assert len(real) == got["stored"] == got["received"], got  # all received, all kept
+        assert np.all(np.diff(meta["frame_id"]) == 1), got
+        if moment == "final-flush":  # the stop had come (40 frames); the Ctrl-C changes nothing
+            assert got["stopped_by"] == "n_frames" and got["received"] == 40, got
+        else:
+            assert got["stopped_by"] == "interrupt", got
+        if moment in ("importing-aravis", "opening-camera", "creating-store"):
+            assert got["received"] == 0, got  # stopped before the camera was armed
+        if moment in ("mid-stream", "twice"):
+            assert got["received"] >= 40, got
+
+
+CTRL_C_MOMENTS = ("importing-aravis", "opening-camera", "creating-store", "before-first-frame",
+                  "mid-stream", "twice", "final-flush")
+# Child process of the Ctrl-C test: sends itself SIGINT (what the terminal does on Ctrl-C) at the
+# named moment and prints the summary. Hooks wrap the real functions; nothing is faked.
+CTRL_C_CHILD = r"""
+import json, os, signal, sys
+import dicvd.ingest.aravis as arv
+from storage.frames import FrameWriter
+
+out_dir, moments = sys.argv[1], sys.argv[2:]
+real = {"_aravis": arv._aravis, "open_camera": arv.open_camera, "FrameWriter": arv.FrameWriter,
+        "grab": arv._Camera.grab}
+
+
+def ctrl_c():
+    os.kill(os.getpid(), signal.SIGINT)
+
+
+def before(fn):
+    def hooked(*a, **k):
+        ctrl_c()
+        return fn(*a, **k)
+    return hooked
+
+
+class CloseWriter(FrameWriter):
+    close = before(FrameWriter.close)
+
+
+for moment in moments:
+    n_frames, on_frame, seen = None, None, []
+    arv._aravis, arv.open_camera, arv.FrameWriter = real["_aravis"], real["open_camera"], real["FrameWriter"]
+    arv._Camera.grab = real["grab"]
+    if moment == "importing-aravis":          # the first `import gi` of the process is in here
+        arv._aravis = before(arv._aravis)
+    elif moment == "opening-camera":
+        arv.open_camera = before(arv.open_camera)
+    elif moment == "creating-store":
+        class Writer(FrameWriter):
+            __init__ = before(FrameWriter.__init__)
+        arv.FrameWriter = Writer
+    elif moment == "before-first-frame":      # sent from the grabber thread, before it pops a buffer
+        arv._Camera.grab = before(arv._Camera.grab)
+    elif moment in ("mid-stream", "twice"):   # sent from the grabber thread at the 40th frame
+        def on_frame(camera, image, frame_id, t_ns):
+            seen.append(frame_id)
+            if len(seen) == 40:
+                ctrl_c()
+        if moment == "twice":                 # and once more during the final flush
+            arv.FrameWriter = CloseWriter
+    elif moment == "final-flush":             # the writer thread closing the store
+        n_frames = 40
+        arv.FrameWriter = CloseWriter
+    s = arv.acquire("Fake_1", os.path.join(out_dir, moment + ".zarr"), n_frames=n_frames, on_frame=on_frame,
+                    config=arv.CameraConfig(width_px=320, height_px=240, frame_rate_hz=200.0))
+    c = s.cameras["left"]
+    print(json.dumps({"moment": moment, "stopped_by": s.stopped_by, "received": c.frames_received,
+                      "stored": c.frames_stored, "placeholders": c.n_placeholders}), flush=True)
+"""
+
+
+def test_ctrl_c_through_the_cli_during_start_up(tmp_path, aravis, busy_cpus):
+    """`dicvd acquire` with Ctrl-C as soon as it says it is acquiring (the cameras are still being
+    opened): it ends within a bound without a traceback, and the store holds a complete acquire
+    stage or, if no frame had come yet, nothing."""
+    store = tmp_path / "store"
+    cmd = [sys.executable, "-m", "flows.cli", "--store", str(store), "acquire", "lab", "run01", "--camera",
+           "Fake_1", "--seconds", "600", "--width", "160", "--height", "120", "--fps", "100"]
+    p = subprocess.Popen(cmd, env=_env(), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        first = p.stdout.readline()
+        assert first.startswith("acquiring"), first
+        os.kill(p.pid, signal.SIGINT)
+        out, err = p.communicate(timeout=BOUND_S)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        out, err = p.communicate()
+        pytest.fail(f"dicvd acquire did not end within {BOUND_S} s of Ctrl-C (lost); {out!r} {err!r}")
+    assert "Traceback" not in err, err
+    manifest = Store(store).manifest("lab", "run01", "acquire", missing_ok=True)
+    if p.returncode == 0:   # frames had come: they are kept and published
+        assert "stopped by interrupt" in out and manifest["status"] == "complete", (out, err)
+    else:                   # none yet: said so, nothing published
+        assert p.returncode == 2 and "no frame received (stopped by interrupt)" in err, (out, err)
+        assert manifest is None
 
 
 def test_software_trigger_stereo_pair(tmp_path, aravis):
@@ -140,6 +290,63 @@ def test_gige_packet_loss_is_reported(tmp_path, fake_gv):
     assert set(c.incomplete_frame_ids) <= flagged
     assert {FRAME_STATUS[int(v)] for v in status[status != 0]} <= {"incomplete", "timeout", "missing",
                                                                  "size-mismatch"}
+
+
+def test_gige_opened_by_the_id_acquire_list_prints(tmp_path, fake_gv):
+    """As a user does: `dicvd acquire --list`, then `--camera` with the id it printed. The fake
+    camera on 127.0.0.1 answers discovery on loopback *and* on eth0; Aravis' open-by-id kept the
+    eth0 answer, the stream went to eth0's address, and the acquisition hung with no frame."""
+    fake_gv("DICVD-ID")
+    store = tmp_path / "store"
+    r = _dicvd("acquire", "--list", store=store)
+    assert r.returncode == 0, r.stderr
+    line = next(ln for ln in r.stdout.splitlines() if "serial DICVD-ID" in ln)
+    device_id = line.split()[0]
+    assert device_id == "Aravis-Fake-DICVD-ID" and "127.0.0.1 (GigEVision)" in line
+    r = _dicvd("acquire", "gv", "run01", "--camera", device_id, "--frames", "30", "--width", "160",
+               "--height", "120", "--fps", "100", store=store)
+    assert r.returncode == 0, (r.stdout, r.stderr)
+    assert "30 received, 30 stored, 0 dropped, 0 incomplete" in r.stdout, r.stdout
+    acq = Store(store).stage_dir("gv", "run01", "acquire")
+    fs = FrameStore(acq / "frames.zarr")
+    assert fs.array("left").shape == (30, 120, 160)
+    assert np.all(np.diff(fs.meta("left")["frame_id"]) == 1)
+    doc = json.loads((acq / "acquisition.json").read_text())
+    assert doc["cameras"]["left"]["settings"]["serial"] == "DICVD-ID"
+
+
+def test_gige_silent_camera_and_unknown_id_end_with_a_message(tmp_path, fake_gv):
+    """A camera that sends no frame (the fake GigE camera waits for a hardware trigger that never
+    comes) ends at the start-up timeout with a message naming it, its address, the host
+    interface and what the stream received; an id nobody answers to ends with what was tried.
+    Neither publishes anything."""
+    fake_gv("DICVD-MUTE")
+    store = tmp_path / "store"
+    r = _dicvd("acquire", "gv", "run01", "--camera", "Aravis-Fake-DICVD-MUTE", "--frames", "5", "--width", "160",
+               "--height", "120", "--trigger", "hardware", "--startup-timeout", "3", store=store)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    for part in ("camera 'Aravis-Fake-DICVD-MUTE' (left) sent no frame within 3 s",
+                 "not one stream packet arrived", "at 127.0.0.1 through host interface 127.0.0.1",
+                 "hardware trigger on Line0", "--startup-timeout"):
+        assert part in r.stderr, (part, r.stderr)
+    r = _dicvd("acquire", "gv", "run02", "--camera", "Aravis-Fake-NOSUCH", "--frames", "5", store=store)
+    assert r.returncode == 2, (r.stdout, r.stderr)
+    for part in ("camera 'Aravis-Fake-NOSUCH': cannot open it", "tried: discovery on all interfaces found",
+                 "'Aravis-Fake-DICVD-MUTE'", "cameras found"):
+        assert part in r.stderr, (part, r.stderr)
+    for run in ("run01", "run02"):
+        assert Store(store).manifest("gv", run, "acquire", missing_ok=True) is None
+
+
+def test_startup_timeout_in_the_library(tmp_path, fake_gv):
+    """acquire() by id with a camera that sends nothing: DicvdError after a clean stop."""
+    from dicvd.ingest.aravis import CameraConfig, acquire
+    fake_gv("DICVD-LIB")
+    with pytest.raises(DicvdError, match=r"'Aravis-Fake-DICVD-LIB' \(left\) sent no frame within 2 s"):
+        acquire("Aravis-Fake-DICVD-LIB", tmp_path / "f.zarr", n_frames=5,
+                config=CameraConfig(width_px=160, height_px=120, trigger="hardware", startup_timeout_s=2.0))
+    with pytest.raises(DicvdError, match=r"startup_timeout_s=0"):
+        acquire("Fake_1", tmp_path / "g.zarr", n_frames=5, config=CameraConfig(startup_timeout_s=0))
 
 
 def test_bad_camera_and_settings_write_nothing(tmp_path, aravis):

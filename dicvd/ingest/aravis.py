@@ -317,8 +317,7 @@ def _open_device(Aravis, device_id: str, tried: list[str]):
             return Aravis.Camera.new(device_id)
         except GLib.Error as e:
             tried.append(f"Fake interface: {e.message}")
-            raise _not_found(device_id, tried, []) from None
-    found: list[CameraInfo] = []
+            raise _not_found(device_id, tried) from None
     if _is_ipv4(device_id):
         return _open_gv(Aravis, device_id, tried)
     found = list_cameras()
@@ -327,7 +326,7 @@ def _open_device(Aravis, device_id: str, tried: list[str]):
         c = match[0]
         tried.append(f"discovery found {c.device_id!r} ({c.protocol}) at {c.address or '-'}")
         if c.protocol == "GigEVision" and c.address:
-            return _open_gv(Aravis, c.address, tried)
+            return _open_gv(Aravis, c.address, tried, device_id)
     else:
         tried.append(f"discovery on all interfaces found {[c.device_id for c in found]}")
     try:  # USB3 Vision, or an id only Aravis knows (a GigE user-defined name)
@@ -343,19 +342,21 @@ def _open_device(Aravis, device_id: str, tried: list[str]):
         if chosen != route_source(address):
             tried.append(f"Aravis chose host interface {chosen}, not the route to {address}: reopened")
             del cam, dev
-            return _open_gv(Aravis, address, tried)
+            return _open_gv(Aravis, address, tried, device_id)
     return cam
 
 
-def _open_gv(Aravis, address: str, tried: list[str]):
-    """Open the GigE Vision camera at ``address`` through the host interface routed to it."""
+def _open_gv(Aravis, address: str, tried: list[str], name: str | None = None):
+    """Open the GigE Vision camera at ``address`` (``name`` in messages) through the host
+    interface routed to it."""
+    name = name or address
     from gi.repository import Gio, GLib
     interfaces = host_interfaces()
     try:
         local = route_source(address)
     except OSError as e:
         tried.append(f"no route to {address} ({e.strerror})")
-        raise _not_found(address, tried, []) from None
+        raise _not_found(name, tried) from None
     tried.append(f"GigE Vision at {address} through host interface {local} "
                  f"({_interface_name(local, interfaces)}, the kernel's route to it)")
     try:
@@ -364,11 +365,11 @@ def _open_gv(Aravis, address: str, tried: list[str]):
         return Aravis.Camera.new_with_device(dev)
     except GLib.Error as e:
         tried.append(f"{address}: {e.message}")
-        raise _not_found(address, tried, None) from None
+        raise _not_found(name, tried) from None
 
 
-def _not_found(device_id, tried, found) -> DicvdError:
-    if found is None or not found:
+def _not_found(device_id, tried, found=None) -> DicvdError:
+    if not found:
         try:
             found = list_cameras()
         except Exception:  # the message matters more than the listing

@@ -129,6 +129,9 @@ def check_artifact(stage_dir: Path, manifest: dict, full: bool = False, memo: di
         except FileNotFoundError:
             chk.damage.append(Damage(rel, "missing", frames_of(stage_dir, rel)))
             continue
+        except OSError as e:
+            chk.damage.append(Damage(rel, f"unreadable ({e.strerror})", frames_of(stage_dir, rel)))
+            continue
         chk.files += 1
         chk.bytes += st.st_size
         if st.st_size != size:
@@ -136,7 +139,12 @@ def check_artifact(stage_dir: Path, manifest: dict, full: bool = False, memo: di
             continue
         if full or st.st_mtime_ns != mtime_ns:
             chk.digested_bytes += st.st_size
-            if _digest(p, st, memo) != crc:
+            try:
+                same = _digest(p, st, memo) == crc
+            except OSError as e:     # a bad block reads as EIO: damage, not a traceback
+                chk.damage.append(Damage(rel, f"unreadable ({e.strerror})", frames_of(stage_dir, rel)))
+                continue
+            if not same:
                 chk.damage.append(Damage(rel, "content differs from its recorded digest",
                                          frames_of(stage_dir, rel)))
     for rel in set(tree_files(stage_dir)) - set(contents) - {MANIFEST}:

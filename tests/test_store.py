@@ -205,7 +205,18 @@ def test_manifest_records_every_file_with_size_time_and_crc32c(tmp_path):
     assert store.check_stage("c", "r", "ingest", full=True).ok
 
 
-def test_check_names_missing_resized_rewritten_and_extra_files_with_their_frames(tmp_path):
+def _eio_for(suffix):
+    import errno
+    from storage.integrity import file_crc32c as real
+
+    def crc(path):
+        if str(path).endswith(suffix):
+            raise OSError(errno.EIO, os.strerror(errno.EIO), str(path))
+        return real(path)
+    return crc
+
+
+def test_check_names_missing_resized_rewritten_and_extra_files_with_their_frames(tmp_path, monkeypatch):
     store = Store(tmp_path / "st")
     d = _frames_stage(store)     # 40 frames in 16-frame chunks: 0-15, 16-31, 32-39
     (d / "frames.zarr/left/c/2/0/0").unlink()
@@ -224,7 +235,11 @@ def test_check_names_missing_resized_rewritten_and_extra_files_with_their_frames
     assert cheap["daq.parquet"].problem.startswith("100 bytes,") and cheap["daq.parquet"].frames is None
     assert "unexpected file" in cheap["frames.zarr/left/c/5/0"].problem
     assert "frames.zarr/left_meta/frame_id/c/0" not in cheap     # only a full check reads it
+    # a bad block: the read fails with EIO
+    monkeypatch.setattr("storage.integrity.file_crc32c", _eio_for("left/c/1/0/0"))
     full = {x.path: x for x in store.check_stage("c", "r", "ingest", full=True).damage}
+    assert full["frames.zarr/left/c/1/0/0"].problem == "unreadable (Input/output error)"
+    assert full["frames.zarr/left/c/1/0/0"].frames == "camera left, frames 16-31"
     assert full["frames.zarr/left_meta/frame_id/c/0"].problem == "content differs from its recorded digest"
     assert full["frames.zarr/left_meta/frame_id/c/0"].frames == "frame metadata frame_id of camera left, frames 0-39"
 

@@ -47,6 +47,7 @@ def _frame_sizes(run: dict) -> dict | None:
     """``{"frame": (bytes, what)}`` of the run's largest frame, from one header per camera, for the
     memory estimate of ``chunk_frames`` before any work; None when a source cannot be read here
     (the stage itself then names the bad file)."""
+    import fnmatch
     import os
     from dicvd.errors import DicvdError
     from dicvd.ingest.images import IMAGE_SUFFIXES, read_header
@@ -56,7 +57,8 @@ def _frame_sizes(run: dict) -> dict | None:
             if "images" in src:
                 with os.scandir(src["images"]) as it:   # any image: a camera's frames share one size
                     first = next((e.path for e in it if e.is_file() and not e.name.startswith(".")
-                                  and Path(e.name).suffix.lower() in IMAGE_SUFFIXES), None)
+                                  and Path(e.name).suffix.lower() in IMAGE_SUFFIXES
+                                  and fnmatch.fnmatchcase(e.name, src.get("pattern", "*"))), None)
                 if first is None:
                     continue
                 h = read_header(first)
@@ -135,6 +137,9 @@ def ingest(ctx) -> dict:
         infos = {cam: probe_source(src, what=f"{ctx.run}.frames.{cam}") for cam, src in run["frames"].items()}
         metas = {cam: i.meta() for cam, i in infos.items() if i.meta() is not None}
         n_by_cam = {cam: i.n_frames for cam, i in infos.items()}
+    if not live and "left" in metas and "right" in metas:   # (acquire checks its own pairs)
+        from dicvd.ingest.daq import check_stereo_pair
+        check_stereo_pair(metas["left"], metas["right"], what=f"{ctx.run}.frames")
     sync, t_daq = None, None
     if daq is not None and daq.trigger is not None:
         cam0 = next(iter(n_by_cam))

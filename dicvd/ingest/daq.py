@@ -1195,6 +1195,49 @@ def _residual(c, e, edge_of, rate=1.0, groups=None):
     return float(np.sqrt(np.mean((y - A @ coef) ** 2)))
 
 
+def check_stereo_pair(left: Mapping, right: Mapping, what: str = "frames") -> None:
+    """Refuse a stereo pair whose cameras did not record the same triggers.
+
+    Both cameras' frame ids must advance in the same steps (a frame one camera dropped and the
+    other kept shifts every later pair by one), and, where both have camera timestamps, the
+    cameras' frame intervals must agree to a quarter of the median interval.
+
+    Raises
+    ------
+    DicvdError naming the first frame where the pair disagrees.
+
+    Examples
+    --------
+    >>> check_stereo_pair({"frame_id": [1, 2, 3]}, {"frame_id": [7, 8, 10]})
+    Traceback (most recent call last):
+    ...
+    dicvd.errors.DicvdError: frames: the left and right cameras' frame ids step differently at frame 2 (left +1, right +2): one camera dropped a frame the other kept, so every later pair is one trigger apart; remove the unpaired frame
+    """
+    steps = [np.diff(unwrap_frame_ids(m["frame_id"])) if m.get("frame_id") is not None else None
+             for m in (left, right)]
+    if steps[0] is not None and steps[1] is not None and len(steps[0]) == len(steps[1]):
+        bad = np.flatnonzero(steps[0] != steps[1])
+        if len(bad):
+            k = int(bad[0])
+            raise DicvdError(f"{what}: the left and right cameras' frame ids step differently at frame {k + 1} "
+                             f"(left +{steps[0][k]}, right +{steps[1][k]}): one camera dropped a frame the "
+                             "other kept, so every later pair is one trigger apart; remove the unpaired frame")
+    t = [np.asarray(m.get("t_device_ns"), np.float64) if m.get("t_device_ns") is not None else None
+         for m in (left, right)]
+    if t[0] is None or t[1] is None or len(t[0]) != len(t[1]) or not (np.all(t[0] > 0) and np.all(t[1] > 0)):
+        return
+    dl, dr = np.diff(t[0]), np.diff(t[1])
+    if len(dl) == 0:
+        return
+    tol = 0.25 * float(np.median(dl))
+    bad = np.flatnonzero(np.abs(dl - dr) > tol)
+    if len(bad):
+        k = int(bad[0])
+        raise DicvdError(f"{what}: the left and right cameras' timestamps disagree at frame {k + 1} (intervals "
+                         f"{dl[k] * 1e-6:.3f} ms and {dr[k] * 1e-6:.3f} ms): the pair did not record the same "
+                         "triggers from there on; remove the unpaired frame")
+
+
 def sync_frames(daq: DaqLog, meta: Mapping | None = None, n_frames: int | None = None,
                 fps: float | None = None, params: MatchParams = MatchParams()) -> FrameSync:
     """Match a run's frames to its DAQ trigger edges.

@@ -139,3 +139,19 @@ def test_scenario_burst_and_clock_options_checked(over, key):
     from dicvd.sim.scenarios import scenario_params
     with pytest.raises(DicvdError, match=f"scenario parameter {key}"):
         scenario_params("sideslip_flat", over)
+
+
+def test_stereo_pair_that_recorded_other_triggers_refused():
+    """A stereo pair of image folders whose right camera dropped frame 30 (and kept one more at the
+    end, so the counts agree): every later pair would be one trigger apart."""
+    from dicvd.errors import DicvdError
+    from dicvd.ingest.daq import check_stereo_pair
+    ft = daqlog.frame_times_s(61, FPS, RATE, t0_s=0.02)
+    fid, t_ns = daqlog.camera_clock(ft, FPS, offset_s=5.0)
+    left = {"frame_id": fid[:60], "t_device_ns": t_ns[:60]}
+    right = {"frame_id": np.delete(fid, 30), "t_device_ns": np.delete(t_ns, 30)}
+    check_stereo_pair(left, dict(left))
+    with pytest.raises(DicvdError, match="frame ids step differently at frame 30"):
+        check_stereo_pair(left, right, what="run01.frames")
+    with pytest.raises(DicvdError, match="timestamps disagree at frame 30"):
+        check_stereo_pair({"t_device_ns": left["t_device_ns"]}, {"t_device_ns": right["t_device_ns"]})

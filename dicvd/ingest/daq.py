@@ -892,6 +892,17 @@ def match_frames(edges_s, n_frames: int | None = None, frame_id=None, t_device_n
             warnings.append("the camera clock does not place the frames (no camera timestamps showing "
                             "the gaps between bursts), so frames and edges were paired in order: the "
                             "DAQ holds exactly one edge per frame, evenly spaced within each burst")
+    if not sub["trusted"] and len(e) > 1:
+        # say the cause first: bursts in the log that the camera clock does not show
+        d = np.diff(e)
+        n_log = 1 + int(np.sum(d > params.burst_gap_periods * np.median(d)))
+        n_cam = len(_bursts(c, params.burst_gap_periods * sub["period"]))
+        if n_log > n_cam:
+            why = (f"holds {len(e)} edges for {len(keep)} frames" if len(e) != len(keep) else
+                   "its edges are not evenly spaced within the bursts (a missing and an extra pulse?)")
+            warnings.append(f"the DAQ log shows {n_log} bursts of trigger edges that the camera clock "
+                            f"({method}) does not show, and {why}: neither the clock nor pairing in "
+                            "order places the frames")
     warnings += sub["warnings"]
 
     # back to every frame: duplicates share their twin's edge and time
@@ -920,7 +931,8 @@ def match_frames(edges_s, n_frames: int | None = None, frame_id=None, t_device_n
         offset, drift = _clock_fit(t_dev[keep], e, sub["edge_of"])
     if missing:
         warnings.append(f"{len(missing)} frames have no trigger pulse in the DAQ log (frames "
-                        f"{_short(missing)}); their times are interpolated on the camera clock")
+                        f"{_short(missing)})" + ("; their times are interpolated on the camera clock"
+                                                 if not untrusted else ""))
     if sub["dropped"]:
         warnings.append(f"{len(sub['dropped'])} frames were dropped by the camera (frame-id gaps whose "
                         "trigger edges are in the log)")

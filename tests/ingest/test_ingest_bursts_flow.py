@@ -145,6 +145,7 @@ def test_sync_not_trustworthy_refuses_the_run(prefect, tmp_path):
     out = " ".join(r.output.split())
     assert "lost: the frames cannot be matched to the trigger edges of" in out and "daq.csv" in out
     assert "NOT TRUSTWORTHY" in out and "frames.<camera>.timestamps" in out
+    assert "the DAQ log shows 4 bursts of trigger edges that the camera clock" in out
     assert "dup: the frames cannot be matched" in out and "frames [21] repeat the frame id and camera timestamp" in out
     assert f"remove the duplicated frames ({rows.loc[21, 'file']})" in out
     for run in ("lost", "dup"):

@@ -90,6 +90,7 @@ def test_bursts_the_log_cannot_place_are_not_trusted(tmp_path, case):
     assert not sync.trustworthy and not sync.ok
     assert len(sync.untrusted_frames) >= 15
     assert "NOT TRUSTWORTHY" in sync.report()
+    assert sync.warnings[0].startswith("the DAQ log shows 5 bursts of trigger edges that the camera clock")
 
 
 def test_continuous_run_with_drift_dropped_frame_and_id_glitch(tmp_path):

@@ -50,10 +50,21 @@ def _quiet_prefect_console() -> None:
 
 
 def _announce_prefect() -> None:
+    """Quiet Prefect's console and, in local mode, start this command's temporary Prefect server,
+    saying when it starts and when it is up (it takes 8-25 s). The server ends with the command,
+    however the command ends (tasks.prefect_env)."""
     _quiet_prefect_console()
-    if not os.environ.get("PREFECT_API_URL"):
-        click.echo("starting Prefect in local mode (a temporary server: 8-25 s; export PREFECT_API_URL "
-                   "to use a running one)", err=True)
+    from prefect.settings import PREFECT_API_URL
+    if PREFECT_API_URL.value():
+        return
+    from tasks.prefect_env import start_local_server
+    click.echo("starting Prefect's local server (temporary, 8-25 s; export PREFECT_API_URL "
+               "to use a running one) ...", err=True)
+    t0 = time.perf_counter()
+    server = start_local_server()
+    if server is not None:
+        click.echo(f"Prefect's local server is up on {server.address} ({time.perf_counter() - t0:.1f} s)",
+                   err=True)
 
 
 def _fmt_bytes(n: int) -> str:

@@ -39,6 +39,7 @@ from dicvd.errors import DicvdError
 from dicvd.params import ParamError, check_memory
 from storage.fingerprint import canonical, hash_json, stage_fingerprint, stat_fingerprint
 from storage.store import Store, recompute_command
+from tasks.prefect_env import note_task_run
 
 LIBRARIES = ("dicvd", "numpy", "opencv-python-headless", "open3d", "zarr", "pyarrow", "pandas",
              "prefect", "scipy")
@@ -474,6 +475,7 @@ class StageRunner:
                   run=self.run, params=dataclasses.asdict(params), inputs=inputs, spec=self.spec,
                   fingerprint=fp, source_fp=source_fp, return_state=True)
         self.states[name] = state.name
+        note_task_run(state)   # the local Prefect server is stopped only once it has recorded it
         if progress_enabled():
             took = "" if state.name == "Cached" else f" in {time.perf_counter() - t0:.1f} s"
             print(f"  {self.run:<14} {name:<11} {state.name}{took}", file=sys.stderr, flush=True)

@@ -1,6 +1,7 @@
 """Self-contained HTML reports: headings, key/value tables, data tables and matplotlib figures.
 
-Figures are embedded as base64 PNG so a report is one file that can be mailed or archived.
+Figures are embedded as base64 PNG so a report is one file that can be mailed or archived. The
+same sections also render as Markdown (:func:`markdown_report`, for the Prefect UI's artifacts).
 
 Examples
 --------
@@ -66,6 +67,53 @@ def html_report(title: str, sections: list[Section], subtitle: str = "") -> str:
             out.append(f"<img src='data:image/png;base64,{base64.b64encode(png).decode()}'>")
     out.append("</body></html>")
     return "\n".join(out)
+
+
+def _md_cell(v) -> str:
+    if isinstance(v, float):
+        v = f"{v:.6g}"
+    # a cell is one line; '|' would end it
+    return str(v).replace("\\", "\\\\").replace("|", "\\|").replace("\n", " ")
+
+
+def _md_table(header: list, rows: list[list]) -> list[str]:
+    return (["| " + " | ".join(_md_cell(h) for h in header) + " |", "|" + "---|" * len(header)]
+            + ["| " + " | ".join(_md_cell(v) for v in row) + " |" for row in rows])
+
+
+def markdown_report(title: str, sections: list[Section], links: dict | None = None,
+                    max_rows: int = 50) -> str:
+    """The sections as Markdown: text, key/value tables and data tables (figures are in the HTML report).
+
+    ``links`` maps a label to a URL (``[label](url)`` lines under the title). Written by hand
+    because pandas' ``to_markdown`` needs the optional ``tabulate`` package.
+
+    Examples
+    --------
+    >>> md = markdown_report("run01", [Section("Side-slip", tables=[pd.DataFrame({"n": [3]})])])
+    >>> md.splitlines()[-3:]
+    ['| n |', '|---|', '| 3 |']
+    """
+    out = [f"# {title}"]
+    for label, url in (links or {}).items():
+        out += ["", f"[{label}]({url})"]
+    for s in sections:
+        out += ["", f"## {s.heading}"]
+        if s.text:
+            out += ["", s.text]
+        if s.items:
+            out += [""] + _md_table(["key", "value"], [[k, v] for k, v in s.items.items()])
+        for df in s.tables:
+            df = pd.DataFrame(df)
+            index = df.index.name is not None or not isinstance(df.index, pd.RangeIndex)
+            if index:
+                df = df.reset_index()
+            out += [""] + _md_table(list(df.columns), df.head(max_rows).values.tolist())
+            if len(df) > max_rows:
+                out += ["", f"({len(df) - max_rows} more rows in the HTML report)"]
+        if s.figures:
+            out += ["", f"({len(s.figures)} figure(s) in the HTML report)"]
+    return "\n".join(out) + "\n"
 
 
 def frame_timing_figure(t_s_by_camera: dict, title: str = "frame intervals"):

@@ -15,6 +15,7 @@ from prefect import flow
 from dicvd.errors import DicvdError
 from flows.run import rig_runner, run_flow
 from storage.store import Store
+from tasks.prefect_env import spec_flow_run_name
 
 #: stages that read the run's recorded inputs: a failure there means the spec's inputs were refused
 INPUT_STAGES = ("acquire", "ingest")
@@ -40,7 +41,7 @@ def _failure(run: str, exc: BaseException) -> dict:
     return {"run": run, "stage": getattr(exc, "dicvd_stage", None), "message": msg}
 
 
-@flow(name="dicvd-campaign", log_prints=False)
+@flow(name="dicvd-campaign", log_prints=False, flow_run_name="{spec[campaign]}")
 def campaign_flow(store_root: str, spec: dict, sets: dict | None = None,
                   force: list[str] | None = None, runs: list[str] | None = None) -> dict:
     """Process the runs of a validated campaign spec; returns {run: {stage: state}}.
@@ -102,7 +103,7 @@ def store_accepted_spec(store: Store, spec: dict, failures: list[dict] = ()) -> 
     return True
 
 
-@flow(name="dicvd-campaign-spec", log_prints=False)
+@flow(name="dicvd-campaign-spec", log_prints=False, flow_run_name=spec_flow_run_name)
 def campaign_from_spec(spec_path: str, store_root: str | None = None, sets: dict | None = None,
                        force: list[str] | None = None, runs: list[str] | None = None) -> dict:
     """Deployment entry point: validate the spec file, process it, keep its accepted part with the campaign."""

@@ -38,7 +38,7 @@ def rig_runner(store: Store, spec: dict, sets, force, start_at, rerun) -> StageR
                        force, start_at, rerun)
 
 
-@flow(name="dicvd-run", log_prints=False)
+@flow(name="dicvd-run", log_prints=False, flow_run_name="{spec[campaign]}/{run}")
 def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
              force: list[str] | None = None, start_at: str | None = None,
              calibration: dict | None = None, rerun: list[str] | None = None) -> dict:
@@ -72,7 +72,7 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
     return {**states, **runner.states}
 
 
-@flow(name="dicvd-run-stored", log_prints=False)
+@flow(name="dicvd-run-stored", log_prints=False, flow_run_name="{campaign}/{run}")
 def run_stored(campaign: str, run: str, store_root: str | None = None, sets: dict | None = None,
                force: list[str] | None = None, start_at: str | None = None) -> dict:
     """Deployment entry point: one run of a campaign whose spec is already in the store."""

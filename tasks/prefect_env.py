@@ -40,6 +40,19 @@ def configure_prefect(store_root: Path) -> dict[str, str]:
     return applied
 
 
+def spec_flow_run_name() -> str:
+    """Flow run name of the spec-file deployment: the campaign the spec names (its file name if the
+    spec cannot be read; the flow itself then refuses it with the reason)."""
+    from prefect.runtime import flow_run
+    spec_path = Path(str(flow_run.parameters.get("spec_path", "campaign")))
+    try:
+        import yaml
+        name = yaml.safe_load(spec_path.read_text()).get("campaign")
+    except Exception:   # noqa: BLE001 - naming must not fail a run; validation reports the problem
+        name = None
+    return f"{name}" if isinstance(name, str) and name else spec_path.name
+
+
 # --- the local (temporary) Prefect server of a dicvd command ---------------------------------------
 #
 # Prefect's local mode starts `uvicorn prefect.server.api.server:create_app` as a child process
@@ -133,12 +146,16 @@ def local_server_class():
         def stop(self) -> None:
             proc = self.server_process
             if proc is not None and proc.poll() is None:
-                _drain_clients()
-                missing = _wait_recorded(self.api_url, dict(_task_runs), RECORD_TIMEOUT_S,
-                                         alive=lambda: proc.poll() is None)
-                if missing:
-                    _say(f"Prefect's local server had not recorded {missing} task run(s) after "
-                         f"{RECORD_TIMEOUT_S:.0f} s; stopping it (the store is complete, Prefect's history is not)")
+                try:
+                    _drain_clients()
+                    missing = _wait_recorded(self.api_url, dict(_task_runs), RECORD_TIMEOUT_S,
+                                             alive=lambda: proc.poll() is None)
+                    if missing:
+                        _say(f"Prefect's local server had not recorded {missing} task run(s) after "
+                             f"{RECORD_TIMEOUT_S:.0f} s; stopping it (the store is complete, Prefect's "
+                             "history is not)")
+                except KeyboardInterrupt:   # a second Ctrl-C: stop now
+                    pass
                 _end(proc, STOP_GRACE_S)
             self.server_process = None
             type(self)._instances.pop(getattr(self, "_instance_key", None), None)
@@ -165,7 +182,20 @@ def start_local_server(timeout_s: float | None = None):
         return existing if isinstance(existing, LocalServer) else None   # not ours: leave it be
     SubprocessASGIServer._instances.pop(None, None)
     server = LocalServer()          # registered under Prefect's default key: Prefect's clients use it
-    server.start(timeout=timeout_s)
+    try:
+        server.start(timeout=timeout_s)
+    except Exception as e:   # noqa: BLE001 - Prefect raises RuntimeError, httpx errors...
+        from dicvd.errors import DicvdError
+        proc, server.server_process = server.server_process, None
+        log_path, server.log_path = server.log_path, None    # kept for the user (stop() would remove it)
+        if proc is not None and proc.poll() is None:
+            _end(proc, STOP_GRACE_S)
+        SubprocessASGIServer._instances.pop(None, None)
+        reason = str(e).splitlines()[0][:200] if str(e) else type(e).__name__
+        raise DicvdError(f"Prefect's local server did not come up ({reason}); its log is {log_path}. "
+                         "Raise PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS (now "
+                         f"{os.environ.get('PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS', '120')} s) or "
+                         "export PREFECT_API_URL of a running server") from None
     return server
 
 

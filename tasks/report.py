@@ -6,7 +6,7 @@ import re
 from dataclasses import dataclass
 
 
-from dicvd.report import Section, channels_figure, frame_timing_figure, html_report
+from dicvd.report import Section, channels_figure, frame_timing_figure, html_report, markdown_report
 from dicvd.errors import DicvdError
 from dicvd.params import coerce_fields, param
 from storage.frames import FrameStore, frame_times_s
@@ -31,7 +31,7 @@ def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
     return Section(f"Stage {name}", items=items)
 
 
-@stage("report", version="4", params=ReportParams, upstream=("ingest", "calibrate"), optional=("compare",))
+@stage("report", version="5", params=ReportParams, upstream=("ingest", "calibrate"), optional=("compare",))
 def report(ctx) -> dict:
     sections = []
     ingest_dir = ctx.input_dir("ingest")
@@ -93,11 +93,10 @@ def _sideslip_sections(ctx) -> list[Section]:
 
 
 def _prefect_artifact(ctx, sections) -> None:
-    """The report's tables as a Prefect markdown artifact, so the Prefect UI shows them too."""
+    """The report's sections as a Prefect markdown artifact (its tables; figures stay in the HTML
+    report, which it links), so the Prefect UI shows them too."""
     from prefect.artifacts import create_markdown_artifact
-    lines = [f"# {ctx.campaign} / {ctx.run}", "", f"HTML report: `{ctx.store.stage_dir(ctx.campaign, ctx.run, 'report') / 'report.html'}`"]
-    for s in sections:
-        lines += ["", f"## {s.heading}", "", "| key | value |", "|---|---|"]
-        lines += [f"| {k} | {v} |" for k, v in s.items.items()]
+    html = (ctx.store.stage_dir(ctx.campaign, ctx.run, "report") / "report.html").absolute()
+    md = markdown_report(f"{ctx.campaign} / {ctx.run}", sections, links={f"HTML report: {html}": html.as_uri()})
     key = re.sub(r"[^a-z0-9-]", "-", f"dicvd-{ctx.campaign}-{ctx.run}-report".lower())
-    create_markdown_artifact(markdown="\n".join(lines), key=key, description="dicvd run report")
+    create_markdown_artifact(markdown=md, key=key, description="dicvd run report")

@@ -154,7 +154,7 @@ def track(ctx) -> dict:
         groups.setdefault(_tracking(method, getattr(ctx.params, method)), []).append(method)
     summary, index = {}, {}
     for g, ((tp, sp), methods) in enumerate(groups.items()):
-        chunks = (c for _, c in fs.iter_chunks("left"))
+        chunks = _counted((c for _, c in fs.iter_chunks("left")), ctx, "+".join(methods), len(t_s))
         right = (c for _, c in fs.iter_chunks("right")) if stereo and "stereo" in methods else None
         intervals, tracks = ss.track_run(chunks, t_s, camera, tp, sp, right=right,
                                          rig=cal if right is not None else None, mount=mount)
@@ -180,7 +180,9 @@ def estimate(ctx) -> dict:
     tracked_with = ctx.store.manifest(ctx.campaign, ctx.run, "track")["params"]
     stereo = hasattr(cal, "R1")
     summary = {}
-    for method in methods_for(ctx.spec):
+    methods = methods_for(ctx.spec)
+    for k, method in enumerate(methods):
+        _step(ctx, "", k, len(methods), "method")
         overrides = dict(getattr(p, method))
         if {"track", "sampling"} & set(overrides):
             raise DicvdError(f"estimate.{method}: tracking settings belong to the track stage "
@@ -200,7 +202,24 @@ def estimate(ctx) -> dict:
         summary[method] = {"samples": len(samples), "good": len(good),
                            "slip_angle_mean_deg": float(good["slip_angle_deg"].mean()) if len(good) else None,
                            "speed_mean_m_s": float(good["speed_m_s"].mean()) if len(good) else None}
+    _step(ctx, "", len(methods), len(methods), "method")
     return summary
+
+
+def _step(ctx, label: str, done: int, total: int, unit: str) -> None:
+    if ctx.progress:
+        ctx.progress(label, done, total, unit)
+
+
+def _counted(chunks, ctx, label: str, n_frames: int):
+    """The frame chunks, reporting the frames handed on so far: the tracker takes the next chunk
+    when it has done the last, so this is the track stage's progress."""
+    done = 0
+    for c in chunks:
+        _step(ctx, label, done, n_frames, "frame")
+        yield c
+        done += len(c)
+    _step(ctx, label, done, n_frames, "frame")
 
 
 def _units(df) -> dict:
@@ -258,6 +277,7 @@ def compare(ctx) -> dict:
         need = {"t_s", "speed_m_s", "slip_angle_deg"}
         if not need <= set(correvit.columns):
             raise DicvdError(f"reference.correvit: map channels speed and slip_angle (have {list(correvit.columns)})")
+    _step(ctx, "", 0, 2, "step")
     segments = _segments(ctx, p)
     cp = ss.CompareParams(estimate_lag=p.estimate_lag, max_lag_s=p.max_lag_s, correvit_lag_s=p.correvit_lag_s,
                           ins_lag_s=p.ins_lag_s)
@@ -294,10 +314,12 @@ def compare(ctx) -> dict:
             figs[f"psd_{name}"] = plots.plot_psd(slip_vz_psd(df), f"{title}: {name}")
         except DicvdError:
             pass  # too few samples or no vertical velocity (planar): no PSD
-    for name, fig in figs.items():
+    for k, (name, fig) in enumerate(figs.items()):
+        _step(ctx, "", 1 + k, 1 + len(figs), "step")
         fig.savefig(ctx.out / f"{name}.png", dpi=90, bbox_inches="tight")
         import matplotlib.pyplot as plt
         plt.close(fig)
+    _step(ctx, "", 1 + len(figs), 1 + len(figs), "step")
     _prefect_table(ctx, cmp.table)
     return {"segments": int(cmp.table["segment"].nunique()), "lags_s": cmp.lags.to_dict("records"),
             "lag_note": lag_note, "truth_errors": truth_rows}

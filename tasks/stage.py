@@ -157,7 +157,8 @@ def progress_enabled() -> bool:
 
 
 class ProgressBars:
-    """``progress(label, done, total)`` callback for stages: one tqdm bar per label on stderr.
+    """``progress(label, done, total, unit="frame")`` callback for stages: one tqdm bar per label on
+    stderr, shown while the stage works (``leave=False``: the stage's status line replaces it).
 
     Quiet when stderr is not a terminal unless DICVD_PROGRESS=1, so logs stay readable.
     """
@@ -167,15 +168,19 @@ class ProgressBars:
         self.bars: dict = {}
         self.enabled = progress_enabled()
 
-    def __call__(self, label: str, done: int, total: int | None = None) -> None:
+    def __call__(self, label: str, done: int, total: int | None = None, unit: str = "frame") -> None:
         if not self.enabled:
             return
         from tqdm import tqdm
         bar = self.bars.get(label)
         if bar is None:
-            bar = self.bars[label] = tqdm(total=total, desc=f"{self.prefix} {label}", unit="frame",
+            bar = self.bars[label] = tqdm(total=total, desc=f"{self.prefix} {label}".rstrip(), unit=unit,
                                           leave=False, file=sys.stderr, mininterval=0.5)
+        if total is not None and bar.total != total:   # a stage that learns its step count on the way
+            bar.total = total
         bar.update(done - bar.n)
+        if total is not None and done >= total:
+            bar.refresh()          # the last step shows even inside tqdm's mininterval
 
     def close(self) -> None:
         for bar in self.bars.values():

@@ -23,7 +23,7 @@ import pytest
 from tests.recorded import make_run, spec_dict, write_spec
 
 DICVD = str(Path(sys.executable).with_name("dicvd"))
-N_RUNS = 5          # the tiny run five times over: 1 + 5 x 2 task runs per command
+N_RUNS = 5          # the tiny run five times over
 
 
 def offline_env() -> dict:
@@ -112,14 +112,27 @@ def _task_runs_in_state(store: Path, state_name: str) -> int:
                           (state_name,)).fetchone()[0]
 
 
-def test_cached_campaign_runs_print_no_server_tracebacks(tmp_path):
-    spec = multi_run_spec(tmp_path)
-    store = tmp_path / "store"
-    n_tasks = 1 + 2 * N_RUNS             # calibrate, then ingest and report per run
+@pytest.fixture(scope="module")
+def sideslip_spec(tmp_path_factory) -> Path:
+    from dicvd.sim.scenarios import write_scenario
+    return write_scenario("sideslip_flat", tmp_path_factory.mktemp("sim"), seed=1, overrides={"n_frames": 60})
+
+
+def test_cached_campaign_runs_print_no_server_tracebacks(sideslip_spec):
+    """Four side-slip runs (the simulated run four times over): 21 task runs per command. Before, 3 of 4
+    fully cached commands printed 76-159 lines of task_run_recorder tracebacks (rc 0)."""
+    import yaml
+    spec = yaml.safe_load(sideslip_spec.read_text())
+    spec["campaign"] = "four-runs"
+    spec["runs"] = [dict(spec["runs"][0], name=f"run{i:02d}") for i in range(1, 5)]
+    multi = sideslip_spec.with_name("four-runs.yaml")
+    multi.write_text(yaml.safe_dump(spec, sort_keys=False))
+    store = sideslip_spec.parent / "store-four-runs"
+    n_tasks = 1 + 4 * 5                  # calibrate; ingest, track, estimate, compare, report per run
     runs = []
     for i in range(4):                   # the first computes, the next three are fully cached
-        r = subprocess.run([DICVD, "--store", str(store), "campaign", "run", str(spec)], env=offline_env(),
-                           cwd=tmp_path, capture_output=True, text=True, timeout=600)
+        r = subprocess.run([DICVD, "--store", str(store), "campaign", "run", str(multi)], env=offline_env(),
+                           cwd=multi.parent, capture_output=True, text=True, timeout=900)
         runs.append(r)
         assert r.returncode == 0, r.stdout + r.stderr
         assert r.stdout.count("Cached") == (n_tasks if i else 0), r.stdout
@@ -133,3 +146,129 @@ def test_cached_campaign_runs_print_no_server_tracebacks(tmp_path):
     # and the server recorded every one of those task runs before it was stopped
     assert _task_runs_in_state(store, "Cached") == 3 * n_tasks
     assert _task_runs_in_state(store, "Completed") == n_tasks
+
+
+# --- what a user sees of a side-slip run: flow run names, the report artifact, progress --------------
+
+def test_flow_runs_are_named_and_the_report_artifact_shows_the_sideslip_tables(prefect, sideslip_spec, tmp_path):
+    from prefect import get_client
+    from prefect.client.schemas.filters import (ArtifactFilter, ArtifactFilterKey, FlowRunFilter,
+                                                FlowRunFilterName)
+    from tests.helpers import run_cli
+    store = tmp_path / "store"
+    r = run_cli("campaign", "run", sideslip_spec, store=store)
+    assert r.exit_code == 0, r.output
+    campaign = "sim-sideslip-flat"
+    with get_client(sync_client=True) as client:
+        runs = client.read_flow_runs(flow_run_filter=FlowRunFilter(
+            name=FlowRunFilterName(any_=[campaign, f"{campaign}/run01"])))
+        flows = {fr.name: client.read_flow(fr.flow_id).name for fr in runs}
+        arts = client.read_artifacts(artifact_filter=ArtifactFilter(
+            key=ArtifactFilterKey(any_=[f"dicvd-{campaign}-run01-report"])))
+    assert flows == {campaign: "dicvd-campaign", f"{campaign}/run01": "dicvd-run"}, flows
+    md = max(arts, key=lambda a: a.created).data
+    html = store.resolve() / "campaigns" / campaign / "runs" / "run01" / "stages" / "report" / "report.html"
+    assert f"[HTML report: {html}]({html.as_uri()})" in md, md[:400]
+    # each side-slip section holds its tables: a header row naming the columns and rows of numbers
+    sections = {s.split("\n", 1)[0]: s for s in md.split("\n## ")[1:]}
+    side = {h: s for h, s in sections.items() if h.startswith("Side-slip")}
+    assert len(side) == 3, list(sections)
+    truth = side["Side-slip: error against ground truth"]
+    assert "| source | part | n | slip_rms_error_deg |" in truth
+    from storage.tables import read_table
+    stored = read_table(html.parent.parent / "compare" / "truth_errors.parquet")
+    rows = [[c.strip() for c in ln.strip("|").split("|")] for ln in truth.splitlines()
+            if ln.startswith("| planar |") or ln.startswith("| pose |")]
+    assert len(rows) == len(stored) == 4, truth      # planar and pose, whole run and held set points
+    for row, (_, want) in zip(rows, stored.iterrows()):   # the numbers the run computed
+        assert row[:3] == [want["source"], want["part"], str(want["n"])]
+        assert float(row[3]) == pytest.approx(want["slip_rms_error_deg"], rel=1e-5)
+    table = side["Side-slip: comparison per set point (thesis table 5.1)"]
+    assert "| setpoint_deg | correvit RMS |" in table and "| source | reference | lag_s |" in table, table
+    setpoints = [float(ln.split("|")[1]) for ln in table.splitlines() if re.match(r"\| -?\d", ln)]
+    assert setpoints == [0, 2, 5, 10], table     # the simulated run's slip set points, one row each
+    assert "figure(s) in the HTML report" in side["Side-slip: slip angle and vertical velocity PSD (thesis fig 5.14)"]
+
+
+def _screen_lines(raw: bytes) -> list[str]:
+    """What a person sees scroll by on a terminal: every state of every line ('\\r' rewrites a line,
+    ANSI control sequences move the cursor and clear)."""
+    text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", raw.decode(errors="replace"))
+    return [s.strip() for s in re.split(r"[\r\n]+", text) if s.strip()]
+
+
+def test_a_terminal_shows_prefect_start_up_and_progress_of_every_sideslip_stage(sideslip_spec, tmp_path):
+    import fcntl
+    import pty
+    import struct
+    import termios
+    env = {k: v for k, v in offline_env().items() if k != "DICVD_PROGRESS"}
+    env.update({"TERM": "xterm", "COLUMNS": "120"})
+    pid, fd = pty.fork()
+    if pid == 0:   # the child: the dicvd command on a terminal
+        try:
+            os.chdir(tmp_path)
+            os.execve(DICVD, [DICVD, "--store", str(tmp_path / "store"), "campaign", "run", str(sideslip_spec)], env)
+        finally:
+            os._exit(127)
+    fcntl.ioctl(fd, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 120, 0, 0))
+    raw = b""
+    try:
+        while True:
+            try:
+                chunk = os.read(fd, 65536)
+            except OSError:      # EIO: the command has ended and closed the terminal
+                break
+            if not chunk:
+                break
+            raw += chunk
+    finally:
+        _, status = os.waitpid(pid, 0)
+        os.close(fd)
+    lines = _screen_lines(raw)
+    assert os.waitstatus_to_exitcode(status) == 0, "\n".join(lines[-30:])
+    starting = next(i for i, ln in enumerate(lines) if ln.startswith("starting Prefect's local server"))
+    up = next(i for i, ln in enumerate(lines) if ln.startswith("Prefect's local server is up on http://127.0.0.1:"))
+    first_stage = next(i for i, ln in enumerate(lines) if "Completed" in ln)
+    assert starting < up < first_stage
+    n_frames = 60
+    # planar and pose track with different sampling settings: one pass (and bar) each
+    for stage, unit, total in (("track planar", "frame", n_frames), ("track pose", "frame", n_frames),
+                               ("estimate", "method", 2), ("compare", "step", None)):
+        bars = [ln for ln in lines if ln.startswith(f"run01/{stage}:")]   # e.g. "run01/track pose:  27%|.."
+        counts = [tuple(map(int, m.groups())) for ln in bars for m in [re.search(r"\| *(\d+)/(\d+) \[", ln)] if m]
+        assert counts, f"no progress bar for {stage}: " + "\n".join(lines)
+        assert counts[0][0] == 0 and all(b[0] >= a[0] for a, b in zip(counts, counts[1:])), counts
+        assert total is None or {t for _, t in counts} == {total}, counts
+        assert any(unit in ln for ln in bars), bars
+        done_line = next(i for i, ln in enumerate(lines) if re.match(rf"run01 +{stage.split()[0]} +Completed in", ln))
+        assert lines.index(bars[0]) < done_line
+
+
+def test_a_server_that_does_not_come_up_is_one_line_and_leaves_nothing_running(tmp_path):
+    spec = multi_run_spec(tmp_path)
+    env = {**offline_env(), "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS": "1"}
+    cmd = subprocess.Popen([DICVD, "--store", str(tmp_path / "store"), "campaign", "run", str(spec)], env=env,
+                           cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    seen: dict[int, psutil.Process] = {}
+    port = None
+    try:
+        while cmd.poll() is None:
+            seen.update({p.pid: p for p in _descendants(cmd.pid)})
+            port = port or _server_port(list(seen.values()))
+            time.sleep(0.05)
+        out, err = cmd.communicate()
+        assert cmd.returncode == 2, out + err
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert len(lines) == 2 and lines[1].startswith("dicvd: error: Prefect's local server did not come up"), err
+        log = Path(re.search(r"its log is (\S+)\. ", lines[1]).group(1))
+        assert log.is_file() and log.parent == tmp_path / "store" / ".prefect"
+        assert "PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS (now 1 s)" in lines[1]
+        assert port, "the test should have seen the server process start"
+        assert not [p.pid for p in seen.values() if _alive(p)]
+    finally:
+        if cmd.poll() is None:
+            cmd.kill()
+        for p in seen.values():
+            if _alive(p):
+                p.kill()

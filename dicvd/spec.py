@@ -348,8 +348,9 @@ def _daq(c: _Checker, key, daq) -> dict:
         for k, v in t.items():
             if k not in ("channel", "edge"):
                 c.number(f"{key}.trigger.{k}", v, positive=k != "threshold")
-        if t.get("edge", "rising") not in ("rising", "falling"):
-            c.fail(f"{key}.trigger.edge", f"{t['edge']!r}; use rising or falling")
+        if not isinstance(t["channel"], str):
+            c.fail(f"{key}.trigger.channel", f"expected a channel name, got {t['channel']!r}")
+        TriggerParams.from_spec(t, f"{c.source}: {key}")    # each value against its range
         out["trigger"] = dict(t)
     return out
 

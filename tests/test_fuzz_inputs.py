@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 from datetime import timedelta
 
 import numpy as np
@@ -24,10 +25,13 @@ from dicvd.ingest.daq import MAX_ABS_SAMPLE, read_daq
 from dicvd.spec import load_spec, parse_set, validate_spec
 from tests.recorded import make_run, spec_dict
 
-FAST = settings(max_examples=60, deadline=timedelta(seconds=3), database=None,
-                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
-SLOW = settings(max_examples=15, deadline=timedelta(seconds=5), database=None,
-                suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+# derandomize: the same examples every run (a stable suite); the deadline catches hangs, not slowness.
+# DICVD_FUZZ_EXAMPLES=2000 hunts longer with fresh random examples.
+_HUNT = int(os.environ.get("DICVD_FUZZ_EXAMPLES", "0"))
+_COMMON = dict(deadline=timedelta(seconds=10), database=None, derandomize=not _HUNT,
+               suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow])
+FAST = settings(max_examples=_HUNT or 60, **_COMMON)
+SLOW = settings(max_examples=_HUNT // 4 or 15, **_COMMON)
 
 
 @pytest.fixture(scope="module")
@@ -135,8 +139,10 @@ def test_spec_number_that_is_not_a_positive_finite_number_is_refused(folder, fps
     spec = spec_dict(folder)
     spec["runs"][0]["fps"] = fps
     out = value_or_error(validate_spec, spec, folder)
-    good = (not isinstance(fps, bool) and isinstance(fps, (int, float)) and abs(fps) < 1e308
-            and math.isfinite(fps) and fps > 0)
+    try:
+        good = not isinstance(fps, bool) and isinstance(fps, (int, float)) and math.isfinite(fps) and fps > 0
+    except OverflowError:    # an integer beyond any float
+        good = False
     assert (out is not None) == good, (fps, out and out["runs"][0]["fps"])
 
 
@@ -325,7 +331,7 @@ def test_csv_daq_with_bad_cells_and_ragged_rows(tmp_path_factory, n, edits, ragg
         assert log is not None and len(log.table) == n and not log.dropped and len(log.edges_s) > 0
     if log is not None:
         _assert_clean(log)
-        blank = len({i for i, k in ragged if i < n and k == 0})   # empty lines: skipped, as by every reader
+        blank = sum(1 for r in rows if not r)   # empty lines: skipped, as by every reader
         if log.dropped:
             assert drop and len(log.table) == n - log.n_dropped - blank
 

@@ -43,6 +43,7 @@ import numpy as np
 import pandas as pd
 
 from dicvd.errors import DicvdError
+from dicvd.params import ParamError, coerce_fields, param
 from dicvd.ingest.units import canonical_name, quantity, to_canonical
 
 DAQ_SUFFIXES = (".csv", ".parquet", ".mf4", ".mdf", ".tdms")
@@ -335,27 +336,29 @@ class TriggerParams:
     edge : ``rising`` (default) or ``falling``.
     """
 
-    channel: str = "trigger"
-    threshold: float = 2.5
-    hysteresis: float = 0.5
-    debounce_s: float = 0.0
-    debounce_samples: int = 0
-    edge: str = "rising"
+    channel: str = param("trigger")
+    threshold: float = param(2.5, ge=-1e6, le=1e6)
+    hysteresis: float = param(0.5, ge=0, le=1e6)
+    debounce_s: float = param(0.0, ge=0, le=3600)
+    debounce_samples: int = param(0, ge=0, le=10**9)
+    edge: str = param("rising", choices=("rising", "falling"))
+
+    def __post_init__(self):
+        coerce_fields(self)
 
     @classmethod
-    def from_spec(cls, d: Mapping) -> "TriggerParams":
+    def from_spec(cls, d: Mapping, what: str = "daq") -> "TriggerParams":
+        """From the spec's ``trigger`` mapping; a DicvdError names ``what.trigger.<key>``."""
         allowed = {"channel", "threshold", "hysteresis", "debounce_s", "debounce_samples", "edge"}
         unknown = set(d) - allowed
         if unknown:
-            raise DicvdError(f"daq.trigger: unknown keys {sorted(unknown)}; valid keys: {sorted(allowed)}")
+            raise DicvdError(f"{what}.trigger: unknown keys {sorted(unknown)}; valid keys: {sorted(allowed)}")
         if "channel" not in d:
-            raise DicvdError("daq.trigger.channel: missing; name the trigger channel of the DAQ file")
-        p = cls(**{k: d[k] for k in d})
-        if p.edge not in ("rising", "falling"):
-            raise DicvdError(f"daq.trigger.edge: {p.edge!r}; use 'rising' or 'falling'")
-        if p.hysteresis < 0 or p.debounce_s < 0 or p.debounce_samples < 0:
-            raise DicvdError("daq.trigger: hysteresis and debounce must be >= 0")
-        return p
+            raise DicvdError(f"{what}.trigger.channel: missing; name the trigger channel of the DAQ file")
+        try:
+            return cls(**{k: d[k] for k in d})
+        except ParamError as e:
+            raise e.under(prefix=f"{what}.trigger.") from None
 
 
 def find_edges(t_s, signal, threshold: float = 2.5, hysteresis: float = 0.5, debounce_s: float = 0.0,
@@ -573,7 +576,7 @@ def read_daq(daq: Mapping, base_dir=None, what: str = "daq") -> DaqLog:
     tunit = tspec.get("unit", "s")
     if quantity(tunit, f"{what}.time.unit") != "time":
         raise DicvdError(f"{what}.time.unit: {tunit!r} is not a time unit; use s, ms, us or ns")
-    trig = TriggerParams.from_spec(daq["trigger"]) if daq.get("trigger") else None
+    trig = TriggerParams.from_spec(daq["trigger"], what) if daq.get("trigger") else None
     cmap = channel_map(daq.get("channels"), what)
     policy = daq.get("bad_samples", "refuse")
     if policy not in BAD_SAMPLES:

@@ -33,6 +33,10 @@ def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
 
 @stage("report", version="5", params=ReportParams, upstream=("ingest", "calibrate"), optional=("compare",))
 def report(ctx) -> dict:
+    def step(done):   # the figures and their rendering take the time: progress in five steps
+        if ctx.progress:
+            ctx.progress("", done, 5, "step")
+    step(0)
     sections = []
     ingest_dir = ctx.input_dir("ingest")
     frames_path = ingest_dir / "frames.zarr"
@@ -45,12 +49,14 @@ def report(ctx) -> dict:
         except DicvdError as e:   # no trigger, camera clock or fps: say so instead of plotting indices
             figures, items["frame times"] = [], str(e)
         sections.append(Section("Frames", items=items, figures=figures))
+    step(1)
     daq_path = ingest_dir / "daq.parquet"
     if daq_path.exists():
         daq = read_table(daq_path)
         sections.append(Section("DAQ", items={"samples": len(daq), "channels": ", ".join(daq.columns),
                                               "units": json.dumps(daq.attrs["units"])},
                                 figures=[channels_figure(daq, max_channels=ctx.params.max_channels)]))
+    step(2)
     cal_dir = ctx.input_dir("calibrate")
     pngs = [f.read_bytes() for f in sorted(cal_dir.glob("*.png"))]
     if (cal_dir / "calibration.json").exists():
@@ -68,10 +74,13 @@ def report(ctx) -> dict:
         ref = ctx.inputs[name]
         manifest = ctx.store.manifest(ref["campaign"], ref["run"], name)
         sections.append(_stage_section(name, ref, manifest))
+    step(3)
     html = html_report(f"dicvd report: {ctx.campaign} / {ctx.run}", sections,
                        subtitle=ctx.spec.get("notes", ""))
     (ctx.out / "report.html").write_text(html)
+    step(4)
     _prefect_artifact(ctx, sections)
+    step(5)
     return {"report": "report.html", "sections": [s.heading for s in sections]}
 
 

@@ -234,7 +234,7 @@ def test_a_terminal_shows_prefect_start_up_and_progress_of_every_sideslip_stage(
     n_frames = 60
     # planar and pose track with different sampling settings: one pass (and bar) each
     for stage, unit, total in (("track planar", "frame", n_frames), ("track pose", "frame", n_frames),
-                               ("estimate", "method", 2), ("compare", "step", None)):
+                               ("estimate", "method", 2), ("compare", "step", None), ("report", "step", 5)):
         bars = [ln for ln in lines if ln.startswith(f"run01/{stage}:")]   # e.g. "run01/track pose:  27%|.."
         counts = [tuple(map(int, m.groups())) for ln in bars for m in [re.search(r"\| *(\d+)/(\d+) \[", ln)] if m]
         assert counts, f"no progress bar for {stage}: " + "\n".join(lines)

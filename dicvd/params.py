@@ -90,7 +90,8 @@ class Rule:
     odd : an odd integer (window sizes).
     or_zero : 0 is allowed besides the bounds (it switches the feature off).
     nan : NaN is allowed and means this (e.g. "not given"); otherwise numbers must be finite.
-    per : the value counts items of this size ("frame"): the buffer it sizes is estimated.
+    per, per_each : the value counts items of this size ("frame"), ``per_each`` items each (a
+        decoding thread keeps 4 frames in flight): the buffer it sizes is estimated.
     nested : ``"module:Class"``: the field holds a mapping of that dataclass's fields.
     only, exclude : for ``nested``, the keys allowed / refused here; ``hint`` says where others go.
     """
@@ -104,6 +105,7 @@ class Rule:
     or_zero: bool = False
     nan: str = ""
     per: str = ""
+    per_each: int = 1
     nested: str = ""
     only: tuple | None = None
     exclude: tuple = ()
@@ -294,7 +296,7 @@ def coerce_fields(obj, rules: Mapping[str, Rule] | None = None) -> None:
 
 def check_memory(obj, sizes: Mapping[str, tuple[int, str]], limit_bytes: int = BUFFER_LIMIT_BYTES) -> None:
     """Refuse a field whose rule says it counts items of a known size (``per``) when the buffer
-    it sizes, ``value x item bytes``, is above ``limit_bytes``.
+    it sizes, ``value x per_each x item bytes``, is above ``limit_bytes``.
 
     sizes : ``{per: (bytes of one item, what the item is)}``, e.g. ``{"frame": (307200, "640x480 uint8")}``.
     """
@@ -304,9 +306,11 @@ def check_memory(obj, sizes: Mapping[str, tuple[int, str]], limit_bytes: int = B
             continue
         item_bytes, what = sizes[r.per]
         n = getattr(obj, f.name)
-        need = n * item_bytes
+        items = n * r.per_each
+        need = items * item_bytes
         if need > limit_bytes:
-            most = max(1, limit_bytes // max(item_bytes, 1))
-            raise ParamError((f.name,), f"{n} {r.per}s of {what} need {need / 2**30:.1f} GiB in one buffer, "
-                                        f"above the limit of {limit_bytes / 2**30:.1f} GiB; use at most {most} "
+            most = max(1, limit_bytes // max(item_bytes * r.per_each, 1))
+            count = f"{n} {r.per}s" if r.per_each == 1 else f"{n} x {r.per_each} {r.per}s"
+            raise ParamError((f.name,), f"{count} of {what} need {need / 2**30:.1f} GiB in memory, above the "
+                                        f"limit of {limit_bytes / 2**30:.1f} GiB; use at most {most} "
                                         f"(default {default_of(f)})", prefix=f"{type(obj).__name__}.")

@@ -25,7 +25,7 @@ from tasks.stage import stage
 class IngestParams:
     chunk_frames: int = param(16, ge=1, le=4096, per="frame")   # frames per zarr chunk (and per write)
     compressor: str = param("lz4", choices=("lz4", "zstd", "none"))
-    workers: int = param(2, ge=1, le=64)                         # image decoding threads
+    workers: int = param(2, ge=1, le=64, per="frame", per_each=4)   # image decoding threads, 4 frames ahead each
 
     def __post_init__(self):
         coerce_fields(self)

@@ -298,7 +298,8 @@ def _doc_rows(cls, prefix: str, rules=None) -> tuple[list[str], list]:
         elif dataclasses.is_dataclass(default):
             nested.append(type(default))
         if r is not None and r.per:
-            text += f"; x bytes per {r.per} <= {BUFFER_LIMIT_BYTES / 2**30:g} GiB"
+            text += (f"; x {r.per_each} x" if r.per_each > 1 else "; x") + \
+                f" bytes per {r.per} <= {BUFFER_LIMIT_BYTES / 2**30:g} GiB"
         rows.append(f"| `{prefix}{f.name}` | {_doc_default(default)} | {text} |")
     return rows, nested
 

@@ -134,6 +134,8 @@ def test_chunk_buffer_is_estimated_against_the_limit(tmp_path, store_root):
     msg = refused(store_root, "campaign", "run", spec, "--set", "ingest.chunk_frames=33")
     assert "ingest.chunk_frames: 33 frames of 4096x4096 uint16 (frames.left) need 1.0 GiB" in msg, msg
     assert "use at most 32" in msg
+    msg = refused(store_root, "campaign", "run", spec, "--set", "ingest.workers=9")
+    assert "ingest.workers: 9 x 4 frames of 4096x4096 uint16 (frames.left) need 1.1 GiB" in msg, msg
     from dicvd.spec import load_spec
     from tasks.stage import merged_params
     merged_params(load_spec(spec), load_spec(spec)["runs"][0], {"ingest": {"chunk_frames": 32}}, sizes=True)

@@ -1,7 +1,10 @@
 # Prefect deployments of dicvd. From the repository root:
 #   deploy/worker.sh start            # a process work pool "dicvd-local" and one worker (127.0.0.1 server)
-#   prefect --no-prompt deploy --all --prefect-file deploy/prefect.yaml
-#   prefect deployment run 'dicvd-campaign-spec/campaign' -p spec_path=/data/skidpad/campaign.yaml
+#   eval "$(deploy/worker.sh env)"    # the prefect CLI then uses that server, offline (no telemetry)
+#   DICVD_SPEC=/data/skidpad/campaign.yaml DICVD_STORE=/data/store \
+#     .venv/bin/prefect --no-prompt deploy --all --prefect-file deploy/prefect.yaml
+#   .venv/bin/prefect deployment run 'dicvd-campaign-spec/campaign' -p spec_path=/data/skidpad/campaign.yaml
+#   deploy/worker.sh stop             # returns when worker and server have ended
 name: dicvd
 prefect-version: 3.9.0
 

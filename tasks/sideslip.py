@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,6 +102,7 @@ class CompareStageParams:
     correvit_lag_s: float = param(0.0, ge=-10, le=10)
     ins_lag_s: float = param(0.0, ge=-10, le=10)
     segment_margin_s: float = param(0.05, ge=0, le=60)   # set-point segments from truth: trimmed at both ends
+    min_lag_corr: float = param(0.5, gt=0, le=1)         # least detrended correlation for a lag to count as found
 
     def __post_init__(self):
         coerce_fields(self)
@@ -259,7 +261,7 @@ def _segments(ctx, params: CompareStageParams):
     return None
 
 
-@stage("compare", version="2", params=CompareStageParams, upstream=("estimate", "ingest"),
+@stage("compare", version="3", params=CompareStageParams, upstream=("estimate", "ingest"),
        spec_keys=("measurements", "truth"))
 def compare(ctx) -> dict:
     import pandas as pd
@@ -280,17 +282,14 @@ def compare(ctx) -> dict:
     _step(ctx, "", 0, 2, "step")
     segments = _segments(ctx, p)
     cp = ss.CompareParams(estimate_lag=p.estimate_lag, max_lag_s=p.max_lag_s, correvit_lag_s=p.correvit_lag_s,
-                          ins_lag_s=p.ins_lag_s)
-    lag_note = ""
-    try:
-        cmp = ss.compare(methods, correvit, ins, segments, cp)
-    except DicvdError as e:
-        if not (p.estimate_lag and "estimate_lag" in str(e)):
-            raise
-        # a run too short to find the lag is still compared, at the stated lags, and says so
-        lag_note = (f"lag not estimated ({e}); compared at the stated lags "
-                    f"(compare.correvit_lag_s={p.correvit_lag_s}, compare.ins_lag_s={p.ins_lag_s})")
-        cmp = ss.compare(methods, correvit, ins, segments, dataclasses.replace(cp, estimate_lag=False))
+                          ins_lag_s=p.ins_lag_s, min_lag_corr=p.min_lag_corr)
+    # a lag the signals do not determine (a ramp, a steady speed, a short run) falls back to the
+    # configured one; the lags table, the comparison table and the console say so
+    cmp = ss.compare(methods, correvit, ins, segments, cp)
+    notes = [f"{r.source} vs {r.reference}: {r.reason}" for r in cmp.lags.itertuples() if r.reason]
+    for n in notes:
+        print(f"  {ctx.run:<14} compare     warning: {n}", file=sys.stderr, flush=True)
+    lag_note = "; ".join(notes)
     write_table(cmp.table, ctx.out / "comparison.parquet", _units(cmp.table))
     write_table(cmp.lags, ctx.out / "lags.parquet", {"lag_s": "s"})
     write_table(cmp.ins_errors, ctx.out / "ins_errors.parquet")
@@ -357,7 +356,8 @@ def _prefect_table(ctx, table) -> None:
     """The table-5.1 comparison as a Prefect table artifact (shows in the Prefect UI)."""
     import re
     from prefect.artifacts import create_table_artifact
-    cols = ["segment", "source", "n", "slip_rms_deg", "slip_mean_deg", "slip_std_deg", "speed_error_pct"]
+    cols = ["segment", "source", "n", "slip_rms_deg", "slip_mean_deg", "slip_std_deg", "speed_error_pct", "lag_s",
+            "lag_note"]
     rows = table[[c for c in cols if c in table]].round(4).to_dict("records")
     key = re.sub(r"[^a-z0-9-]", "-", f"dicvd-{ctx.campaign}-{ctx.run}-sideslip".lower())
     create_table_artifact(table=rows, key=key, description="side-slip comparison (thesis table 5.1)")

@@ -35,8 +35,8 @@ from dicvd.errors import DicvdError
 from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.vehicle import wrap_deg
 
-__all__ = ["correvit_frame", "ins_frame", "estimate_lag", "resample_reference", "segments_from_setpoints",
-           "CompareParams", "Comparison", "compare", "table_5_1", "slip_vz_psd"]
+__all__ = ["correvit_frame", "ins_frame", "LagEstimate", "find_lag", "estimate_lag", "resample_reference",
+           "segments_from_setpoints", "CompareParams", "Comparison", "compare", "table_5_1", "slip_vz_psd"]
 
 KMH = 3.6
 
@@ -91,45 +91,97 @@ def _interp(t_new, t, x):
     return np.where(frac_bad > 0, np.nan, y)
 
 
-def estimate_lag(t_method_s, x_method, t_ref_s, x_ref, max_lag_s: float = 0.1, dt_s: float | None = None) -> float:
-    """Lag (s) of the reference behind the method: ``x_ref(t) ~ x_method(t - lag)``.
+@dataclass(frozen=True)
+class LagEstimate:
+    """Result of :func:`find_lag`.
+
+    Attributes
+    ----------
+    lag_s : float
+        The lag found (NaN when none could be found).
+    ok : bool
+        False when the correlation does not determine the lag: ``reason`` says why.
+    reason : str
+    peak_corr : float
+        Correlation of the linearly detrended signals at the peak (1 = same shape).
+    """
+
+    lag_s: float
+    ok: bool
+    reason: str = ""
+    peak_corr: float = float("nan")
+
+
+def find_lag(t_method_s, x_method, t_ref_s, x_ref, max_lag_s: float = 0.1, dt_s: float | None = None,
+             min_corr: float = 0.5) -> LagEstimate:
+    """Lag (s) of the reference behind the method, ``x_ref(t) ~ x_method(t - lag)``, and whether
+    the signals determine it.
 
     Both signals are interpolated onto one uniform grid (``dt_s``: the reference's median
-    step) and correlated (normalised, over the overlap) at every lag within ``+-max_lag_s``;
-    the peak is refined by a parabola through its neighbours.
+    step) and correlated over the overlap at every lag within ``+-max_lag_s``; the peak is
+    refined by a parabola through its neighbours. Each overlap is detrended (least-squares
+    line removed) before the Pearson correlation: a straight line shifted in time is still a
+    straight line, so a linear speed ramp correlates perfectly at *every* lag and its peak is
+    decided by the noise (it came out at the search bound, 0.1 s for a true 4 ms). Only the
+    variation beyond a line carries the lag. The lag is not determined (``ok`` False) when
+
+    * the signals are too short or constant;
+    * the detrended signals correlate by less than ``min_corr`` at the peak (the variation
+      within the window is noise: a ramp or a steady speed), or
+    * the peak lies at the search bound (the true lag may be beyond it) or is not a maximum.
     """
     tm, xm = np.asarray(t_method_s, float), np.asarray(x_method, float)
     tr, xr = np.asarray(t_ref_s, float), np.asarray(x_ref, float)
-    okm, okr = np.isfinite(xm), np.isfinite(xr)
+    okm, okr = np.isfinite(xm) & np.isfinite(tm), np.isfinite(xr) & np.isfinite(tr)
     tm, xm, tr, xr = tm[okm], xm[okm], tr[okr], xr[okr]
     if len(tm) < 4 or len(tr) < 4:
-        raise DicvdError("estimate_lag: need at least 4 finite samples in both signals")
+        return LagEstimate(np.nan, False, f"need at least 4 finite samples in both signals (have {len(tm)} "
+                           f"and {len(tr)})")
     dt = float(np.median(np.diff(tr))) if dt_s is None else float(dt_s)
     lo, hi = max(tm[0], tr[0]), min(tm[-1], tr[-1])
     if hi - lo < 4 * max_lag_s:
-        raise DicvdError(f"estimate_lag: overlap {hi - lo:.3f} s too short for +-{max_lag_s} s of lag")
+        return LagEstimate(np.nan, False, f"overlap {max(hi - lo, 0.0):.3f} s too short for +-{max_lag_s} s "
+                           "of lag")
     g = np.arange(lo, hi, dt)
     a = np.interp(g, tm, xm)
     b = np.interp(g, tr, xr)
-    a, b = a - a.mean(), b - b.mean()
     if not (np.std(a) > 0 and np.std(b) > 0):
-        raise DicvdError("estimate_lag: a signal is constant (no speed change to correlate); drive a speed "
-                         "change or pass lag_s")
-    # Pearson correlation per lag over the overlapping part only: the raw correlation sum
-    # shrinks with the overlap and would pull the peak towards zero lag.
+        return LagEstimate(np.nan, False, "a signal is constant (no speed change to correlate); drive a "
+                           "speed change or give the lag")
     kmax = int(np.ceil(max_lag_s / dt))
     lags = np.arange(-kmax, kmax + 1)
     c = np.empty(len(lags))
     for i, L in enumerate(lags):
         x, y = (a[:len(a) - L], b[L:]) if L >= 0 else (a[-L:], b[:len(b) + L])
-        x, y = x - x.mean(), y - y.mean()
+        # Pearson over the overlap only (a raw correlation sum shrinks with the overlap and
+        # would pull the peak towards zero lag), after scipy's linear detrend.
+        x, y = signal.detrend(x), signal.detrend(y)
         c[i] = np.dot(x, y) / max(np.sqrt(np.dot(x, x) * np.dot(y, y)), 1e-300)
     k = int(np.argmax(c))
-    off = 0.0
-    if 0 < k < len(c) - 1:
-        den = c[k - 1] - 2 * c[k] + c[k + 1]
-        off = 0.5 * (c[k - 1] - c[k + 1]) / den if den != 0 else 0.0
-    return float((lags[k] + off) * dt)
+    peak = float(c[k])
+    if peak < min_corr:
+        return LagEstimate(np.nan, False, f"flat correlation: beyond a straight-line trend the signals "
+                           f"correlate by only {peak:.2f} (< {min_corr:g}) at best; the speed varies too little "
+                           "within the window (a linear ramp or a steady speed) to find a lag", peak)
+    if k == 0 or k == len(c) - 1:
+        return LagEstimate(np.nan, False, f"correlation peak at the search bound ({lags[k] * dt:+.3f} s of "
+                           f"+-{max_lag_s:g} s): the lag is not bracketed", peak)
+    den = c[k - 1] - 2 * c[k] + c[k + 1]
+    if not den < 0:
+        return LagEstimate(np.nan, False, "flat correlation peak (no curvature)", peak)
+    off = 0.5 * (c[k - 1] - c[k + 1]) / den
+    return LagEstimate(float((lags[k] + off) * dt), True, "", peak)
+
+
+def estimate_lag(t_method_s, x_method, t_ref_s, x_ref, max_lag_s: float = 0.1, dt_s: float | None = None,
+                 min_corr: float = 0.5) -> float:
+    """Lag (s) of the reference behind the method: ``x_ref(t) ~ x_method(t - lag)``
+    (:func:`find_lag`); raises :class:`~dicvd.errors.DicvdError` with the reason when the
+    signals do not determine it."""
+    r = find_lag(t_method_s, x_method, t_ref_s, x_ref, max_lag_s, dt_s, min_corr)
+    if not r.ok:
+        raise DicvdError(f"estimate_lag: {r.reason}")
+    return r.lag_s
 
 
 def resample_reference(ref: pd.DataFrame, t_s, lag_s: float = 0.0, columns=None) -> pd.DataFrame:
@@ -165,15 +217,21 @@ class CompareParams:
     ----------
     estimate_lag : bool
         Estimate each reference's lag by cross-correlating speeds (Correvit) / yaw rates
-        (INS); otherwise use ``correvit_lag_s`` / ``ins_lag_s``.
+        (INS); otherwise use ``correvit_lag_s`` / ``ins_lag_s``. Where the signals do not
+        determine the lag (:func:`find_lag`: a linear ramp, a steady speed, a peak at the
+        bound, a short run) the configured lag is used and the lags table says why.
     max_lag_s : float
     correvit_lag_s, ins_lag_s : float
+        Lag beyond the reference's clock offset (which ingest has already applied).
+    min_lag_corr : float
+        Least correlation of the detrended signals at the peak for a lag to count as found.
     """
 
     estimate_lag: bool = True
     max_lag_s: float = 0.1
     correvit_lag_s: float = 0.0
     ins_lag_s: float = 0.0
+    min_lag_corr: float = 0.5
 
     def __post_init__(self) -> None:
         coerce_fields(self)
@@ -192,7 +250,10 @@ class Comparison:
         ``speed_mean_m_s``, ``speed_error_pct`` and ``speed_rms_error_m_s`` (against the
         Correvit speed; NaN for the Correvit itself).
     lags : DataFrame
-        ``source``, ``reference``, ``lag_s``.
+        ``source``, ``reference``, ``lag_s`` (the lag used), ``estimated`` (found by
+        correlation) and ``reason`` (why the configured lag was used instead; empty when found
+        or not asked for). The table's method rows carry the Correvit lag as ``lag_s`` and
+        that reason as ``lag_note``.
     aligned : dict of DataFrame
         Per method: its samples with ``ref_speed_m_s``, ``ref_slip_angle_deg`` (Correvit at
         the same vehicle times) and ``ins_*`` columns.
@@ -215,6 +276,17 @@ def _stats(x: np.ndarray, setpoint: float) -> dict:
     return {"n": int(len(x)), "slip_rms_deg": float(np.sqrt(np.mean(x ** 2))), "slip_mean_deg": float(np.mean(x)),
             "slip_std_deg": float(np.std(x)), "slip_rms_error_deg": float(np.sqrt(np.mean(e ** 2))),
             "slip_mean_error_deg": float(np.mean(e))}
+
+
+def _lag(params: CompareParams, configured_s: float, key: str, tm, xm, tr, xr, what: str):
+    """``(lag_s, estimated, reason)``: the correlation's lag when it is determined, else the
+    configured one with the reason (also when the run is too short to correlate)."""
+    if not params.estimate_lag:
+        return configured_s, False, ""
+    r = find_lag(tm, xm, tr, xr, params.max_lag_s, min_corr=params.min_lag_corr)
+    if r.ok:
+        return r.lag_s, True, ""
+    return configured_s, False, f"{what} lag not found ({r.reason}); used {key}={configured_s:g}"
 
 
 def compare(methods: dict, correvit: pd.DataFrame | None = None, ins: pd.DataFrame | None = None,
@@ -254,23 +326,20 @@ def compare(methods: dict, correvit: pd.DataFrame | None = None, ins: pd.DataFra
         a = g.copy()
         if correvit is not None:
             _check_time(correvit, "correvit")
-            lag = params.correvit_lag_s
-            if params.estimate_lag:
-                lag = estimate_lag(g["t_s"], g["speed_m_s"], correvit["t_s"], correvit["speed_m_s"], params.max_lag_s)
-            lag_rows.append({"source": name, "reference": "correvit", "lag_s": lag})
+            lag, found, why = _lag(params, params.correvit_lag_s, "compare.correvit_lag_s", g["t_s"],
+                                   g["speed_m_s"], correvit["t_s"], correvit["speed_m_s"], "speed")
+            lag_rows.append({"source": name, "reference": "correvit", "lag_s": lag, "estimated": found, "reason": why})
             r = resample_reference(correvit, g["t_s"], lag, ["speed_m_s", "slip_angle_deg"])
             a["ref_speed_m_s"], a["ref_slip_angle_deg"] = r["speed_m_s"].to_numpy(), r["slip_angle_deg"].to_numpy()
         if ins is not None:
             _check_time(ins, "ins")
-            lag = params.ins_lag_s
-            yaw = g["yaw_rate_deg_s"].to_numpy(float)
-            yaw = yaw[np.isfinite(yaw)]   # the planar method measures no rates: nothing to correlate
-            if params.estimate_lag and "yaw_rate_deg_s" in ins and len(yaw) > 1 and np.std(yaw) > 0:
-                try:
-                    lag = estimate_lag(g["t_s"], g["yaw_rate_deg_s"], ins["t_s"], ins["yaw_rate_deg_s"], params.max_lag_s)
-                except DicvdError:
-                    lag = params.ins_lag_s
-            lag_rows.append({"source": name, "reference": "ins", "lag_s": lag})
+            if "yaw_rate_deg_s" in ins and "yaw_rate_deg_s" in g and np.isfinite(g["yaw_rate_deg_s"]).any():
+                lag, found, why = _lag(params, params.ins_lag_s, "compare.ins_lag_s", g["t_s"], g["yaw_rate_deg_s"],
+                                       ins["t_s"], ins["yaw_rate_deg_s"], "yaw rate")
+            else:   # the planar method measures no rates: nothing to correlate
+                lag, found = params.ins_lag_s, False
+                why = "no yaw rate to correlate" if params.estimate_lag else ""
+            lag_rows.append({"source": name, "reference": "ins", "lag_s": lag, "estimated": found, "reason": why})
             r = resample_reference(ins, g["t_s"], lag)
             for c in r.columns:
                 a[f"ins_{c}"] = r[c].to_numpy()
@@ -281,6 +350,8 @@ def compare(methods: dict, correvit: pd.DataFrame | None = None, ins: pd.DataFra
                                      "rms_error": float(np.sqrt(np.mean(e ** 2))) if len(e) else np.nan,
                                      "mean_error": float(np.mean(e)) if len(e) else np.nan})
         aligned[name] = a
+    cv_lag = {r["source"]: {"lag_s": r["lag_s"], "lag_note": r["reason"]} for r in lag_rows
+              if r["reference"] == "correvit"}
     rows = []
     for _, seg in segments.iterrows():
         t0, t1, sp = float(seg["t_start_s"]), float(seg["t_end_s"]), float(seg["setpoint_deg"])
@@ -290,7 +361,7 @@ def compare(methods: dict, correvit: pd.DataFrame | None = None, ins: pd.DataFra
             row = {"segment": seg["segment"], "setpoint_deg": sp, "source": name,
                    **_stats(s["slip_angle_deg"].to_numpy(float), sp),
                    "speed_mean_m_s": float(s["speed_m_s"].mean()) if len(s) else np.nan,
-                   "speed_error_pct": np.nan, "speed_rms_error_m_s": np.nan}
+                   "speed_error_pct": np.nan, "speed_rms_error_m_s": np.nan, **cv_lag.get(name, {})}
             if "ref_speed_m_s" in s and len(s):
                 e = (s["speed_m_s"] - s["ref_speed_m_s"]).to_numpy(float)
                 ok = np.isfinite(e)
@@ -306,7 +377,10 @@ def compare(methods: dict, correvit: pd.DataFrame | None = None, ins: pd.DataFra
                          **_stats(cv["slip_angle_deg"].to_numpy(float), sp),
                          "speed_mean_m_s": float(cv["speed_m_s"].mean()) if len(cv) else np.nan,
                          "speed_error_pct": np.nan, "speed_rms_error_m_s": np.nan})
-    return Comparison(pd.DataFrame(rows), pd.DataFrame(lag_rows, columns=["source", "reference", "lag_s"]),
+    table = pd.DataFrame(rows)
+    if "lag_note" in table:
+        table["lag_note"] = table["lag_note"].fillna("")
+    return Comparison(table, pd.DataFrame(lag_rows, columns=["source", "reference", "lag_s", "estimated", "reason"]),
                       aligned, pd.DataFrame(ins_rows, columns=["source", "quantity", "n", "rms_error", "mean_error"]))
 
 

@@ -8,7 +8,7 @@ import pytest
 
 from dicvd.errors import DicvdError
 from dicvd.sideslip import plots
-from dicvd.sideslip.compare import (CompareParams, compare, correvit_frame, estimate_lag, ins_frame,
+from dicvd.sideslip.compare import (CompareParams, compare, correvit_frame, estimate_lag, find_lag, ins_frame,
                                     segments_from_setpoints, slip_vz_psd, table_5_1)
 from dicvd.sim import sensors
 from dicvd.sim.motion import Constant, Sine, Sum, setpoints, straight_run
@@ -112,3 +112,64 @@ def test_plots(run, tmp_path):
         p = tmp_path / f"{name}.png"
         fig.savefig(p, dpi=50)
         assert p.stat().st_size > 1000
+
+
+def _ramp_run(seed: int, lag_s: float = 0.004, wiggle_km_h: float = 0.0):
+    """The demo's flat run without images: 200 frames at 200 fps while the speed ramps linearly
+    5 -> 30 km/h (``sideslip_flat``), a Correvit ``lag_s`` late, and a camera method sampling
+    the true speed at the frame mid-points with 0.1 % noise."""
+    from dicvd.sim.motion import speed_ramp
+    ft = 0.1 + np.arange(200) / 200.0
+    speed = speed_ramp(5.0, 30.0, ft[0], ft[-1])
+    if wiggle_km_h:
+        speed = Sum((speed, Sine(wiggle_km_h / 3.6, 4.0)))
+    motion = straight_run(speed, 5.0)
+    rec = sensors.correvit(motion, ft[0] - 0.02, ft[-1] + 0.02, sensors.CorrevitParams(lag_s=lag_s), seed=seed)
+    t = 0.5 * (ft[1:] + ft[:-1])
+    tr = motion.sample(t)
+    rng = np.random.default_rng(seed)
+    cam = pd.DataFrame({"t_s": t, "speed_m_s": tr.speed_m_s * (1 + 0.001 * rng.standard_normal(len(t))),
+                        "slip_angle_deg": tr.slip_angle_deg, "quality_ok": True})
+    return cam, correvit_frame(rec.data, rec.clock_offset_s)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_lag_on_a_linear_ramp_falls_back_and_says_so(seed):
+    # issue 11: a shifted straight line is a straight line, so the correlation was flat and its
+    # peak came out at the search bound (0.1 s for the true 4 ms: seeds 0 and 1), putting the
+    # camera speed 8-23 % off the Correvit in the table. Now: not found, configured lag (0)
+    # used, the reason in the lags table and the table's method rows.
+    cam, cv = _ramp_run(seed)
+    r = find_lag(cam["t_s"], cam["speed_m_s"], cv["t_s"], cv["speed_m_s"])
+    assert not r.ok and "flat correlation" in r.reason, r
+    with pytest.raises(DicvdError, match="flat correlation"):
+        estimate_lag(cam["t_s"], cam["speed_m_s"], cv["t_s"], cv["speed_m_s"])
+    res = compare({"planar": cam}, cv)
+    lag = res.lags.iloc[0]
+    assert lag["lag_s"] == 0.0 and not lag["estimated"] and "compare.correvit_lag_s=0" in lag["reason"], lag
+    row = res.table[res.table["source"] == "planar"].iloc[0]
+    assert row["lag_note"] == lag["reason"] and row["lag_s"] == 0.0
+    # 4 ms of unmodelled lag on 6.9 m/s^2 is ~0.6 % of the mean speed (was 8-23 % at the bound)
+    assert abs(row["speed_error_pct"]) < 1.0, row
+    cvrow = res.table[res.table["source"] == "correvit"].iloc[0]
+    assert cvrow["lag_note"] == ""
+
+
+def test_lag_on_a_ramp_with_real_variation_is_found():
+    # the same ramp with a 4 Hz, 0.5 km/h speed oscillation: the lag is determined again
+    cam, cv = _ramp_run(0, lag_s=0.012, wiggle_km_h=0.5)
+    r = find_lag(cam["t_s"], cam["speed_m_s"], cv["t_s"], cv["speed_m_s"])
+    assert r.ok and abs(r.lag_s - 0.012) <= 1.0 / 250.0, r
+    res = compare({"planar": cam}, cv)
+    assert bool(res.lags["estimated"].iloc[0]) and res.lags["reason"].iloc[0] == ""
+    assert res.table["lag_note"].eq("").all()
+
+
+def test_lag_beyond_the_search_bound_is_not_taken(run):
+    # a true lag outside +-max_lag_s puts the peak on the bound: not found, with that reason
+    _, methods, cv, _, lag = run
+    df = methods["planar"]
+    r = find_lag(df["t_s"], df["speed_m_s"], cv["t_s"], cv["speed_m_s"], max_lag_s=0.012)
+    assert not r.ok and "search bound" in r.reason, r
+    r = find_lag(df["t_s"], df["speed_m_s"], cv["t_s"], cv["speed_m_s"])
+    assert r.ok and abs(r.lag_s - lag) <= 1.0 / 250.0 and r.peak_corr > 0.9, r

@@ -17,7 +17,7 @@ Example
 ...                    "n_features": [40], "flow_px": [20.0], "tracker": ["lk"], "quality_ok": [True], "reason": [""]})
 >>> tr = pd.DataFrame({"sample": 0, "x0_px": p0[:, 0], "y0_px": p0[:, 1], "x1_px": p0[:, 0], "y1_px": p0[:, 1] + 20})
 >>> df = estimate_from_tracks("planar", iv, tr, (K, None), {"height_mm": 300})
->>> round(float(df["speed_m_s"].iloc[0]), 6), round(float(df["slip_angle_deg"].iloc[0]), 6)
+>>> round(float(df["speed_m_s"].iloc[0]), 6), round(float(df["slip_angle_deg"].iloc[0]), 6) + 0.0
 (1.2, 0.0)
 """
 
@@ -33,9 +33,11 @@ from dicvd.sideslip.planar import PlanarParams, planar_sample
 from dicvd.sideslip.pose import PoseParams, pose_sample
 from dicvd.sideslip.stereo import StereoParams, as_stereo, stereo_sample, windowed_rates
 from dicvd.sideslip.track import INTERVAL_COLUMNS, XYZ_COLUMNS, SamplingParams, TrackParams
-from dicvd.sideslip.vehicle import SAMPLE_COLUMNS, STEREO_COLUMNS, as_mount, empty_row, rows_to_frame
+from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, STEREO_COLUMNS, as_mount, empty_row, rows_to_frame,
+                                    slip_angle_deg)
 
-__all__ = ["METHODS", "PARAMS", "estimate_from_tracks", "method_params", "tracking_params"]
+__all__ = ["METHODS", "PARAMS", "estimate_from_tracks", "finish_samples", "mean_heading", "method_params",
+           "tracking_params"]
 
 #: the side-slip methods, in the order of the thesis (5.2, 5.3, 5.4)
 METHODS = ("planar", "pose", "stereo")
@@ -77,6 +79,63 @@ def tracking_params(method: str, params=None) -> tuple[TrackParams, SamplingPara
     e.g. the stereo method samples at 60 px, planar at 10 px)."""
     p = method_params(method, params)
     return p.track, p.sampling
+
+
+def finish_samples(method: str, df: pd.DataFrame, params) -> pd.DataFrame:
+    """What needs a sample's neighbours, after the per-sample estimates (both the table route and
+    the frame-by-frame one): the mean heading (planar, pose), the rate windows (pose, stereo);
+    the private ``_rotvec`` column is dropped."""
+    if "_rotvec" not in df.columns:
+        df["_rotvec"] = None
+    if method != "stereo":
+        mean_heading(df)
+    if method in ("stereo", "pose") and params.rate_window_s > 0:
+        windowed_rates(df, params.rate_window_s)
+    return df.drop(columns=["_rotvec"])
+
+
+def mean_heading(df: pd.DataFrame) -> pd.DataFrame:
+    """Turn each sample's velocity from the vehicle frame at the middle of its interval (half its
+    yaw, which the estimators apply) to the frame of its *mean* heading.
+
+    Why: a sample's truth is the mean body-frame velocity over its interval; while the yaw rate
+    changes within it (the 0.05 s slip transitions of a gimbal test: 150 deg/s of yaw within a
+    20 ms sample at 1 km/h), the heading at the middle of the rotation differs from the mean
+    heading by up to 0.7 deg. The yaw of contiguous good samples (``_rotvec[2]``, rad) gives
+    the heading at the sample boundaries; a monotone cubic through them
+    (``scipy.interpolate.PchipInterpolator``) gives the mean over each interval. A steady yaw
+    rate changes nothing (the interpolant is a line).
+    """
+    from scipy.interpolate import PchipInterpolator
+
+    if "_rotvec" not in df or len(df) < 2:
+        return df
+    ok = df["quality_ok"].to_numpy(bool).copy()
+    t0, t1 = df["t0_s"].to_numpy(float), df["t1_s"].to_numpy(float)
+    yaw = np.array([float(v[2]) if isinstance(v, tuple) else np.nan for v in df["_rotvec"]])
+    ok &= np.isfinite(yaw)
+    vx, vy = df["vx_m_s"].to_numpy(float).copy(), df["vy_m_s"].to_numpy(float).copy()
+    i, n = 0, len(df)
+    while i < n:
+        if not ok[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and ok[j + 1] and abs(t0[j + 1] - t1[j]) < 1e-9:
+            j += 1
+        if j > i:
+            tb = np.concatenate([[t0[i]], t1[i:j + 1]])
+            psi = np.concatenate([[0.0], np.cumsum(yaw[i:j + 1])])
+            f = PchipInterpolator(tb, psi)
+            for m, k in enumerate(range(i, j + 1)):
+                mean = float(f.integrate(tb[m], tb[m + 1])) / (tb[m + 1] - tb[m])
+                d = mean - 0.5 * (psi[m] + psi[m + 1])
+                c, s = np.cos(-d), np.sin(-d)
+                vx[k], vy[k] = c * vx[k] - s * vy[k], s * vx[k] + c * vy[k]
+        i = j + 1
+    df["vx_m_s"], df["vy_m_s"] = vx, vy
+    df["slip_angle_deg"] = slip_angle_deg(vx, vy)
+    return df
 
 
 def _check_tables(method: str, intervals: pd.DataFrame, tracks: pd.DataFrame) -> None:
@@ -163,12 +222,7 @@ def estimate_from_tracks(method: str, intervals: pd.DataFrame, tracks: pd.DataFr
         rows.append(row)
     cols = STEREO_COLUMNS if method == "stereo" else SAMPLE_COLUMNS
     df = rows_to_frame(rows, cols)
-    if method == "stereo":
-        if "_rotvec" not in df.columns:
-            df["_rotvec"] = None
-        if p.rate_window_s > 0:
-            windowed_rates(df, p.rate_window_s)
-        df = df.drop(columns=["_rotvec"])
+    df = finish_samples(method, df, p)
     if len(df) and not df["quality_ok"].any():
         counts = df["reason"].str.split(":").str[0].value_counts().to_dict()
         raise DicvdError(f"side-slip {method}: no usable sample from {len(df)} intervals ({counts}); "

@@ -1,15 +1,24 @@
 """Planar slip-angle method (thesis section 5.2): direction of travel of the tracked ground features.
 
-The camera looks down at the road; when the vehicle moves in the road plane all features move
-in one direction with one speed. RANSAC with a one-feature model (the flow vector of a random
-feature) finds the largest group moving together (within ``angle_tol_deg`` in direction and
-``magnitude_tol`` in length); the model is then the *mean* of that group's flow (thesis 5.2.1).
-The image velocity becomes the camera velocity with the mount height and the focal length,
-then the vehicle velocity with the mount rotation; the slip angle is ``atan2(vy, vx)`` over
-the full circle.
+The camera looks down at the road; when the vehicle moves in the road plane the ground moves
+in the image as a rigid 2D motion: a translation (the direction of travel) and, while the
+vehicle yaws, a rotation about the optical axis. The thesis' RANSAC takes one feature's flow
+as the model and averages the group moving with it (within ``angle_tol_deg`` and
+``magnitude_tol``; :func:`direction_ransac`). That model has no rotation: under a yaw rate the
+flow turns across the image (0.27 deg of yaw per sample at 20 deg/s and 1.5 km/h is 1.9 px at
+400 px from the centre on a 10 px flow), the 2 deg test keeps only the features near the drawn
+one, and their mean carries the rotation's flow at their place (cornering at 1-2 km/h: -2.3 deg
+of bias; the 0.05 s slip transitions of a gimbal test at 1 km/h: 0.18 deg RMS). So here the
+RANSAC model is the 2D similarity of the ground points (``cv2.estimateAffinePartial2D``, two
+points per hypothesis, least-squares refinement on the inliers), with the old test's tolerance
+as a distance. From it: the camera's displacement over the ground, expressed in the camera axes
+at the *middle* of the interval (rotated by half the yaw, so it is the direction of the mean
+velocity the interval stands for), and the yaw rate. The image motion becomes the camera
+velocity with the mount height and the focal length, then the vehicle velocity with the mount
+rotation; the slip angle is ``atan2(vy, vx)`` over the full circle.
 
 It assumes planar motion: roll, pitch and heave leak into the result (thesis fig. 5.4), which
-the pose and stereo methods correct.
+the pose and stereo methods correct. Roll and pitch rates are not measured (NaN).
 
 Example
 -------
@@ -23,13 +32,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import pandas as pd
 
 from dicvd.errors import DicvdError
 from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult,
-                                  _no_usable, direction_ransac, feed, track_run, undistort_px)
+                                  _no_usable, direction_ransac, feed, normalise_px, track_run)
 from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, camera_to_vehicle, empty_row, motion_row,
                                     rows_to_frame)
 
@@ -42,14 +52,15 @@ class PlanarParams:
 
     Parameters
     ----------
-    angle_tol_deg : float
-        RANSAC inlier tolerance on the flow direction.
-    magnitude_tol : float
-        RANSAC inlier tolerance on the flow length, relative.
+    angle_tol_deg, magnitude_tol : float
+        RANSAC inlier tolerance, as the thesis' direction and relative length tolerances of a
+        flow vector: a feature agrees with the ground's motion when its residual is within
+        ``|median flow| * hypot(magnitude_tol, sin(angle_tol_deg))`` (0.6 px on 10 px).
     min_px_tol : float
-        Floor of the vector tolerance in pixels (tiny flows).
+        Floor of that tolerance in pixels (tiny flows).
     n_hypotheses : int
-        RANSAC iterations (one-point model; 64 find a 50 % inlier set with certainty).
+        RANSAC iterations (two-point similarity model; 64 find a 50 % inlier set with
+        certainty 1 - 1e-8).
     min_inliers : int
         Fewer inliers: flagged sample.
     seed : int
@@ -81,26 +92,56 @@ class PlanarParams:
 
 def planar_sample(pts0_px: np.ndarray, pts1_px: np.ndarray, t0_s: float, t1_s: float, K: np.ndarray,
                   dist: np.ndarray, mount: Mount, params: PlanarParams, rng: np.random.Generator) -> tuple[dict, np.ndarray]:
-    """One planar sample from the correspondences of an interval; ``(row, inliers)``."""
+    """One planar sample from the correspondences of an interval; ``(row, inliers)``.
+
+    ``rng`` is unused (OpenCV's RANSAC draws from its own fixed seed per call, so the result is
+    reproducible); it is kept for the common estimator signature.
+    """
     p = params
     n = len(pts0_px)
-    u0 = undistort_px(pts0_px, K, dist)
-    u1 = undistort_px(pts1_px, K, dist)
-    flow = u1 - u0
-    mean, inl = direction_ransac(flow, p.angle_tol_deg, p.magnitude_tol, p.min_px_tol, p.n_hypotheses, rng)
+    f = float(K[0, 0])
+    # undistorted, isotropic pixel coordinates about the principal point (normalised * f)
+    q0 = normalise_px(pts0_px, K, dist) * f
+    q1 = normalise_px(pts1_px, K, dist) * f
+    flow = q1 - q0
+    if n < 2:
+        return empty_row(t0_s, t1_s, f"too few inliers: {n} < {p.min_inliers}", n, 0), np.zeros(n, bool)
+    tol = max(p.min_px_tol, float(np.median(np.hypot(flow[:, 0], flow[:, 1])))
+              * float(np.hypot(p.magnitude_tol, np.sin(np.radians(p.angle_tol_deg)))))
+    M, mask = cv2.estimateAffinePartial2D(q0.astype(np.float32), q1.astype(np.float32), method=cv2.RANSAC,
+                                          ransacReprojThreshold=tol, maxIters=int(p.n_hypotheses),
+                                          confidence=0.999, refineIters=10)
+    inl = np.zeros(n, bool) if mask is None else mask.ravel().astype(bool)
     k = int(np.count_nonzero(inl))
-    if k < p.min_inliers:
+    if M is None or k < p.min_inliers:
         return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers}", n, k), inl
+    # q1 = s R(phi) q0 + t: camera 1 sits over the ground point q0 = -R(-phi) t / s of frame 0, its
+    # axes turned by -phi about the optical axis. The displacement is taken in the axes at the
+    # middle of the interval (turned by -phi/2) and the chord lengthened to the arc.
+    a, b, t = float(M[0, 0]), float(M[1, 0]), M[:, 2].astype(np.float64)
+    phi, scale = float(np.arctan2(b, a)), float(np.hypot(a, b))
+    c1 = -_rot2(-phi) @ t / scale
+    d_mid = _rot2(0.5 * phi) @ c1
+    arc = 1.0 if phi == 0 else (0.5 * phi) / np.sin(0.5 * phi)
     dt = t1_s - t0_s
-    # A ground point at depth Z moves by -f T / Z when the camera translates by T.
     z_m = mount.height_mm / 1000.0
-    v_cam = np.array([-mean[0] * z_m / K[0, 0], -mean[1] * z_m / K[1, 1], 0.0]) / dt
-    v_body, _ = camera_to_vehicle(v_cam, np.zeros(3), mount)
-    resid = float(np.sqrt(np.mean(np.sum((flow[inl] - mean) ** 2, axis=1))))
+    v_cam = np.array([d_mid[0], d_mid[1], 0.0]) * (z_m / f) * arc / dt
+    w_cam = np.array([0.0, 0.0, -phi]) / dt
+    v_body, w_body = camera_to_vehicle(v_cam, w_cam, mount)
+    # Only the yaw is seen by a planar fit, and on rough ground it takes up the roll and pitch
+    # (6 deg/s RMS on the paving ride): not reported, only used for the heading within the run.
+    yaw_rad = float(w_body[2] * dt)
+    resid_v = q1[inl] - (q0[inl] @ M[:, :2].T + t)
+    resid = float(np.sqrt(np.mean(np.sum(resid_v ** 2, axis=1))))
     row = motion_row(t0_s, t1_s, v_body, np.full(3, np.nan), n_features=n, n_inliers=k, residual=resid,
-                     flow_px=float(np.hypot(*mean)))
+                     flow_px=float(np.hypot(*flow[inl].mean(axis=0))), _rotvec=(np.nan, np.nan, yaw_rad))
     row["vz_m_s"] = np.nan  # not observable from planar flow
     return row, inl
+
+
+def _rot2(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s], [s, c]])
 
 
 class PlanarOdometry(KeyFrameOdometry):
@@ -114,6 +155,7 @@ class PlanarOdometry(KeyFrameOdometry):
     """
 
     columns = SAMPLE_COLUMNS
+    method = "planar"
 
     def __init__(self, K: np.ndarray, dist: np.ndarray, mount: Mount, params: PlanarParams = PlanarParams()):
         super().__init__(params.track, params.sampling, K, dist, mount=mount)
@@ -128,7 +170,10 @@ class PlanarOdometry(KeyFrameOdometry):
 def run_pipeline(odo: KeyFrameOdometry, frames, t_s, right_frames=None) -> pd.DataFrame:
     """Feed frames (stack or chunks) through a frame-by-frame pipeline and collect its samples
     (the live route; :func:`estimate_planar` goes through the track table instead)."""
+    from dicvd.sideslip.estimate import finish_samples
+
     df = rows_to_frame(list(feed(odo, frames, t_s, right_frames)), odo.columns)
+    df = finish_samples(odo.method, df, odo.params)
     if odo.n_frames < 2:
         raise DicvdError(f"side-slip: {odo.n_frames} frame(s); need at least 2 overlapping frames")
     if not df["quality_ok"].any():

@@ -81,6 +81,10 @@ class PoseParams:
         direction of travel and above all the rotation improve with the baseline; at 10 px
         the slip RMS was 0.07 deg (5 km/h, 500 fps camera) and the rates tens of deg/s, at
         60 px 0.02-0.03 deg and a few deg/s, with samples still at 35-250 Hz.
+    rate_window_s : float
+        Roll/pitch/yaw rates over a window of at least this long around each sample (the
+        homography rotations of consecutive samples chained, as the stereo method does; the
+        window is in ``rate_t0_s``/``rate_t1_s``); 0: each sample's own rotation.
     """
 
     method: str = "magsac"
@@ -97,6 +101,7 @@ class PoseParams:
     seed: int = 0
     track: TrackParams = field(default_factory=TrackParams)
     sampling: SamplingParams = field(default_factory=lambda: SamplingParams(min_motion_px=60.0))
+    rate_window_s: float = 0.05
 
     def __post_init__(self) -> None:
         coerce_fields(self)
@@ -182,6 +187,17 @@ def pose_sample(pts0_px: np.ndarray, pts1_px: np.ndarray, t0_s: float, t1_s: flo
         v_body, w_body = camera_to_vehicle(v_cam, w_cam, mount)
     else:  # velocity of the camera itself
         v_body, w_body = mount.R_body_cam @ v_cam, mount.R_body_cam @ w_cam
+    # The rates from the plane's homography (see _plane_rotation); the essential matrix's own
+    # rotation only serves the lever arm above, where its error cancels against the translation's.
+    w_h = _plane_rotation(n0[inl], n1[inl], n_exp)
+    if w_h is not None:
+        w_body = mount.R_body_cam @ w_h / dt
+    # The displacement is seen in the vehicle frame at the start of the interval, the sample
+    # stands for its middle: turn it by half the interval's yaw (and the chord to the arc).
+    half = 0.5 * float(w_body[2]) * dt
+    if np.isfinite(half) and half != 0.0:
+        c, s = np.cos(-half), np.sin(-half)
+        v_body = np.array([c * v_body[0] - s * v_body[1], s * v_body[0] + c * v_body[1], v_body[2]]) * (half / np.sin(half))
     # residual: RMS epipolar (Sampson) distance of the inliers, in pixels
     E = _skew(t) @ R
     x0 = np.column_stack([n0[inl], np.ones(k)])
@@ -190,14 +206,48 @@ def pose_sample(pts0_px: np.ndarray, pts1_px: np.ndarray, t0_s: float, t1_s: flo
     num = np.einsum("ij,ij->i", x1, Ex0)
     den = Ex0[:, 0] ** 2 + Ex0[:, 1] ** 2 + Etx1[:, 0] ** 2 + Etx1[:, 1] ** 2
     resid = float(np.sqrt(np.mean(num ** 2 / np.maximum(den, 1e-30))) * f)
-    row = motion_row(t0_s, t1_s, v_body, w_body, n_features=n, n_inliers=k, residual=resid)
+    row = motion_row(t0_s, t1_s, v_body, w_body, n_features=n, n_inliers=k, residual=resid,
+                     _rotvec=tuple(w_body * dt))
     return row, inl
+
+
+def _plane_rotation(n0: np.ndarray, n1: np.ndarray, n_exp: np.ndarray) -> np.ndarray | None:
+    """Rotation vector (camera 1 axes relative to camera 0, camera frame, rad) from the ground
+    plane's homography ``H = R + t n^T / d`` of the inliers, or None.
+
+    Why not the essential matrix's rotation: on points of a plane every ``[t']x H`` satisfies the
+    epipolar constraints, so E, and with it the split between rotation and translation, is
+    ill-conditioned (roll/pitch rates 19 / 45 deg/s RMS at 20 km/h on flat asphalt for a true
+    0). The homography is not: its third row carries the roll and pitch directly (1.2 / 3.4
+    deg/s per sample), and chained over a rate window (:func:`~dicvd.sideslip.stereo.windowed_rates`)
+    the per-frame errors telescope. ``cv2.findHomography`` (least squares and Levenberg-Marquardt
+    on the inliers), ``cv2.decomposeHomographyMat``; the solution whose normal is nearest the
+    mount's ground normal.
+    """
+    if len(n0) < 8:
+        return None
+    H, _ = cv2.findHomography(n0, n1, 0)
+    if H is None:
+        return None
+    _, Rs, _, ns = cv2.decomposeHomographyMat(H, np.eye(3))
+    i = int(np.argmax([float(np.ravel(nn) @ n_exp) for nn in ns]))
+    rvec, _ = cv2.Rodrigues(Rs[i].T)
+    rvec = rvec.ravel()
+    # The rotation about the optical axis from the image similarity instead: the decomposition
+    # couples it with the tilt of the fitted plane (t n^T / d), which biased the yaw rate by -6 %
+    # at 40 km/h under 20 deg/s of cornering; the similarity's tangential flow is free of it.
+    M, _ = cv2.estimateAffinePartial2D(n0.astype(np.float32), n1.astype(np.float32), method=cv2.LMEDS,
+                                       refineIters=10)
+    if M is not None:
+        rvec[2] = -float(np.arctan2(M[1, 0], M[0, 0]))
+    return rvec
 
 
 class PoseOdometry(KeyFrameOdometry):
     """Pose method as a frame-by-frame pipeline (KISS-ICP style)."""
 
     columns = SAMPLE_COLUMNS
+    method = "pose"
 
     def __init__(self, K: np.ndarray, dist: np.ndarray, mount: Mount, params: PoseParams = PoseParams()):
         super().__init__(params.track, params.sampling, K, dist, mount=mount)

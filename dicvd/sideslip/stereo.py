@@ -210,6 +210,7 @@ class StereoOdometry(KeyFrameOdometry):
     """
 
     columns = STEREO_COLUMNS
+    method = "stereo"
 
     def __init__(self, geo: StereoGeometry, mount: Mount, params: StereoParams = StereoParams()):
         super().__init__(params.track, params.sampling, geo.K1, geo.d1, geo, mount)

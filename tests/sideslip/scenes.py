@@ -18,7 +18,8 @@ from dicvd.sim import heightfield, textures
 from dicvd.sim.camera import Camera, StereoRig
 from dicvd.sim.ground import Imaging, render_ground, render_stereo
 from dicvd.sim.motion import (Mount, Motion, Scaled, Trajectory, body_response, camera_poses, constant_speed,
-                              straight_run)
+                              steady_circle, straight_run)
+from dicvd.sim.motion import setpoints as sim_setpoints
 
 #: light sensor noise, no vignetting/shading (shading of a height field is kept for rough clips)
 IMAGING = Imaging(supersample=1, read_noise_dn=1.0, full_well_e=10000.0, vignetting=0.0, shading=False)
@@ -47,7 +48,8 @@ def clip(speed_km_h: float = 20.0, slip_deg: float = 0.0, n_frames: int = 24, *,
          size: tuple = (640, 480), hfov_deg: float = 62.0, height_mm: float = 300.0, rough: bool = False,
          stereo: bool = False, baseline_mm: float = 100.0, texture: str = "asphalt", exposure_s: float = 1e-4,
          n_sub: int = 1, t0_s: float = 0.5, mount_rpy_deg: tuple = (180.0, 0.0, -90.0), imaging: Imaging = IMAGING,
-         seed: int = 0, gain: float = 1.0, ride_gain: float = 1.0) -> Clip:
+         seed: int = 0, gain: float = 1.0, ride_gain: float = 1.0, yaw_rate_deg_s: float = 0.0,
+         setpoints: tuple = (), transition_s: float = 0.05) -> Clip:
     """Render a straight run at a constant speed and slip set point (the thesis' gimbal test, 5.5).
 
     ``rough=True`` drives over Belgian paving (``sim.heightfield.belgian_paving``) with the
@@ -59,11 +61,23 @@ def clip(speed_km_h: float = 20.0, slip_deg: float = 0.0, n_frames: int = 24, *,
     ~2 mm of heave. A camera away from the CG or a stiffer vehicle sees several times that
     (thesis fig. 5.15: near the wheel the slip oscillations are much larger); ``ride_gain=4``
     gives ~4 deg/s roll and pitch rates, the ride that biases the planar method.
+
+    ``yaw_rate_deg_s`` != 0: a steady circle (``sim.motion.steady_circle``, radius V / yaw rate)
+    at ``slip_deg``, cornering to the left. ``setpoints``: slip levels held for equal parts of the
+    clip, joined by ``transition_s`` smooth moves (the gimbal test of ``sideslip_flat``).
     """
     cam = Camera.from_fov(size[0], size[1], hfov_deg)
     mount = Mount(height_mm, mount_rpy_deg)
     t = t0_s + np.arange(n_frames) / fps
-    motion = straight_run(constant_speed(speed_km_h), float(slip_deg))
+    if yaw_rate_deg_s:
+        v = float(constant_speed(speed_km_h).value(0.0))
+        motion = steady_circle(v, v / np.radians(abs(yaw_rate_deg_s)), float(slip_deg), left=yaw_rate_deg_s > 0)
+    elif setpoints:
+        n = len(setpoints)
+        hold = (t[-1] - t[0] - (n - 1) * transition_s) / n
+        motion = straight_run(constant_speed(speed_km_h), sim_setpoints(setpoints, hold, transition_s, t0_s=t[0]))
+    else:
+        motion = straight_run(constant_speed(speed_km_h), float(slip_deg))
     if rough:
         surface = heightfield.belgian_paving(seed)
         motion = body_response(motion, surface.height_mm, t[-1] + 0.1)

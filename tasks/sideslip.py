@@ -171,7 +171,7 @@ def track(ctx) -> dict:
     return {"frames": len(t_s), "stereo": stereo, **summary}
 
 
-@stage("estimate", version="2", params=EstimateStageParams, upstream=("track", "calibrate"),
+@stage("estimate", version="3", params=EstimateStageParams, upstream=("track", "calibrate"),
        spec_keys=("measurements", "frames"), resolved=_resolved_estimators)
 def estimate(ctx) -> dict:
     from storage.tables import read_table, write_table

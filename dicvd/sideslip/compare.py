@@ -70,12 +70,12 @@ def ins_frame(data: pd.DataFrame, clock_offset_s: float = 0.0, time_column: str 
     return pd.DataFrame(out)
 
 
-def _check_time(df: pd.DataFrame, name: str) -> np.ndarray:
+def _check_time(df: pd.DataFrame, name: str, min_n: int = 2) -> np.ndarray:
     if "t_s" not in df:
         raise DicvdError(f"{name}: no 't_s' column (DAQ time base); columns are {list(df.columns)}")
     t = df["t_s"].to_numpy(float)
-    if len(t) < 2 or np.any(np.diff(t) <= 0):
-        raise DicvdError(f"{name}: 't_s' must hold >= 2 strictly increasing times")
+    if len(t) < min_n or np.any(np.diff(t) <= 0):
+        raise DicvdError(f"{name}: 't_s' must hold >= {min_n} strictly increasing times")
     return t
 
 
@@ -312,10 +312,11 @@ def compare(methods: dict, correvit: pd.DataFrame | None = None, ins: pd.DataFra
         raise DicvdError("compare: no camera method given")
     good = {}
     for name, df in methods.items():
-        _check_time(df, f"method {name!r}")
+        # a short run may give a method one sample: it is still compared (its lag falls back)
+        _check_time(df, f"method {name!r}", min_n=1)
         g = df[df["quality_ok"].astype(bool)] if "quality_ok" in df else df
-        if len(g) < 2:
-            raise DicvdError(f"compare: method {name!r} has {len(g)} good samples; nothing to compare")
+        if len(g) < 1:
+            raise DicvdError(f"compare: method {name!r} has no good sample; nothing to compare")
         good[name] = g.reset_index(drop=True)
     if segments is None:
         t_lo = min(g["t_s"].iloc[0] for g in good.values())

@@ -41,8 +41,9 @@ def plot_slip_speed(methods: dict, correvit: pd.DataFrame | None = None, title: 
         ax_b.plot(correvit["t_s"], correvit["slip_angle_deg"], color="0.6", lw=0.8, label="Correvit")
     for name, df in methods.items():
         g = _good(df)
-        ax_v.plot(g["t_s"], g["speed_m_s"] * 3.6, lw=1.0, label=name)
-        ax_b.plot(g["t_s"], g["slip_angle_deg"], lw=1.0, label=name)
+        # markers: a short run's single sample still shows
+        ax_v.plot(g["t_s"], g["speed_m_s"] * 3.6, lw=1.0, marker=".", ms=3, label=name)
+        ax_b.plot(g["t_s"], g["slip_angle_deg"], lw=1.0, marker=".", ms=3, label=name)
     ax_v.set_ylabel("speed [km/h]")
     ax_b.set_ylabel("slip angle [deg]")
     ax_b.set_xlabel("time [s]")
@@ -65,7 +66,7 @@ def plot_rates(methods: dict, ins: pd.DataFrame | None = None, title: str = "") 
         for name, df in methods.items():
             g = _good(df)
             if col in g and np.isfinite(g[col]).any():
-                ax.plot(g["t_s"], g[col], lw=1.0, label=name)
+                ax.plot(g["t_s"], g[col], lw=1.0, marker=".", ms=3, label=name)
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8)

@@ -173,3 +173,21 @@ def test_lag_beyond_the_search_bound_is_not_taken(run):
     assert not r.ok and "search bound" in r.reason, r
     r = find_lag(df["t_s"], df["speed_m_s"], cv["t_s"], cv["speed_m_s"])
     assert r.ok and abs(r.lag_s - lag) <= 1.0 / 250.0 and r.peak_corr > 0.9, r
+
+
+def test_a_method_with_one_sample_is_compared(run, tmp_path):
+    # issue 17: a short run gave pose one sample and compare crashed ("'t_s' must hold >= 2
+    # strictly increasing times"); now it is compared, its lag falls back with the reason
+    _, methods, cv, ins, lag = run
+    one = methods["stereo"].iloc[[100]].reset_index(drop=True)
+    res = compare({"planar": methods["planar"], "pose": one}, cv, ins)
+    t = res.table
+    row = t[t["source"] == "pose"].iloc[0]
+    assert row["n"] == 1 and np.isfinite(row["slip_mean_deg"]) and np.isfinite(row["speed_error_pct"]), row
+    lags = res.lags.set_index(["source", "reference"])
+    assert not lags.loc[("pose", "correvit"), "estimated"] and "4 finite samples" in lags.loc[("pose", "correvit"), "reason"]
+    assert abs(lags.loc[("planar", "correvit"), "lag_s"] - lag) <= 1.0 / 250.0
+    fig = plots.plot_slip_speed({"pose": one}, cv)
+    fig.savefig(tmp_path / "one.png", dpi=40)
+    with pytest.raises(DicvdError, match="no good sample"):
+        compare({"pose": one.assign(quality_ok=False)}, cv)

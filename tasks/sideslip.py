@@ -268,7 +268,7 @@ def compare(ctx) -> dict:
     from storage.tables import read_table, write_table
     ss = _sideslip()
     from dicvd.sideslip import plots
-    from dicvd.sideslip.compare import slip_vz_psd, table_5_1
+    from dicvd.sideslip.compare import slip_vz_psd, table_5_1, truth_errors
     p = ctx.params
     est = ctx.input_dir("estimate")
     methods = {f.stem.removeprefix("samples_"): read_table(f) for f in sorted(est.glob("samples_*.parquet"))}
@@ -300,7 +300,7 @@ def compare(ctx) -> dict:
     if ctx.spec.get("truth"):
         truth = read_table(ctx.spec["truth"])
         for name, df in methods.items():
-            truth_rows += _truth_errors(name, df[df["quality_ok"].astype(bool)], truth)
+            truth_rows += truth_errors(name, df, truth)
         write_table(pd.DataFrame(truth_rows), ctx.out / "truth_errors.parquet",
                     {"slip_rms_error_deg": "deg", "slip_bias_deg": "deg", "speed_error_pct": "%"})
     title = f"{ctx.campaign} / {ctx.run}"
@@ -322,34 +322,6 @@ def compare(ctx) -> dict:
     _prefect_table(ctx, cmp.table)
     return {"segments": int(cmp.table["segment"].nunique()), "lags_s": cmp.lags.to_dict("records"),
             "lag_note": lag_note, "truth_errors": truth_rows}
-
-
-def _truth_errors(name, good, truth) -> list[dict]:
-    """Errors against a simulated run's exact motion, each sample against the truth averaged over
-    its own interval [t0_s, t1_s] (a camera measures the mean motion between its two frames);
-    over the whole run and over the frames held at a set point."""
-    from dicvd.sideslip.vehicle import wrap_deg
-    t = truth["t_s"].to_numpy(float)
-    c = {k: np.r_[0.0, np.cumsum(truth[k].to_numpy(float))] for k in ("vx_m_s", "vy_m_s", "speed_m_s")}
-    i0 = np.searchsorted(t, good["t0_s"].to_numpy(float) - 1e-9)
-    i1 = np.searchsorted(t, good["t1_s"].to_numpy(float) + 1e-9)
-    n = np.maximum(i1 - i0, 1)
-    mean = {k: (v[i1] - v[i0]) / n for k, v in c.items()}
-    slip_true = np.degrees(np.arctan2(mean["vy_m_s"], mean["vx_m_s"]))
-    e = wrap_deg(good["slip_angle_deg"].to_numpy(float) - slip_true)
-    ev = good["speed_m_s"].to_numpy(float) - mean["speed_m_s"]
-    held = np.ones(len(good), bool)
-    if "setpoint_deg" in truth:
-        sp = np.r_[0.0, np.cumsum(~np.isfinite(truth["setpoint_deg"].to_numpy(float)))]
-        held = (sp[i1] - sp[i0]) == 0
-    rows = []
-    for label, sel in (("whole run", np.ones(len(good), bool)), ("held set points", held)):
-        if sel.any():
-            rows.append({"source": name, "part": label, "n": int(sel.sum()),
-                         "slip_rms_error_deg": float(np.sqrt(np.mean(e[sel] ** 2))),
-                         "slip_bias_deg": float(np.mean(e[sel])),
-                         "speed_error_pct": float(100 * np.mean(ev[sel]) / np.mean(mean["speed_m_s"][sel]))})
-    return rows
 
 
 def _prefect_table(ctx, table) -> None:

@@ -36,7 +36,8 @@ from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.vehicle import wrap_deg
 
 __all__ = ["correvit_frame", "ins_frame", "LagEstimate", "find_lag", "estimate_lag", "resample_reference",
-           "segments_from_setpoints", "CompareParams", "Comparison", "compare", "table_5_1", "slip_vz_psd"]
+           "segments_from_setpoints", "CompareParams", "Comparison", "compare", "table_5_1", "slip_vz_psd",
+           "truth_errors"]
 
 KMH = 3.6
 
@@ -435,3 +436,56 @@ def slip_vz_psd(samples: pd.DataFrame, fs_hz: float | None = None, nperseg: int 
     _, co = signal.coherence(slip, vz, fs, nperseg=n, detrend="constant")
     return pd.DataFrame({"f_hz": f, "slip_psd_deg2_hz": ps, "vz_psd_m2_s2_hz": pv, "csd_abs": np.abs(pc),
                          "coherence": co})
+
+
+def _cumulative_mean(t: np.ndarray, x: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Mean of the piecewise-linear ``x(t)`` over each ``[a, b]`` (exact trapezoid integral)."""
+    F = np.concatenate([[0.0], np.cumsum(0.5 * (x[1:] + x[:-1]) * np.diff(t))])
+
+    def integral(q):
+        i = np.clip(np.searchsorted(t, q, "right") - 1, 0, len(t) - 2)
+        h = q - t[i]
+        slope = (x[i + 1] - x[i]) / (t[i + 1] - t[i])
+        return F[i] + h * (x[i] + 0.5 * slope * h)
+
+    return (integral(b) - integral(a)) / np.maximum(b - a, 1e-12)
+
+
+def truth_errors(name: str, samples: pd.DataFrame, truth: pd.DataFrame) -> list[dict]:
+    """Errors of a method's good samples against a simulated run's exact motion.
+
+    ``truth`` is the scenario's ``truth.parquet``: one row per frame, ``t_s`` the frame's time on
+    the DAQ clock (the middle of its exposure), ``vx_m_s``, ``vy_m_s``, ``speed_m_s`` (vehicle
+    frame) and optionally ``setpoint_deg`` (NaN while moving between set points). Each sample is
+    compared with the truth averaged over its own interval ``[t0_s, t1_s]`` (a camera measures the
+    mean motion between its two frames), integrating the linearly interpolated truth. Why not
+    the mean of the truth rows between the two frames' indices: those were found with a 1 ns
+    tolerance, and frame times from the DAQ's trigger edges sit a fraction of a DAQ sample off
+    the truth's, which shifted the window by a frame and read the truth half a frame late
+    (on a 25 km/h/s ramp at 200 fps: -1.28 % speed error for an unbiased +0.05 %).
+
+    Returns rows ``source``, ``part`` ("whole run", "held set points"), ``n``,
+    ``slip_rms_error_deg``, ``slip_bias_deg``, ``speed_error_pct``.
+    """
+    good = samples[samples["quality_ok"].astype(bool)] if "quality_ok" in samples else samples
+    t = truth["t_s"].to_numpy(float)
+    a, b = good["t0_s"].to_numpy(float), good["t1_s"].to_numpy(float)
+    mean = {k: _cumulative_mean(t, truth[k].to_numpy(float), a, b) for k in ("vx_m_s", "vy_m_s", "speed_m_s")}
+    slip_true = np.degrees(np.arctan2(mean["vy_m_s"], mean["vx_m_s"]))
+    e = wrap_deg(good["slip_angle_deg"].to_numpy(float) - slip_true)
+    ev = good["speed_m_s"].to_numpy(float) - mean["speed_m_s"]
+    held = np.ones(len(good), bool)
+    if "setpoint_deg" in truth:
+        # held: no frame between the two (nearest) frames of the interval is in a transition
+        moving = np.r_[0.0, np.cumsum(~np.isfinite(truth["setpoint_deg"].to_numpy(float)))]
+        mid = 0.5 * (t[1:] + t[:-1])
+        i0, i1 = np.searchsorted(mid, a), np.searchsorted(mid, b) + 1
+        held = (moving[i1] - moving[i0]) == 0
+    rows = []
+    for label, sel in (("whole run", np.ones(len(good), bool)), ("held set points", held)):
+        if sel.any():
+            rows.append({"source": name, "part": label, "n": int(sel.sum()),
+                         "slip_rms_error_deg": float(np.sqrt(np.mean(e[sel] ** 2))),
+                         "slip_bias_deg": float(np.mean(e[sel])),
+                         "speed_error_pct": float(100 * np.mean(ev[sel]) / np.mean(mean["speed_m_s"][sel]))})
+    return rows

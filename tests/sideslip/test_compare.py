@@ -191,3 +191,32 @@ def test_a_method_with_one_sample_is_compared(run, tmp_path):
     fig.savefig(tmp_path / "one.png", dpi=40)
     with pytest.raises(DicvdError, match="no good sample"):
         compare({"pose": one.assign(quality_ok=False)}, cv)
+
+
+@pytest.mark.parametrize("offset_s", [3e-5, -3e-5, 0.0])
+def test_truth_errors_read_the_truth_on_time(offset_s):
+    # issue 17: the truth comparison matched sample intervals to truth rows with a 1 ns tolerance;
+    # frame times from DAQ trigger edges sit a fraction of a DAQ sample (0.1 ms at 10 kHz) off the
+    # truth's, which moved the window by a frame and read the truth half a frame late (-1.28 %
+    # speed error for an unbiased method on the demo's 25 km/h/s ramp). Exact samples now score 0.
+    from dicvd.sideslip.compare import truth_errors
+    from dicvd.sim.motion import speed_ramp
+    ft = 0.1 + np.arange(200) / 200.0
+    motion = straight_run(speed_ramp(5.0, 30.0, ft[0], ft[-1]), setpoints([0.0, 5.0], 0.45, 0.095, t0_s=ft[0]))
+    tr = motion.sample(ft)
+    truth = pd.DataFrame({"t_s": ft, "vx_m_s": tr.vx_m_s, "vy_m_s": tr.vy_m_s, "speed_m_s": tr.speed_m_s,
+                          "setpoint_deg": np.where(np.abs(tr.slip_angle_deg - np.round(tr.slip_angle_deg)) < 1e-9,
+                                                   tr.slip_angle_deg, np.nan)})
+    k = np.arange(0, 198, 2)
+    t0, t1 = ft[k] + offset_s, ft[k + 2] + offset_s
+    # exact interval-mean motion of each sample (fine quadrature of the true motion)
+    x, w = np.polynomial.legendre.leggauss(12)
+    tt = 0.5 * (t0 + t1)[:, None] + 0.5 * (t1 - t0)[:, None] * x
+    m = motion.sample(tt.ravel())
+    vx = (m.vx_m_s.reshape(tt.shape) * w).sum(1) / 2
+    vy = (m.vy_m_s.reshape(tt.shape) * w).sum(1) / 2
+    samples = pd.DataFrame({"t0_s": t0, "t1_s": t1, "t_s": 0.5 * (t0 + t1), "speed_m_s": np.hypot(vx, vy),
+                            "slip_angle_deg": np.degrees(np.arctan2(vy, vx)), "quality_ok": True})
+    rows = {r["part"]: r for r in truth_errors("exact", samples, truth)}
+    assert abs(rows["whole run"]["speed_error_pct"]) < 0.01, rows
+    assert rows["held set points"]["slip_rms_error_deg"] < 0.01 and rows["held set points"]["n"] < len(samples), rows

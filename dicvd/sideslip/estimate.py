@@ -29,6 +29,7 @@ import pandas as pd
 
 from dicvd.errors import DicvdError
 from dicvd.sideslip.camera import as_intrinsics
+from dicvd.sideslip.outliers import flag_outliers
 from dicvd.sideslip.planar import PlanarParams, planar_sample
 from dicvd.sideslip.pose import PoseParams, pose_sample
 from dicvd.sideslip.stereo import StereoParams, as_stereo, stereo_sample, windowed_rates
@@ -81,17 +82,23 @@ def tracking_params(method: str, params=None) -> tuple[TrackParams, SamplingPara
     return p.track, p.sampling
 
 
-def finish_samples(method: str, df: pd.DataFrame, params) -> pd.DataFrame:
+def finish_samples(method: str, df: pd.DataFrame, params, mount=None, f_px: float | None = None) -> pd.DataFrame:
     """What needs a sample's neighbours, after the per-sample estimates (both the table route and
-    the frame-by-frame one): the mean heading (planar, pose), the rate windows (pose, stereo);
-    the private ``_rotvec`` column is dropped."""
+    the frame-by-frame one): the planar yaw window (with ``mount`` and the focal length
+    ``f_px``), the outliers (:func:`~dicvd.sideslip.outliers.flag_outliers`), the mean heading (planar, pose), the rate windows (pose, stereo); the private
+    columns are dropped."""
+    from dicvd.sideslip.planar import smooth_yaw
+
     if "_rotvec" not in df.columns:
         df["_rotvec"] = None
+    if method == "planar" and mount is not None and f_px:
+        smooth_yaw(df, params.yaw_window_s, f_px, mount)
+    flag_outliers(df, params.outliers)
     if method != "stereo":
         mean_heading(df)
     if method in ("stereo", "pose") and params.rate_window_s > 0:
         windowed_rates(df, params.rate_window_s)
-    return df.drop(columns=["_rotvec"])
+    return df.drop(columns=[c for c in df.columns if c.startswith("_")])
 
 
 def mean_heading(df: pd.DataFrame) -> pd.DataFrame:
@@ -222,7 +229,7 @@ def estimate_from_tracks(method: str, intervals: pd.DataFrame, tracks: pd.DataFr
         rows.append(row)
     cols = STEREO_COLUMNS if method == "stereo" else SAMPLE_COLUMNS
     df = rows_to_frame(rows, cols)
-    df = finish_samples(method, df, p)
+    df = finish_samples(method, df, p, m, float(K[0, 0]) if method != "stereo" else None)
     if len(df) and not df["quality_ok"].any():
         counts = df["reason"].str.split(":").str[0].value_counts().to_dict()
         raise DicvdError(f"side-slip {method}: no usable sample from {len(df)} intervals ({counts}); "

@@ -37,11 +37,12 @@ import numpy as np
 import pandas as pd
 
 from dicvd.errors import DicvdError
+from dicvd.sideslip.outliers import OutlierParams
 from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult,
                                   _no_usable, direction_ransac, feed, normalise_px, track_run)
 from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, camera_to_vehicle, empty_row, motion_row,
-                                    rows_to_frame)
+                                    rows_to_frame, slip_angle_deg)
 
 __all__ = ["PlanarParams", "direction_ransac", "planar_sample", "PlanarOdometry", "estimate_planar", "run_pipeline"]
 
@@ -65,6 +66,11 @@ class PlanarParams:
         Fewer inliers: flagged sample.
     seed : int
         RANSAC random stream (results are reproducible).
+    yaw_window_s : float
+        Each sample's yaw is taken over a window of at least this long around it
+        (:func:`smooth_yaw`); 0: its own.
+    outliers : OutlierParams
+        Samples far from their neighbours are flagged (:mod:`dicvd.sideslip.outliers`).
     track, sampling : TrackParams, SamplingParams
         The tracking this method is meant for (:func:`estimate_planar` tracks with them;
         :func:`~dicvd.sideslip.estimate.estimate_from_tracks` ignores them). 80 features
@@ -80,6 +86,8 @@ class PlanarParams:
     n_hypotheses: int = 64
     min_inliers: int = 12
     seed: int = 0
+    yaw_window_s: float = 0.02
+    outliers: OutlierParams = field(default_factory=OutlierParams)
     track: TrackParams = field(default_factory=lambda: TrackParams(max_features=80, min_features=50))
     sampling: SamplingParams = field(default_factory=SamplingParams)
 
@@ -115,28 +123,95 @@ def planar_sample(pts0_px: np.ndarray, pts1_px: np.ndarray, t0_s: float, t1_s: f
     k = int(np.count_nonzero(inl))
     if M is None or k < p.min_inliers:
         return empty_row(t0_s, t1_s, f"too few inliers: {k} < {p.min_inliers}", n, k), inl
-    # q1 = s R(phi) q0 + t: camera 1 sits over the ground point q0 = -R(-phi) t / s of frame 0, its
-    # axes turned by -phi about the optical axis. The displacement is taken in the axes at the
-    # middle of the interval (turned by -phi/2) and the chord lengthened to the arc.
-    a, b, t = float(M[0, 0]), float(M[1, 0]), M[:, 2].astype(np.float64)
-    phi, scale = float(np.arctan2(b, a)), float(np.hypot(a, b))
-    c1 = -_rot2(-phi) @ t / scale
-    d_mid = _rot2(0.5 * phi) @ c1
-    arc = 1.0 if phi == 0 else (0.5 * phi) / np.sin(0.5 * phi)
+    phi = float(np.arctan2(M[1, 0], M[0, 0]))
+    scale = float(np.hypot(M[0, 0], M[1, 0]))
+    mean_flow, centroid = flow[inl].mean(axis=0), q0[inl].mean(axis=0)
     dt = t1_s - t0_s
-    z_m = mount.height_mm / 1000.0
-    v_cam = np.array([d_mid[0], d_mid[1], 0.0]) * (z_m / f) * arc / dt
-    w_cam = np.array([0.0, 0.0, -phi]) / dt
-    v_body, w_body = camera_to_vehicle(v_cam, w_cam, mount)
-    # Only the yaw is seen by a planar fit, and on rough ground it takes up the roll and pitch
-    # (6 deg/s RMS on the paving ride): not reported, only used for the heading within the run.
-    yaw_rad = float(w_body[2] * dt)
-    resid_v = q1[inl] - (q0[inl] @ M[:, :2].T + t)
+    v_body, w_body = planar_velocity(mean_flow, centroid, scale, phi, dt, f, mount)
+    resid_v = q1[inl] - (q0[inl] @ M[:, :2].T + M[:, 2])
     resid = float(np.sqrt(np.mean(np.sum(resid_v ** 2, axis=1))))
+    # Only the yaw is seen by a planar fit, and on rough ground it takes up the roll and pitch
+    # (6 deg/s RMS on the paving ride): not reported; smoothed over the yaw window
+    # (:func:`smooth_yaw`) it serves the displacement's frame and the heading within the run.
     row = motion_row(t0_s, t1_s, v_body, np.full(3, np.nan), n_features=n, n_inliers=k, residual=resid,
-                     flow_px=float(np.hypot(*flow[inl].mean(axis=0))), _rotvec=(np.nan, np.nan, yaw_rad))
+                     flow_px=float(np.hypot(*mean_flow)), _rotvec=(np.nan, np.nan, float(w_body[2] * dt)),
+                     _planar=(float(mean_flow[0]), float(mean_flow[1]), float(centroid[0]), float(centroid[1]),
+                              scale, phi))
     row["vz_m_s"] = np.nan  # not observable from planar flow
     return row, inl
+
+
+def planar_velocity(mean_flow_px, centroid_px, scale: float, phi_rad: float, dt_s: float, f_px: float,
+                    mount: Mount) -> tuple[np.ndarray, np.ndarray]:
+    """Vehicle velocity and angular velocity of one planar sample from its similarity
+    ``q1 = s R(phi) q0 + t`` (pixels about the principal point), given by the inliers' mean flow
+    and centroid (``t = mean_flow - (R - I) centroid``).
+
+    The scale ``s`` is left out (taken as 1): a heave zooms about the principal point only for a
+    camera looking straight down, and on the paving ride removing ``(s - 1) centroid`` biased the
+    slip by +0.02 deg; the thesis' planar method ignores heave too.
+
+    Camera 1 sits over the ground point ``-R(-phi) t / s`` of frame 0, its axes turned by
+    ``-phi`` about the optical axis; the displacement is taken in the axes at the middle of the
+    interval (turned by ``-phi / 2``) and the chord lengthened to the arc.
+    """
+    m, cen = np.asarray(mean_flow_px, float), np.asarray(centroid_px, float)
+    t = m - (_rot2(phi_rad) - np.eye(2)) @ cen
+    c1 = -_rot2(-phi_rad) @ t
+    d_mid = _rot2(0.5 * phi_rad) @ c1
+    arc = 1.0 if phi_rad == 0 else (0.5 * phi_rad) / np.sin(0.5 * phi_rad)
+    z_m = mount.height_mm / 1000.0
+    v_cam = np.array([d_mid[0], d_mid[1], 0.0]) * (z_m / f_px) * arc / dt_s
+    w_cam = np.array([0.0, 0.0, -phi_rad]) / dt_s
+    return camera_to_vehicle(v_cam, w_cam, mount)
+
+
+def smooth_yaw(df: pd.DataFrame, window_s: float, f_px: float, mount: Mount) -> pd.DataFrame:
+    """Planar samples again with the yaw of each taken over a window of at least ``window_s``
+    around it (whole contiguous samples, as the rate windows of
+    :func:`~dicvd.sideslip.stereo.windowed_rates`): the total rotation over the window divided
+    by its duration, times the sample's own interval.
+
+    Why: on rough ground the similarity's rotation also takes up the ride's roll and pitch
+    (6 deg/s RMS of yaw-rate noise on the paving ride at 20 km/h), and a sample's yaw enters its
+    velocity's direction through the rotation about the features' centroid and the half-yaw
+    frame (slip 0.054 deg RMS against 0.020 for the rotation-free mean flow, at 60 px). Real yaw
+    rates change slowly against a 20 ms window; the noise of 10 samples averages down.
+    """
+    from dicvd.sideslip.stereo import _rate_window
+
+    if "_planar" not in df or len(df) < 2 or not window_s > 0:
+        return df
+    ok = df["quality_ok"].to_numpy(bool).copy()
+    geo = [v if isinstance(v, tuple) else None for v in df["_planar"]]
+    ok &= np.array([g is not None for g in geo])
+    t0, t1 = df["t0_s"].to_numpy(float), df["t1_s"].to_numpy(float)
+    v = df[["vx_m_s", "vy_m_s"]].to_numpy(float).copy()
+    rot = list(df["_rotvec"])
+    i, n = 0, len(df)
+    while i < n:
+        if not ok[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and ok[j + 1] and abs(t0[j + 1] - t1[j]) < 1e-9:
+            j += 1
+        tb = np.concatenate([[t0[i]], t1[i:j + 1]])
+        phi = np.array([geo[k][5] for k in range(i, j + 1)])
+        cum = np.concatenate([[0.0], np.cumsum(phi)])
+        for m, k in enumerate(range(i, j + 1)):
+            a, b = _rate_window(tb, m, window_s)
+            phi_k = (cum[b] - cum[a]) / (tb[b] - tb[a]) * (tb[m + 1] - tb[m])
+            mx, my, cx, cy, sc, _ = geo[k]
+            vb, wb = planar_velocity((mx, my), (cx, cy), sc, phi_k, tb[m + 1] - tb[m], f_px, mount)
+            v[k] = vb[:2]
+            rot[k] = (np.nan, np.nan, float(wb[2] * (tb[m + 1] - tb[m])))
+        i = j + 1
+    df["vx_m_s"], df["vy_m_s"] = v[:, 0], v[:, 1]
+    df["speed_m_s"] = np.hypot(v[:, 0], v[:, 1])
+    df["slip_angle_deg"] = slip_angle_deg(v[:, 0], v[:, 1])
+    df["_rotvec"] = rot
+    return df
 
 
 def _rot2(a: float) -> np.ndarray:
@@ -173,7 +248,7 @@ def run_pipeline(odo: KeyFrameOdometry, frames, t_s, right_frames=None) -> pd.Da
     from dicvd.sideslip.estimate import finish_samples
 
     df = rows_to_frame(list(feed(odo, frames, t_s, right_frames)), odo.columns)
-    df = finish_samples(odo.method, df, odo.params)
+    df = finish_samples(odo.method, df, odo.params, odo.mount, float(odo.K[0, 0]) if odo.K is not None else None)
     if odo.n_frames < 2:
         raise DicvdError(f"side-slip: {odo.n_frames} frame(s); need at least 2 overlapping frames")
     if not df["quality_ok"].any():

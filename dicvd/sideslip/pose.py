@@ -31,6 +31,7 @@ import numpy as np
 import pandas as pd
 
 from dicvd.errors import DicvdError
+from dicvd.sideslip.outliers import OutlierParams
 from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, direction_ransac,
                                   normalise_px, track_run)
@@ -75,6 +76,8 @@ class PoseParams:
         sample); when the robust estimator returns the twin, the true solution is recovered
         from the plane's homography (``cv2.decomposeHomographyMat``) and re-checked. 0
         disables the check.
+    outliers : OutlierParams
+        Samples far from their neighbours are flagged (:mod:`dicvd.sideslip.outliers`).
     track, sampling : TrackParams, SamplingParams
         The tracking this method is meant for. Why 60 px of flow per sample (planar: 10 px):
         the 5-point solution's error is a fixed fraction of a pixel per feature, so the
@@ -102,6 +105,7 @@ class PoseParams:
     track: TrackParams = field(default_factory=TrackParams)
     sampling: SamplingParams = field(default_factory=lambda: SamplingParams(min_motion_px=60.0))
     rate_window_s: float = 0.05
+    outliers: OutlierParams = field(default_factory=OutlierParams)
 
     def __post_init__(self) -> None:
         coerce_fields(self)

@@ -74,6 +74,7 @@ import numpy as np
 import pandas as pd
 
 from dicvd.errors import DicvdError
+from dicvd.sideslip.outliers import OutlierParams
 from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.stereomatch import (StereoGeometry, as_stereo, ground_depth_mm, kabsch, kabsch_ransac,
                                         match_stereo)
@@ -114,6 +115,8 @@ class StereoParams:
         (:func:`windowed_rates`, which records the window in ``rate_t0_s``/``rate_t1_s``); 0 gives
         each sample's own rotation / interval.
     seed : int
+    outliers : OutlierParams
+        Samples far from their neighbours are flagged (:mod:`dicvd.sideslip.outliers`).
     track, sampling : TrackParams, SamplingParams
         The tracking this method is meant for (:func:`estimate_stereo` tracks with them, left ->
         right matching included; :func:`~dicvd.sideslip.estimate.estimate_from_tracks` ignores them).
@@ -131,6 +134,7 @@ class StereoParams:
     min_inliers: int = 12
     robust_mm: float = 0.2
     rate_window_s: float = 0.05
+    outliers: OutlierParams = field(default_factory=OutlierParams)
     seed: int = 0
     track: TrackParams = field(default_factory=lambda: TrackParams(max_features=400, min_features=300))
     sampling: SamplingParams = field(default_factory=lambda: SamplingParams(min_motion_px=60.0))

@@ -52,14 +52,12 @@ def test_lowest_speeds(speed_km_h):
 def test_lowest_speed_through_slip_transitions():
     # issue 11: a gimbal test at 1 km/h, set points 0/2/5 deg joined by 0.05 s moves (up to
     # 150 deg/s of yaw within one 20 ms planar sample). The planar model had no rotation: 0.18
-    # deg RMS over the run (6 of 33 samples flagged); with the similarity model, the mid-interval
-    # frame and the mean heading, measured 0.10 (the rest is the within-sample shape of the move).
+    # deg RMS over the run (6 of 33 samples flagged, sideslip_flat scenario); with the similarity
+    # model, the mid-interval frame and the mean heading, measured 0.080 here.
     c = scenes.clip(1.0, 0.0, 150, fps=250.0, setpoints=(0.0, 2.0, 5.0))
     df = run(c, ("planar",))["planar"]
     e = scenes.errors(c, df)
-    assert e["n"] >= 0.9 * len(df) and e["slip_rms_deg"] <= 0.15, e
-    held = df[df["quality_ok"] & (np.abs(df["slip_angle_deg"] - np.round(df["slip_angle_deg"])) < 0.3)]
-    assert scenes.errors(c, held)["slip_rms_deg"] <= 0.1
+    assert e["n"] >= 0.9 * len(df) and e["slip_rms_deg"] <= 0.1, e
 
 
 @pytest.mark.parametrize("speed_km_h,n_frames,fps", [(2, 100, 250.0), (5, 60, 250.0), (15, 40, 250.0),

@@ -140,7 +140,8 @@ def _resolved_estimators(p, run: dict) -> dict:
 
 
 # v4: a frame predicted not to overlap the key frame (a gap between bursts) starts a new key frame
-@stage("track", version="4", params=TrackStageParams, upstream=("ingest", "calibrate"),
+# v5: a pair without a prediction starts LK from the phase-correlation shift (runs that start at speed)
+@stage("track", version="5", params=TrackStageParams, upstream=("ingest", "calibrate"),
        spec_keys=("frames", "measurements"), resolved=_resolved_tracking)
 def track(ctx) -> dict:
     from storage.frames import FrameStore, frame_times_s

@@ -107,6 +107,12 @@ class TrackParams:
         With the prediction the features start within a fraction of a pixel of their match
         (the flow changes little between frames at 500 fps), so the full-resolution level
         alone (0) suffices and costs half of one level more.
+    cold_shift_guess : bool
+        Without a prediction, start LK from the global image shift found by phase correlation
+        (``cv2.phaseCorrelate``). Why: the pyramid captures about ``win_size_px / 2 * 2^levels``
+        (56 px at 15 px and 3 levels); a run that starts at 25 km/h moves 62 px per frame at
+        200 fps, the cold pair converged on wrong flows and the stereo method got no sample at
+        all.
     retry_fraction : float
         With a prediction, when fewer than this fraction of the key features track, the
         prediction missed (a speed change, a dropped frame): the pair is tracked again
@@ -173,6 +179,7 @@ class TrackParams:
     win_size_px: int = 15
     max_level: int = 0
     max_level_cold: int = 3
+    cold_shift_guess: bool = True
     retry_fraction: float = 0.5
     lk_iters: int = 20
     lk_eps: float = 0.01
@@ -584,6 +591,27 @@ def direction_ransac(flow_px: np.ndarray, angle_tol_deg: float = 2.0, magnitude_
     return mean, best
 
 
+def phase_shift_px(img0: np.ndarray, img1: np.ndarray, min_response: float = 0.05) -> np.ndarray | None:
+    """Global shift (dx, dy) px of ``img1`` against ``img0`` by phase correlation
+    (``cv2.phaseCorrelate`` with a Hann window), or None when the peak is too weak.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> a = cv2.GaussianBlur(rng.uniform(0, 255, (240, 320)).astype(np.float32), (0, 0), 2)
+    >>> b = cv2.warpAffine(a, np.float32([[1, 0, -25], [0, 1, 40]]), (320, 240), borderMode=cv2.BORDER_REFLECT)
+    >>> np.round(phase_shift_px(a, b)).tolist()     # b: the scene 25 px left, 40 px down
+    [-25.0, 40.0]
+    """
+    a = np.asarray(img0, np.float32)
+    b = np.asarray(img1, np.float32)
+    win = cv2.createHanningWindow(a.shape[::-1], cv2.CV_32F)
+    (dx, dy), response = cv2.phaseCorrelate(a, b, win)
+    if not (np.isfinite(dx) and np.isfinite(dy)) or response < min_response:
+        return None
+    return np.array([dx, dy])
+
+
 # ---------------------------------------------------------------------------------------------
 # Tracker with kept tracks and prediction
 # ---------------------------------------------------------------------------------------------
@@ -658,6 +686,14 @@ class FeatureTracker:
         good &= (pts1[:, 0] >= b) & (pts1[:, 0] < w - b) & (pts1[:, 1] >= b) & (pts1[:, 1] < h - b)
         return pts1, good
 
+    def _cold_guess(self, image: np.ndarray) -> np.ndarray | None:
+        """Initial LK positions of a pair without a prediction: the key features moved by the
+        global image shift (phase correlation), or None (LK's pyramid alone)."""
+        if not self.params.cold_shift_guess:
+            return None
+        shift = phase_shift_px(self.key_image, image)
+        return None if shift is None else self.key_pts + shift.astype(np.float32).reshape(1, 2)
+
     def track(self, image: np.ndarray, shift_px: np.ndarray | None = None) -> TrackResult:
         if self.key_image is None:
             raise DicvdError("FeatureTracker.track: call start() with a key frame first")
@@ -665,12 +701,12 @@ class FeatureTracker:
         cold = shift_px is None
         levels = p.max_level_cold if cold else p.max_level
         self._cur_image = image
-        guess = None if cold else self.key_pts + np.asarray(shift_px, np.float32).reshape(1, 2)
+        guess = self._cold_guess(image) if cold else self.key_pts + np.asarray(shift_px, np.float32).reshape(1, 2)
         pts1, good = self._lk(image, guess, levels)
         if not cold and np.count_nonzero(good) < p.retry_fraction * len(self.key_pts):
             # the prediction missed: track the pair again as a first pair
             self.n_retries += 1
-            pts1, good = self._lk(image, None, p.max_level_cold)
+            pts1, good = self._lk(image, self._cold_guess(image), p.max_level_cold)
         idx = np.nonzero(good)[0]
         if len(idx) >= p.min_tracks or not p.sift_fallback:
             return TrackResult(self.key_pts[idx], pts1[idx], idx, "lk", len(self.key_pts), self.key_ids[idx])
@@ -1009,8 +1045,12 @@ def _no_usable(n_frames: int, reasons: list[str]) -> DicvdError:
     for r in reasons:
         k = r.split(":")[0]
         counts[k] = counts.get(k, 0) + 1
-    why = counts or "no motion reached the sampling threshold"
-    return DicvdError(f"side-slip: no usable sample in {n_frames} frames ({why}); check exposure/focus, "
+    if not counts:
+        return DicvdError(f"side-slip: no usable sample in {n_frames} frames (no motion reached the sampling "
+                          "threshold): either the vehicle moved less than sampling.min_motion_px over the clip "
+                          "(lower it) or the features could not be followed from frame to frame (check the frame "
+                          "rate against the speed: `dicvd rig` prints the maximum speed)")
+    return DicvdError(f"side-slip: no usable sample in {n_frames} frames ({counts}); check exposure/focus, "
                       "the texture of the road, or lower sampling.min_motion_px")
 
 

@@ -75,3 +75,22 @@ def test_cornering(speed_km_h, n_frames, fps):
     pose = res["pose"]
     yaw = pose.loc[pose["quality_ok"], "yaw_rate_deg_s"].mean()
     assert abs(yaw / 20.0 - 1) <= 0.005, yaw
+
+
+@pytest.mark.parametrize("speed_km_h", [16.0, 40.0])
+def test_runs_that_start_at_speed(speed_km_h):
+    # issue 17: a stereo recording (0.10 m baseline, 200 fps) that starts at 16 km/h or more got no
+    # stereo sample at all ("no motion reached the sampling threshold"), and pose's first interval
+    # usually failed: the first pair is tracked without a prediction and LK's pyramid captures
+    # ~56 px (25 km/h: 62 px per frame). Now it starts from the phase-correlation shift; with
+    # defaults every interval from the first frame on is good (measured at 25 km/h: stereo 0.011,
+    # pose 0.016, planar 0.012 deg RMS).
+    c = scenes.clip(speed_km_h, 5.0, 16, fps=200.0, stereo=True, baseline_mm=100.0)
+    for m in ("planar", "pose", "stereo"):
+        tp, sp = tracking_params(m)
+        kw = dict(right=c.right, rig=c.rig, mount=c.mount) if m == "stereo" else {}
+        iv, tr = track_run(c.frames, c.t_s, c.camera, tp, sp, **kw)
+        assert iv["quality_ok"].all() and iv["frame0"].iloc[0] == 0 and iv["frame1"].iloc[0] <= 2, (m, iv)
+        df = estimate_from_tracks(m, iv, tr, c.camera, c.mount, rig=c.rig)
+        e = scenes.errors(c, df)
+        assert e["n"] >= 7 and e["slip_rms_deg"] <= 0.1 and abs(e["slip_bias_deg"]) <= 0.05, (m, e)

@@ -85,8 +85,8 @@ def tracking_params(method: str, params=None) -> tuple[TrackParams, SamplingPara
 def finish_samples(method: str, df: pd.DataFrame, params, mount=None, f_px: float | None = None) -> pd.DataFrame:
     """What needs a sample's neighbours, after the per-sample estimates (both the table route and
     the frame-by-frame one): the planar yaw window (with ``mount`` and the focal length
-    ``f_px``), the outliers (:func:`~dicvd.sideslip.outliers.flag_outliers`), the mean heading (planar, pose), the rate windows (pose, stereo); the private
-    columns are dropped."""
+    ``f_px``), the outliers (:func:`~dicvd.sideslip.outliers.flag_outliers`), the mean heading,
+    the rate windows (pose, stereo); the private columns are dropped."""
     from dicvd.sideslip.planar import smooth_yaw
 
     if "_rotvec" not in df.columns:
@@ -94,8 +94,7 @@ def finish_samples(method: str, df: pd.DataFrame, params, mount=None, f_px: floa
     if method == "planar" and mount is not None and f_px:
         smooth_yaw(df, params.yaw_window_s, f_px, mount)
     flag_outliers(df, params.outliers)
-    if method != "stereo":
-        mean_heading(df)
+    mean_heading(df)
     if method in ("stereo", "pose") and params.rate_window_s > 0:
         windowed_rates(df, params.rate_window_s)
     return df.drop(columns=[c for c in df.columns if c.startswith("_")])

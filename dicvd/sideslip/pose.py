@@ -35,7 +35,8 @@ from dicvd.sideslip.outliers import OutlierParams
 from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, direction_ransac,
                                   normalise_px, track_run)
-from dicvd.sideslip.vehicle import SAMPLE_COLUMNS, Mount, camera_to_vehicle, empty_row, fit_plane, motion_row
+from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, camera_to_vehicle, empty_row, fit_plane, mid_interval,
+                                    motion_row)
 
 __all__ = ["PoseParams", "relative_pose", "fit_plane", "pose_sample", "PoseOdometry", "estimate_pose"]
 
@@ -198,10 +199,7 @@ def pose_sample(pts0_px: np.ndarray, pts1_px: np.ndarray, t0_s: float, t1_s: flo
         w_body = mount.R_body_cam @ w_h / dt
     # The displacement is seen in the vehicle frame at the start of the interval, the sample
     # stands for its middle: turn it by half the interval's yaw (and the chord to the arc).
-    half = 0.5 * float(w_body[2]) * dt
-    if np.isfinite(half) and half != 0.0:
-        c, s = np.cos(-half), np.sin(-half)
-        v_body = np.array([c * v_body[0] - s * v_body[1], s * v_body[0] + c * v_body[1], v_body[2]]) * (half / np.sin(half))
+    v_body = mid_interval(v_body, float(w_body[2]) * dt)
     # residual: RMS epipolar (Sampson) distance of the inliers, in pixels
     E = _skew(t) @ R
     x0 = np.column_stack([n0[inl], np.ones(k)])

@@ -79,7 +79,8 @@ from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.stereomatch import (StereoGeometry, as_stereo, ground_depth_mm, kabsch, kabsch_ransac,
                                         match_stereo)
 from dicvd.sideslip.track import KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, track_run
-from dicvd.sideslip.vehicle import STEREO_COLUMNS, Mount, camera_to_vehicle, empty_row, fit_plane, motion_row
+from dicvd.sideslip.vehicle import (STEREO_COLUMNS, Mount, camera_to_vehicle, empty_row, fit_plane, mid_interval,
+                                    motion_row)
 
 __all__ = ["StereoParams", "StereoGeometry", "as_stereo", "kabsch", "kabsch_ransac", "match_stereo",
            "ground_depth_mm", "stereo_sample", "StereoOdometry", "estimate_stereo", "plane_attitude",
@@ -194,6 +195,7 @@ def stereo_sample(P0: np.ndarray, P1: np.ndarray, t0_s: float, t1_s: float, moun
     c1_mm = -R.T @ t  # camera 1 centre in camera 0 coordinates
     rvec, _ = cv2.Rodrigues(R.T)
     v_body, w_body = camera_to_vehicle(c1_mm / 1000.0 / dt, rvec.ravel() / dt, mount)
+    v_body = mid_interval(v_body, float(w_body[2]) * dt)
     # attitude and ride height from planes through the 3D points at both ends of the interval
     n0, d0, _ = fit_plane(P0[inl])
     n1, d1, _ = fit_plane(P1[inl])

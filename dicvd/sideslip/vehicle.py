@@ -43,6 +43,7 @@ __all__ = [
     "STEREO_COLUMNS",
     "empty_row",
     "fit_plane",
+    "mid_interval",
 ]
 
 
@@ -61,6 +62,25 @@ def camera_to_vehicle(v_cam_m_s: np.ndarray, omega_cam_rad_s: np.ndarray, mount:
     w = R @ np.asarray(omega_cam_rad_s, dtype=float)
     v = R @ np.asarray(v_cam_m_s, dtype=float) - np.cross(w, mount.t_body_cam_m)
     return v, w
+
+
+def mid_interval(v_start_m_s: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """A displacement velocity seen in the vehicle frame at the start of an interval, in the
+    frame at its middle: turned by minus half the interval's yaw ``yaw_rad``, the chord
+    lengthened to the arc. Why: a sample stands for the middle of its interval; taken in the
+    start frame the slip was biased by ``+omega dt / 2`` while cornering.
+
+    Examples
+    --------
+    >>> np.round(mid_interval(np.array([1.0, 0.0, 0.0]), np.radians(2.0)), 6).tolist()
+    [0.999898, -0.017454, 0.0]
+    """
+    v = np.asarray(v_start_m_s, dtype=float)
+    h = 0.5 * float(yaw_rad)
+    if not np.isfinite(h) or h == 0.0:
+        return v
+    c, s = np.cos(-h), np.sin(-h)
+    return np.array([c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]) * (h / np.sin(h))
 
 
 def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:

@@ -74,14 +74,17 @@ def test_iter_frames_chunks_and_errors():
 
 
 def test_sift_fallback_on_a_jump():
-    # 150 px between two frames without a prediction: beyond LK's reach, SIFT takes over.
+    # 150 px between two frames without a prediction: beyond LK's pyramid; LK started from the
+    # phase-correlation shift follows it, and without that guess SIFT takes over.
     c = scenes.clip(40, 0.0, 2, fps=130.0)
-    tr = FeatureTracker(TrackParams())
-    tr.start(c.frames[0])
-    res = tr.track(c.frames[1])
-    assert res.tracker == "sift" and len(res) > 20
-    flow = np.median(res.flow_px, axis=0)
-    assert abs(flow[1] - 40 / 3.6 / 130.0 * 1000 / (300 / c.camera.fx_px)) < 1.0
+    expected = 40 / 3.6 / 130.0 * 1000 / (300 / c.camera.fx_px)
+    for guess, tracker in ((True, "lk"), (False, "sift")):
+        tr = FeatureTracker(TrackParams(cold_shift_guess=guess))
+        tr.start(c.frames[0])
+        res = tr.track(c.frames[1])
+        assert res.tracker == tracker and len(res) > 20, (guess, res.tracker, len(res))
+        flow = np.median(res.flow_px, axis=0)
+        assert abs(flow[1] - expected) < 1.0, (guess, flow)
     p0, p1 = sift_match(c.frames[0], c.frames[1])
     assert len(p0) == len(p1) > 20
 

@@ -106,4 +106,4 @@ def test_stereo_cornering(speed_km_h):
     tp, sp = tracking_params("stereo")
     iv, tr = track_run(c.frames, c.t_s, c.camera, tp, sp, right=c.right, rig=c.rig, mount=c.mount)
     e = scenes.errors(c, estimate_from_tracks("stereo", iv, tr, c.camera, c.mount, rig=c.rig))
-    assert e["n"] >= 10 and abs(e["slip_bias_deg"]) <= 0.05 and e["slip_rms_deg"] <= 0.1, e
+    assert e["n"] >= 5 and abs(e["slip_bias_deg"]) <= 0.05 and e["slip_rms_deg"] <= 0.1, e

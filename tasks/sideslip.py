@@ -16,14 +16,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import sys
 from dataclasses import dataclass
 
 import numpy as np
 
 from dicvd.errors import DicvdError
 from dicvd.params import ParamError, coerce_fields, param
-from tasks.stage import stage
+from tasks.stage import console, stage
 
 
 def _sideslip():
@@ -289,7 +288,7 @@ def compare(ctx) -> dict:
     cmp = ss.compare(methods, correvit, ins, segments, cp)
     notes = [f"{r.source} vs {r.reference}: {r.reason}" for r in cmp.lags.itertuples() if r.reason]
     for n in notes:
-        print(f"  {ctx.run:<14} compare     warning: {n}", file=sys.stderr, flush=True)
+        console(f"  {ctx.run} compare: warning: {n}")
     lag_note = "; ".join(notes)
     write_table(cmp.table, ctx.out / "comparison.parquet", _units(cmp.table))
     write_table(cmp.lags, ctx.out / "lags.parquet", {"lag_s": "s"})

@@ -33,8 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from dicvd.errors import DicvdError
-from dicvd.sideslip.params import coerce_fields
+from dicvd.params import coerce_fields, param
 
 __all__ = ["OutlierParams", "flag_outliers"]
 
@@ -59,20 +58,16 @@ class OutlierParams:
         Neighbours farther apart in time (between sample centres) are not used.
     """
 
-    enabled: bool = True
-    slip_tol_deg: float = 0.5
-    speed_tol: float = 0.03
-    yaw_rate_tol_deg_s: float = 10.0
-    n_sigma: float = 6.0
-    max_accel_m_s2: float = 20.0
-    max_gap_s: float = 0.1
+    enabled: bool = param(True)
+    slip_tol_deg: float = param(0.5, gt=0, le=180)
+    speed_tol: float = param(0.03, gt=0, le=10)
+    yaw_rate_tol_deg_s: float = param(10.0, gt=0, le=10_000)
+    n_sigma: float = param(6.0, gt=0, le=1000)
+    max_accel_m_s2: float = param(20.0, gt=0, le=10_000)
+    max_gap_s: float = param(0.1, gt=0, le=3600)
 
     def __post_init__(self) -> None:
         coerce_fields(self)
-        for name in ("slip_tol_deg", "speed_tol", "yaw_rate_tol_deg_s", "n_sigma", "max_accel_m_s2", "max_gap_s"):
-            v = getattr(self, name)
-            if not (np.isfinite(v) and v > 0):
-                raise DicvdError(f"OutlierParams.{name} must be > 0, got {v!r}")
 
 
 def _robust_sigma(r: np.ndarray) -> float:

@@ -53,6 +53,7 @@ RULES: dict[str, dict[str, R]] = {
         "stereo_err_factor": R(gt=0, le=100), "stereo_err_quantile": R(gt=0, le=1),
         "stereo_err_min_n": _COUNT, "stereo_carry_mm": R(ge=0, le=1000), "stereo_refine_iters": R(ge=0, le=100),
         "stereo_level0_px": R(ge=0, le=100),
+        "cold_shift_guess": _FLAG,
     },
     "SamplingParams": {
         "min_motion_px": R(gt=0, le=10_000), "max_hold_s": R(gt=0, le=3600), "predict": _FLAG,
@@ -62,6 +63,7 @@ RULES: dict[str, dict[str, R]] = {
     "PlanarParams": {
         "angle_tol_deg": _ANGLE, "magnitude_tol": _REL_TOL, "min_px_tol": R(ge=0, le=100),
         "n_hypotheses": R(ge=1, le=1_000_000), "min_inliers": _COUNT, "seed": _SEED, "track": R(), "sampling": R(),
+        "yaw_window_s": R(ge=0, le=60), "outliers": R(),
     },
     "PoseParams": {
         "method": R(choices=("magsac", "usac", "usac_accurate", "ransac", "lmeds")),
@@ -69,15 +71,18 @@ RULES: dict[str, dict[str, R]] = {
         "prefilter": _FLAG, "prefilter_angle_deg": _ANGLE, "prefilter_magnitude_tol": _REL_TOL,
         "min_inliers": R(ge=5, le=100_000), "max_depth": R(gt=0, le=1e9), "lever_arm": _FLAG,
         "max_normal_deg": R(ge=0, le=90), "seed": _SEED, "track": R(), "sampling": R(),
+        "rate_window_s": R(ge=0, le=60), "outliers": R(),
     },
     "StereoParams": {
         "threshold_mm": R(gt=0, le=1000), "n_hypotheses": R(ge=1, le=1_000_000), "refine_iters": R(ge=0, le=100),
         "min_inliers": R(ge=3, le=100_000), "robust_mm": R(ge=0, le=1000), "rate_window_s": R(ge=0, le=60),
         "seed": _SEED, "track": R(), "sampling": R(),
+        "outliers": R(),
     },
     "CompareParams": {
         "estimate_lag": _FLAG, "max_lag_s": R(gt=0, le=10), "correvit_lag_s": R(ge=-10, le=10),
         "ins_lag_s": R(ge=-10, le=10),
+        "min_lag_corr": R(gt=0, le=1),
     },
 }
 

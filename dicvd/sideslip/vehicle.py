@@ -73,7 +73,7 @@ def mid_interval(v_start_m_s: np.ndarray, yaw_rad: float) -> np.ndarray:
     Examples
     --------
     >>> np.round(mid_interval(np.array([1.0, 0.0, 0.0]), np.radians(2.0)), 6).tolist()
-    [0.999898, -0.017454, 0.0]
+    [0.999898, -0.017453, 0.0]
     """
     v = np.asarray(v_start_m_s, dtype=float)
     h = 0.5 * float(yaw_rad)

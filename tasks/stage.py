@@ -85,6 +85,11 @@ class StageDef:
 REGISTRY: dict[str, StageDef] = {}
 
 
+def product_stages() -> dict[str, StageDef]:
+    """The registered stages of dicvd itself (``tasks.*``), without stages a test registered."""
+    return {n: s for n, s in REGISTRY.items() if s.fn.__module__.startswith("tasks.")}
+
+
 def stage(name: str, version: str, params: type, upstream=(), sources=None, campaign_level=False,
           external=False, spec_keys=(), optional=(), resolved=None, sizes=None):
     """Register a stage function (decorator)."""
@@ -310,8 +315,9 @@ def parameter_table(nested: bool = False) -> str:
     from dicvd.sideslip.params import RULES
     head = ["| parameter | default | accepted |", "|---|---|---|"]
     rows, inner = [], []
-    for name in sorted(REGISTRY):
-        r, n = _doc_rows(REGISTRY[name].params, f"{name}.")
+    stages = product_stages()
+    for name in sorted(stages):
+        r, n = _doc_rows(stages[name].params, f"{name}.")
         rows += r
         inner += n
     out = "\n".join(head + rows) + "\n"

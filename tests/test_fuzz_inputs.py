@@ -42,9 +42,9 @@ def folder(tmp_path_factory):
 @pytest.fixture(scope="module")
 def registry():
     from tasks import register_all
-    from tasks.stage import REGISTRY
+    from tasks.stage import product_stages
     register_all()
-    return REGISTRY
+    return product_stages()   # not the toy stages other tests register in this process
 
 
 def value_or_error(fn, *args, **kw):

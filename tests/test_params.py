@@ -212,9 +212,9 @@ def _classes():
     """Every registered stage's parameter class and the nested classes its fields hold."""
     from dicvd.params import nested_class, rule_of
     from tasks import register_all
-    from tasks.stage import REGISTRY
+    from tasks.stage import product_stages
     register_all()
-    seen, todo = {}, [(f"{name}", sdef.params) for name, sdef in REGISTRY.items()]
+    seen, todo = {}, [(f"{name}", sdef.params) for name, sdef in product_stages().items()]
     while todo:
         where, cls = todo.pop()
         if cls in seen.values():

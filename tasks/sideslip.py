@@ -288,7 +288,8 @@ def compare(ctx) -> dict:
     cmp = ss.compare(methods, correvit, ins, segments, cp)
     notes = [f"{r.source} vs {r.reference}: {r.reason}" for r in cmp.lags.itertuples() if r.reason]
     for n in notes:
-        console(f"  {ctx.run} compare: warning: {n}")
+        if not n.endswith("no yaw rate to correlate"):   # the planar method measures no rates: no news
+            console(f"  {ctx.run} compare: warning: {n}")
     lag_note = "; ".join(notes)
     write_table(cmp.table, ctx.out / "comparison.parquet", _units(cmp.table))
     write_table(cmp.lags, ctx.out / "lags.parquet", {"lag_s": "s"})

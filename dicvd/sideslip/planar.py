@@ -176,7 +176,10 @@ def smooth_yaw(df: pd.DataFrame, window_s: float, f_px: float, mount: Mount) -> 
     (6 deg/s RMS of yaw-rate noise on the paving ride at 20 km/h), and a sample's yaw enters its
     velocity's direction through the rotation about the features' centroid and the half-yaw
     frame (slip 0.054 deg RMS against 0.020 for the rotation-free mean flow, at 60 px). Real yaw
-    rates change slowly against a 20 ms window; the noise of 10 samples averages down.
+    rates change slowly against a 20 ms window; the noise of 10 samples averages down. A sample
+    whose own yaw rate departs from its window's by more than 3 robust standard deviations of the
+    run's departures (at least 1 deg/s) keeps its own: the yaw changed within the window (a slip
+    transition of the gimbal test, 150 deg/s within 50 ms), and the window would blur it.
     """
     from dicvd.sideslip.stereo import _rate_window
 
@@ -197,11 +200,18 @@ def smooth_yaw(df: pd.DataFrame, window_s: float, f_px: float, mount: Mount) -> 
         while j + 1 < n and ok[j + 1] and abs(t0[j + 1] - t1[j]) < 1e-9:
             j += 1
         tb = np.concatenate([[t0[i]], t1[i:j + 1]])
+        dts = np.diff(tb)
         phi = np.array([geo[k][5] for k in range(i, j + 1)])
         cum = np.concatenate([[0.0], np.cumsum(phi)])
+        wins = [_rate_window(tb, m, window_s) for m in range(len(phi))]
+        smooth = np.array([(cum[b] - cum[a]) / (tb[b] - tb[a]) for a, b in wins])
+        # a sample whose own yaw rate departs from the window's beyond the run's scatter keeps its
+        # own: the yaw changed within the window (a slip transition), it is not noise
+        dev = phi / dts - smooth
+        sig = 1.4826 * float(np.median(np.abs(dev - np.median(dev)))) if len(dev) >= 5 else 0.0
+        own = np.abs(dev) > max(3.0 * sig, np.radians(1.0))
         for m, k in enumerate(range(i, j + 1)):
-            a, b = _rate_window(tb, m, window_s)
-            phi_k = (cum[b] - cum[a]) / (tb[b] - tb[a]) * (tb[m + 1] - tb[m])
+            phi_k = phi[m] if own[m] else smooth[m] * dts[m]
             mx, my, cx, cy, sc, _ = geo[k]
             vb, wb = planar_velocity((mx, my), (cx, cy), sc, phi_k, tb[m + 1] - tb[m], f_px, mount)
             v[k] = vb[:2]

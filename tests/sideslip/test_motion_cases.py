@@ -49,12 +49,14 @@ def test_lowest_speeds(speed_km_h):
         assert e["n"] >= 1 and e["slip_rms_deg"] <= 0.1 and abs(e["slip_bias_deg"]) <= 0.05, (name, e)
 
 
-def test_lowest_speed_through_slip_transitions():
-    # issue 11: a gimbal test at 1 km/h, set points 0/2/5 deg joined by 0.05 s moves (up to
+@pytest.mark.parametrize("speed_km_h,n_frames", [(1.0, 150), (2.0, 100)])
+def test_lowest_speeds_through_slip_transitions(speed_km_h, n_frames):
+    # issue 11: a gimbal test at 1 and 2 km/h, set points 0/2/5 deg joined by 0.05 s moves (up to
     # 150 deg/s of yaw within one 20 ms planar sample). The planar model had no rotation: 0.18
-    # deg RMS over the run (6 of 33 samples flagged, sideslip_flat scenario); with the similarity
-    # model, the mid-interval frame and the mean heading, measured 0.080 here.
-    c = scenes.clip(1.0, 0.0, 150, fps=250.0, setpoints=(0.0, 2.0, 5.0))
+    # deg RMS over the run at 1 km/h (6 of 33 samples flagged, sideslip_flat scenario); with the
+    # similarity model, the mid-interval frame and the mean heading, measured 0.080 (1 km/h) here
+    # and 0.058 / 0.031 deg on the sideslip_flat scenario (lens distortion, 0/2/5/10 deg).
+    c = scenes.clip(speed_km_h, 0.0, n_frames, fps=250.0, setpoints=(0.0, 2.0, 5.0))
     df = run(c, ("planar",))["planar"]
     e = scenes.errors(c, df)
     assert e["n"] >= 0.9 * len(df) and e["slip_rms_deg"] <= 0.1, e

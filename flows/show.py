@@ -10,6 +10,8 @@ from __future__ import annotations
 import json
 import math
 
+from dicvd.ingest.daq import frame_ranges
+
 __all__ = ["format_calibrate", "format_ingest", "format_json_doc", "frame_list"]
 
 
@@ -23,18 +25,7 @@ def frame_list(idx, n: int = 12) -> str:
     >>> frame_list([])
     'none'
     """
-    idx = sorted(int(i) for i in idx)
-    if not idx:
-        return "none"
-    runs: list[list[int]] = []
-    for i in idx:
-        if runs and i == runs[-1][1] + 1:
-            runs[-1][1] = i
-        else:
-            runs.append([i, i])
-    text = [f"{a}" if a == b else f"{a}-{b}" for a, b in runs[:n]]
-    more = f", ... ({len(idx)} frames in all)" if len(runs) > n else ""
-    return "[" + ", ".join(text) + more + "]"
+    return frame_ranges(idx, n) if len(idx) else "none"
 
 
 def _num(v, fmt: str = ".4g") -> str:

@@ -753,22 +753,22 @@ class FrameSync:
         if len(self.bursts) > 1:
             parts.append(f"{len(self.bursts)} bursts")
         if self.missing_pulse_frames:
-            parts.append(f"missing pulses at frames {_short(self.missing_pulse_frames)}")
+            parts.append(f"missing pulses at frames {frame_ranges(self.missing_pulse_frames)}")
         if self.extra_pulse_edges:
-            parts.append(f"extra pulses after frames {_short(self.extra_pulse_after_frame)}")
+            parts.append(f"extra pulses after frames {frame_ranges(self.extra_pulse_after_frame)}")
         if self.dropped_frame_edges:
             parts.append(f"{len(self.dropped_frame_edges)} edges of dropped frames")
         if self.duplicate_frames:
-            parts.append(f"duplicated frames {_short(self.duplicate_frames)}")
+            parts.append(f"duplicated frames {frame_ranges(self.duplicate_frames)}")
         if self.ambiguous_frames:
-            parts.append(f"ambiguous frames {_short(self.ambiguous_frames)}")
+            parts.append(f"ambiguous frames {frame_ranges(self.ambiguous_frames)}")
         if self.n_edges_before or self.n_edges_after:
             parts.append(f"{self.n_edges_before} edges before / {self.n_edges_after} after the frames")
         if self.camera_clock_drift_ppm is not None:
             parts.append(f"camera clock {self.camera_clock_offset_s:+.6f} s, "
                          f"{self.camera_clock_drift_ppm:+.1f} ppm against the DAQ")
         if not self.trustworthy:
-            parts.append(f"NOT TRUSTWORTHY at frames {_short(self.untrusted_frames)}")
+            parts.append(f"NOT TRUSTWORTHY at frames {frame_ranges(self.untrusted_frames)}")
         return "; ".join(parts)
 
     def to_dict(self) -> dict:
@@ -790,8 +790,14 @@ class FrameSync:
                 "warnings": list(self.warnings)}
 
 
-def _short(idx, n: int = 12) -> str:
-    """A list of frame indices for a message: ranges, the first few of a long list."""
+def frame_ranges(idx, n: int = 12) -> str:
+    """A list of frame indices for a message: ranges, the first ``n`` of a long list.
+
+    Examples
+    --------
+    >>> frame_ranges([1, 2, 3, 7, 9, 10])
+    '[1-3, 7, 9-10]'
+    """
     idx = sorted(int(i) for i in idx)
     runs = []
     for i in idx:
@@ -917,12 +923,12 @@ def match_frames(edges_s, n_frames: int | None = None, frame_id=None, t_device_n
     dups = np.flatnonzero(dup)
     if len(dups):
         untrusted.update(int(i) for i in dups)
-        warnings.append(f"frames {_short(dups)} repeat the frame id{' and camera timestamp' if t_dev is not None else ''} "
+        warnings.append(f"frames {frame_ranges(dups)} repeat the frame id{' and camera timestamp' if t_dev is not None else ''} "
                         "of the frame before them: copies of one exposure (or mislabelled frames); "
                         "they were given their twin's time")
     if bad_order:
         untrusted.update(range(n))
-        warnings.append(f"frame ids go back at frames {_short(bad_order)} and no camera timestamps "
+        warnings.append(f"frame ids go back at frames {frame_ranges(bad_order)} and no camera timestamps "
                         "order the frames")
     keep_of = lambda idx: tuple(int(keep[i]) for i in idx)  # noqa: E731
     missing = keep_of(sub["missing"])
@@ -934,14 +940,14 @@ def match_frames(edges_s, n_frames: int | None = None, frame_id=None, t_device_n
         offset, drift = _clock_fit(t_dev[keep], e, sub["edge_of"])
     if missing:
         warnings.append(f"{len(missing)} frames have no trigger pulse in the DAQ log (frames "
-                        f"{_short(missing)})" + ("; their times are interpolated on the camera clock"
+                        f"{frame_ranges(missing)})" + ("; their times are interpolated on the camera clock"
                                                  if not untrusted else ""))
     if sub["dropped"]:
         warnings.append(f"{len(sub['dropped'])} frames were dropped by the camera (frame-id gaps whose "
                         "trigger edges are in the log)")
     if sub["extra"]:
         warnings.append(f"{len(sub['extra'])} trigger pulses belong to no frame (after frames "
-                        f"{_short(keep_of(sub['extra_after']))}): glitches or double pulses")
+                        f"{frame_ranges(keep_of(sub['extra_after']))}): glitches or double pulses")
     return FrameSync(
         t_daq_s=t_daq, edge_index=edge_of,
         missing_pulse_frames=missing,
@@ -976,7 +982,7 @@ def _slots(frame_id, t_dev, n, warnings):
         period_ns = float(np.median(dt[good])) if good.any() else float(np.median(dt))
         if np.all(dt > 0.5 * period_ns):   # distinct exposures: the ids are wrong, not the frames
             bad = np.flatnonzero(step <= 0) + 1
-            warnings.append(f"frame ids repeat or go back at frames {_short(bad)}; the camera "
+            warnings.append(f"frame ids repeat or go back at frames {frame_ranges(bad)}; the camera "
                             "timestamps order those frames")
             return (np.round((t_dev - t_dev[0]) / period_ns).astype(np.int64),
                     np.zeros(n, bool), ())
@@ -1072,7 +1078,7 @@ def _match_walk(e, c, slots, method, params):
     # what the log does not back
     warnings, untrusted = [], set(int(i) for i in ambiguous)
     if ambiguous:
-        warnings.append(f"frames {_short(ambiguous)} have two trigger edges within "
+        warnings.append(f"frames {frame_ranges(ambiguous)} have two trigger edges within "
                         f"{params.tolerance:g} periods of where the camera clock puts them")
     amb = set(int(i) for i in ambiguous)
     ends = [int(i) for i in missing if i < matched[0] or i > matched[-1]]
@@ -1080,10 +1086,10 @@ def _match_walk(e, c, slots, method, params):
     if len(ends) > 2 * params.max_lead_frames or any(
             cnt > params.max_lead_frames for cnt in (matched[0], n - 1 - matched[-1])):
         untrusted.update(ends)
-        warnings.append(f"frames {_short(ends)} at the ends of the run have no trigger edge: "
+        warnings.append(f"frames {frame_ranges(ends)} at the ends of the run have no trigger edge: "
                         "their times are extrapolated beyond the log")
     elif ends:
-        warnings.append(f"frames {_short(ends)} at the ends of the run have no trigger edge: the whole "
+        warnings.append(f"frames {frame_ranges(ends)} at the ends of the run have no trigger edge: the whole "
                         f"run may be shifted by one trigger period ({period * rate * 1e3:.3g} ms)")
     if method != "camera timestamps":
         inner = [i for i in missing if matched[0] < i < matched[-1]]
@@ -1091,7 +1097,7 @@ def _match_walk(e, c, slots, method, params):
             if len(run) > params.max_bridge_frames:
                 untrusted.update(int(i) for i in run)
         if untrusted - amb - set(ends):
-            warnings.append(f"frames {_short(sorted(untrusted - amb - set(ends)))}: more than "
+            warnings.append(f"frames {frame_ranges(sorted(untrusted - amb - set(ends)))}: more than "
                             f"{params.max_bridge_frames} frames in a row without a trigger edge; the "
                             "nominal frame rate cannot place them")
     res = _residual(c, e, edge_of, rate)

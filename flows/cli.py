@@ -533,6 +533,7 @@ def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, p
                          params=AcquireParams(compressor=compressor))
         store.save_spec(spec)
     click.echo(summary.report())
+    _refuse_partial(store, campaign, run, summary)
     if not summary.ok:
         click.echo("WARNING: frames were lost or incomplete; they are listed in the acquire stage's "
                    f"acquisition.json (dicvd show {campaign} {run} acquire)")
@@ -597,9 +598,20 @@ def live_cmd(obj, campaign, run, camera_id, rig_file, n_frames, seconds, width, 
             worker.join(timeout=30)
         store.save_spec(spec)
     click.echo(summary.report())
+    _refuse_partial(store, campaign, run, summary)
     click.echo(f"live estimates on {live.n_offered - live.n_skipped} of {live.n_offered} frames "
                f"({live.n_skipped} skipped while the estimators were busy; all frames recorded)")
     click.echo(f"next: dicvd run {campaign} {run}")
+
+
+def _refuse_partial(store, campaign, run, summary) -> None:
+    """An acquisition that stopped on an error was published as a partial recording: say so as
+    the command's error (rc 2), naming what was kept and where."""
+    if summary.error:
+        raise DicvdError(f"acquire {campaign}/{run}: stopped on an error ({summary.error}); the "
+                         f"{summary.frames_kept} frames written before it are kept and published as a "
+                         f"partial recording in {store.stage_dir(campaign, run, 'acquire')} (marked "
+                         f"partial in its manifest); process them with: dicvd run {campaign} {run}")
 
 
 def _live_intrinsics(store, campaign, rig_file):

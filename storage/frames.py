@@ -149,10 +149,23 @@ class FrameWriter:
         small arrays at every chunk would cost more than the frames themselves.
         """
         self._flush()
+        return self._finish()
+
+    def close_partial(self) -> int:
+        """After a failed write (a full disk): keep the frames written so far and close.
+
+        The frames still buffered (less than a chunk, or the chunk whose write failed) are
+        discarded, the array is trimmed to the frames on disk (which deletes the partial chunk
+        first, freeing its space) and their metadata written. Returns the frame count kept.
+        """
+        self._fill = 0
+        return self._finish()
+
+    def _finish(self) -> int:
         if self._images.shape[0] != self.n_written:
             self._images.resize((self.n_written, *self.shape_hw))
         for k, t in META_FIELDS.items():
-            data = np.concatenate(self._meta_parts[k]) if self._meta_parts[k] else np.empty(0, t)
+            data = np.concatenate(self._meta_parts[k])[:self.n_written] if self._meta_parts[k] else np.empty(0, t)
             self._meta_group.create_array(k, data=data, chunks=(max(1, min(len(data), 65536)),),
                                           overwrite=True)
         self._capacity = self.n_written

@@ -174,17 +174,22 @@ class Store:
 
     @contextmanager
     def write_stage(self, campaign: str, run: str, stage: str, manifest: dict,
-                    lock_timeout_s: float | None = None):
+                    lock_timeout_s: float | None = None, keep_unpublished: bool = False):
         """Write a stage's outputs into a fresh directory; publish it atomically on success.
 
         Yields the directory to write into. On any exception nothing is published and the
         previous version stays. ``manifest`` needs stage, version, fingerprint, params, inputs;
-        outputs (digests), status, timings and library versions are added here.
+        outputs (digests), status, timings and library versions are added here (from the dict
+        as it is when the block ends, so the block may add keys to it).
+
+        ``keep_unpublished``: what cannot be recomputed (recorded frames) is never deleted: on an
+        exception a non-empty directory is kept, unpublished, and the DicvdError raised names it.
         """
         run_dir = self.run_dir(campaign, run)
         stages = run_dir / "stages"
         versions = stages / ".versions"
         published = False
+        kept = None
         try:   # a full disk anywhere in here (lock owner, outputs, manifest) is one line
             with self.lock(campaign, run, stage, lock_timeout_s):
                 versions.mkdir(parents=True, exist_ok=True)
@@ -210,13 +215,22 @@ class Store:
                     published = True
                     _fsync_dir(stages)
                 except BaseException:
-                    shutil.rmtree(new, ignore_errors=True)
+                    if keep_unpublished and new.is_dir() and any(new.iterdir()):
+                        kept = new
+                    else:
+                        shutil.rmtree(new, ignore_errors=True)
                     raise
                 self._sweep(stages, stage)
                 if run != RIG_RUN and stage == "ingest":
                     self._link_run_artifacts(run_dir)
         except BaseException as e:
             err = _disk_error(e)
+            if kept is not None and (err is not None or isinstance(e, Exception)):
+                why = f"{err.strerror or err}, {_free(self.root)} free" if err is not None else str(e)
+                raise DicvdError(
+                    f"{campaign}/{run}: stage {stage!r} was not published ({why}); what it wrote is "
+                    f"kept, unpublished, in {kept} -- it cannot be recomputed: move it away or "
+                    f"delete it yourself") from None
             if err is None:
                 raise
             if published:
@@ -238,6 +252,8 @@ class Store:
         current = Path(current).name if current else None
         for d in (stages / ".versions").glob(f"{stage}-*"):
             if d.name != current and d.name.rsplit("-", 2)[0] == stage:
+                if stage == "acquire" and not (d / MANIFEST).exists():
+                    continue   # an unpublished recording: frames cannot be recomputed (sweep_debris)
                 shutil.rmtree(d, ignore_errors=True)
         for tmp in stages.glob(f".{stage}.link-*"):
             tmp.unlink(missing_ok=True)

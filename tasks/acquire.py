@@ -40,13 +40,16 @@ def record(store: Store, campaign: str, run: str, cameras: dict[str, str], confi
            seconds=None, params: AcquireParams = AcquireParams(), progress: bool = True, on_frame=None):
     """Acquire from ``cameras`` ({name: device id}) into the run's ``acquire`` stage.
 
-    Returns the AcquisitionSummary. Ctrl-C at any moment stops cleanly and keeps (publishes) what
+    Returns the AcquisitionSummary. An acquisition that stopped on an error (a full disk) after
+    frames were written is published as a *partial* recording (``recording.status`` in the
+    manifest, ``status`` and ``error`` in acquisition.json) and its summary returned with
+    ``error`` set: the caller reports it. Ctrl-C at any moment stops cleanly and keeps (publishes) what
     was acquired: it is a stop request for the whole of the acquisition *and* the publish, which
     a KeyboardInterrupt would abort, deleting the frames. An acquisition that received no frame
     (Ctrl-C before the first one) publishes nothing and raises DicvdError: the store is as it was.
     """
     from dicvd.errors import DicvdError
-    from dicvd.ingest.aravis import acquire, ctrl_c_stops
+    from dicvd.ingest.aravis import AcquisitionError, acquire, ctrl_c_stops
     from storage.fingerprint import hash_json
     from storage.frames import FrameStoreConfig
 
@@ -58,19 +61,33 @@ def record(store: Store, campaign: str, run: str, cameras: dict[str, str], confi
                 "libraries": library_versions()}
     bars = ProgressBars(f"{run}/acquire") if progress else None
     try:
-        with ctrl_c_stops(), store.write_stage(campaign, run, "acquire", manifest) as out:
-            summary = acquire(cameras, out / "frames.zarr", n_frames=n_frames, seconds=seconds, config=config,
-                              progress=bars, on_frame=on_frame,
-                              store_config=FrameStoreConfig(params.chunk_frames, params.compressor))
+        with ctrl_c_stops(), store.write_stage(campaign, run, "acquire", manifest, keep_unpublished=True) as out:
+            try:
+                summary = acquire(cameras, out / "frames.zarr", n_frames=n_frames, seconds=seconds,
+                                  config=config, progress=bars, on_frame=on_frame,
+                                  store_config=FrameStoreConfig(params.chunk_frames, params.compressor))
+            except AcquisitionError as e:
+                # stopped on an error (a full disk): the frames on disk are a partial recording,
+                # published as such; when none are readable the directory is kept unpublished
+                summary = e.summary
+                if not summary.frames_kept:
+                    raise
+            status = "partial" if summary.error else "complete"
+            # write_stage writes the manifest from this dict at the end of the block
+            manifest["recording"] = {"status": status, "error": summary.error,
+                                     "frames": {n: c.frames_in_store for n, c in summary.cameras.items()}}
             if summary.frames_received == 0:
                 raise DicvdError(f"acquire {campaign}/{run}: no frame received (stopped by "
                                  f"{summary.stopped_by}); nothing recorded, the store is as it was")
-            doc = {"report": summary.report(), "ok": summary.ok, "stopped_by": summary.stopped_by,
+            doc = {"status": status, "error": summary.error,
+                   "report": summary.report(), "ok": summary.ok, "stopped_by": summary.stopped_by,
                    "duration_s": summary.duration_s, "mb_per_s": summary.mb_per_s,
                    "cameras": {name: dataclasses.asdict(c) for name, c in summary.cameras.items()}}
             (out / "acquisition.json").write_text(json.dumps(doc, indent=1, default=str))
             (out / "summary.json").write_text(json.dumps(
-                {"frames": {n: c.frames_stored for n, c in summary.cameras.items()},
+                {"status": status, "error": summary.error,
+                 "frames": {n: c.frames_stored for n, c in summary.cameras.items()},
+                 "in_store": {n: c.frames_in_store for n, c in summary.cameras.items()},
                  "dropped": {n: len(c.dropped_frame_ids) for n, c in summary.cameras.items()},
                  "incomplete": {n: len(c.incomplete_frame_ids) for n, c in summary.cameras.items()},
                  "stopped_by": summary.stopped_by, "ok": summary.ok}, indent=1))

@@ -133,6 +133,10 @@ def ingest(ctx) -> dict:
         acquired = FrameStore(ctx.input_dir("acquire") / "frames.zarr")
         metas = {cam: acquired.meta(cam) for cam in acquired.cameras}
         n_by_cam = {cam: acquired.n_frames(cam) for cam in acquired.cameras}
+        recording = json.loads((ctx.input_dir("acquire") / "manifest.json").read_text()).get("recording") or {}
+        if recording.get("status") == "partial":   # stopped on an error: what was kept, said every run
+            print(f"  {ctx.run:<14} ingest      WARNING: a partial recording (acquire stopped on an error: "
+                  f"{recording.get('error')}); {n_by_cam} frames kept", file=sys.stderr, flush=True)
     else:
         infos = {cam: probe_source(src, what=f"{ctx.run}.frames.{cam}") for cam, src in run["frames"].items()}
         metas = {cam: i.meta() for cam, i in infos.items() if i.meta() is not None}
@@ -182,4 +186,5 @@ def ingest(ctx) -> dict:
             "bursts": sync_info and len(sync_info["bursts"]),
             "camera_clock_offset_s": sync_info and sync_info["camera_clock_offset_s"],
             "camera_clock_drift_ppm": sync_info and sync_info["camera_clock_drift_ppm"],
-            "sync_warnings": sync_info["warnings"] if sync_info else []}
+            "sync_warnings": sync_info["warnings"] if sync_info else [],
+            **({"recording": recording} if live and recording.get("status") == "partial" else {})}

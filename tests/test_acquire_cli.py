@@ -57,3 +57,68 @@ def test_acquire_unknown_camera_writes_nothing(store_root):
     r = run_cli("acquire", "live", "run01", "--camera", "NoSuchCam-42", "--frames", "5", store=store_root)
     assert r.exit_code == 2 and "NoSuchCam-42" in r.output, r.output
     assert Store(store_root).manifest("live", "run01", "acquire", missing_ok=True) is None
+
+
+def _fail_after(monkeypatch, n_chunks: int):
+    """Every chunk write after the first ``n_chunks`` fails as on a full disk."""
+    import errno
+    from storage.frames import FrameWriter
+    real = FrameWriter._flush
+    calls = []
+
+    def flush(self):
+        if self._fill and len(calls) >= n_chunks:
+            raise OSError(errno.ENOSPC, "No space left on device", "frames.zarr")
+        calls.append(1)
+        real(self)
+    monkeypatch.setattr(FrameWriter, "_flush", flush)
+
+
+def test_error_mid_recording_keeps_and_publishes_the_frames(prefect, store_root, monkeypatch):
+    import json
+    _fail_after(monkeypatch, 2)     # 32 frames (two 16-frame chunks) on disk, then the disk is full
+    r = run_cli("acquire", "live", "run01", "--camera", "Fake_1", "--frames", "200", "--width", "64",
+                "--height", "48", "--fps", "200", store=store_root)
+    assert r.exit_code == 2, r.output
+    err = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+    assert len(err) == 1 and "Traceback" not in r.output, r.output
+    assert "No space left on device" in err[0] and "32 frames written before it are kept and published" in err[0]
+    st = Store(store_root)
+    acq = st.stage_dir("live", "run01", "acquire")
+    assert str(acq) in err[0]
+    m = st.manifest("live", "run01", "acquire")
+    assert m["recording"]["status"] == "partial" and "No space left" in m["recording"]["error"]
+    doc = json.loads((acq / "acquisition.json").read_text())
+    assert doc["status"] == "partial" and doc["ok"] is False and "No space left" in doc["error"]
+    fs = FrameStore(acq / "frames.zarr")
+    assert fs.n_frames("left") == 32 and len(fs.meta("left")["frame_id"]) == 32
+    assert np.all(np.diff(fs.meta("left")["frame_id"]) == 1)
+    assert fs.frames("left").shape == (32, 48, 64)
+    assert st.check_stage("live", "run01", "acquire", full=True).ok
+    monkeypatch.undo()
+    r = run_cli("run", "live", "run01", store=store_root)    # later stages see it is partial
+    assert r.exit_code == 0, r.output
+    assert "WARNING: a partial recording (acquire stopped on an error" in r.output, r.output
+    assert FrameStore(st.run_dir("live", "run01") / "frames.zarr").n_frames("left") == 32
+
+
+def test_unpublishable_recording_is_kept_and_named(store_root, monkeypatch):
+    """No frame readable (the first chunk fails): nothing published, the directory kept and named."""
+    _fail_after(monkeypatch, 0)
+    import storage.frames as frames
+    monkeypatch.setattr(frames.FrameWriter, "close_partial",
+                        lambda self: (_ for _ in ()).throw(OSError(28, "No space left on device")))
+    r = run_cli("acquire", "live", "run01", "--camera", "Fake_1", "--frames", "100", "--width", "64",
+                "--height", "48", store=store_root)
+    assert r.exit_code == 2, r.output
+    err = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+    assert len(err) == 1 and "kept, unpublished, in" in err[0], r.output
+    st = Store(store_root)
+    assert st.manifest("live", "run01", "acquire", missing_ok=True) is None
+    kept = list((st.run_dir("live", "run01") / "stages" / ".versions").glob("acquire-*"))
+    assert len(kept) == 1 and str(kept[0]) in err[0] and (kept[0] / "frames.zarr").is_dir()
+    # a later acquisition of the run does not delete it
+    monkeypatch.undo()
+    assert run_cli("acquire", "live", "run01", "--camera", "Fake_1", "--frames", "5", "--width", "64",
+                   "--height", "48", store=store_root).exit_code == 0
+    assert kept[0].is_dir()

@@ -173,6 +173,9 @@ class CameraSummary:
         frames are among the dropped ids. Not counted in ``frames_received``.
     stream_stats : Aravis stream counters (n_completed_buffers, n_underruns, n_missing_packets...).
     settings : the settings read back from the device.
+    frames_in_store : frames (placeholders included) readable in the store once its writer closed;
+        after a write error, the whole chunks written before it. None: the store could not be
+        closed (its frame index is missing).
     """
 
     camera: str
@@ -190,6 +193,7 @@ class CameraSummary:
     last_frame_id: int | None
     stream_stats: dict
     settings: dict
+    frames_in_store: int | None = None
 
     @property
     def n_underruns(self) -> int:
@@ -234,8 +238,8 @@ class AcquisitionSummary:
 
     @property
     def ok(self) -> bool:
-        """No dropped, incomplete or overrun frame and no buffer underrun."""
-        return not (self.n_dropped or self.n_incomplete or self.n_underruns
+        """No error, no dropped, incomplete or overrun frame and no buffer underrun."""
+        return not (self.error or self.n_dropped or self.n_incomplete or self.n_underruns
                     or any(c.n_queue_overruns for c in self.cameras.values()))
 
     def report(self) -> str:
@@ -245,8 +249,32 @@ class AcquisitionSummary:
             lines.append(
                 f"  {c.camera} ({c.device_id}): {c.frames_received} received, {c.frames_stored} stored"
                 f", {len(c.dropped_frame_ids)} dropped, {len(c.incomplete_frame_ids)} incomplete"
-                f", {c.n_underruns} underruns, {c.n_queue_overruns} queue overruns")
+                f", {c.n_underruns} underruns, {c.n_queue_overruns} queue overruns"
+                + (f"; {c.frames_in_store} readable in the store" if self.error else ""))
+        if self.error:
+            lines.append(f"  stopped on an error: {self.error}")
         return "\n".join(lines)
+
+    @property
+    def frames_kept(self) -> int | None:
+        """Frames readable in the store, all cameras; None when a camera's store could not be closed."""
+        kept = [c.frames_in_store for c in self.cameras.values()]
+        return None if any(k is None for k in kept) else sum(kept)
+
+
+class AcquisitionError(DicvdError):
+    """An acquisition that stopped on an error after a clean shutdown; ``summary`` says what was
+    received and what the store holds (:attr:`AcquisitionSummary.frames_kept`), so the caller
+    can keep and publish those frames rather than lose them."""
+
+    def __init__(self, summary: AcquisitionSummary):
+        kept = summary.frames_kept
+        what = (f"{kept} frames kept in {summary.frames_path}" if kept is not None else
+                f"the frames written so far are in {summary.frames_path}, but its frame index could "
+                "not be written")
+        super().__init__(f"acquire: stopped on an error ({summary.error}); {what}")
+        self.summary = summary
+
 
 
 # ---------------------------------------------------------------------------------------------
@@ -598,6 +626,8 @@ class _Camera:
         self.unidentified = 0
         self.done = threading.Event()
         self.error: BaseException | None = None
+        self.close_error: BaseException | None = None
+        self.in_store: int | None = None  # frames (with placeholders) readable in the store
         self.closed = False
         self.armed = False
         ok = Aravis.BufferStatus
@@ -695,10 +725,14 @@ class _Camera:
         here rather than in the main thread, so that shutdown waits for all of it with a bound."""
         try:
             self._write()
-            self.writer.close()
+            self.in_store = self.writer.close()
             self.closed = True
         except BaseException as e:
             self.error = e
+            try:  # a failed write (a full disk) must not cost the frames already on disk
+                self.in_store = self.writer.close_partial()
+            except BaseException as e2:
+                self.close_error = e2
 
     @property
     def silent(self) -> bool:
@@ -792,7 +826,8 @@ class _Camera:
             duplicate_frame_ids=tuple(int(i) for i in self.duplicates),
             n_unidentified=self.unidentified, n_queue_overruns=self.overruns,
             first_frame_id=self.first_id, last_frame_id=self.last_id,
-            stream_stats=getattr(self, "stats_window", {}), settings=self.settings)
+            stream_stats=getattr(self, "stats_window", {}), settings=self.settings,
+            frames_in_store=self.in_store)
 
 
 def _unwrap_step(prev_raw, prev_uid, raw) -> int:
@@ -978,8 +1013,7 @@ def _acquire(camera_ids, frames_path, n_frames, seconds, config, stop_event, pro
     if stopped_by == "startup-timeout":
         raise DicvdError(_startup_failure(cams, config, summary))
     if errors:
-        raise DicvdError(f"acquire: stopped on an error ({summary.error}); "
-                         f"{summary.frames_stored} frames kept in {frames_path}")
+        raise AcquisitionError(summary)
     return summary
 
 

@@ -360,12 +360,17 @@ def _reference(c: _Checker, key, ref) -> dict:
     out = {}
     for sensor, s in ref.items():
         k = f"{key}.{sensor}"
-        s = c.mapping(k, s, {"file", "time", "clock_offset_s", "sync", "channels"},
+        s = c.mapping(k, s, {"file", "time", "clock_offset_s", "sync", "channels", "bad_samples"},
                       required=("file", "time", "channels"))
         out[sensor] = {"file": c.path(f"{k}.file", s["file"]),
                        "time": c.channel(f"{k}.time", s["time"], dimension="time"),
                        "clock_offset_s": c.number(f"{k}.clock_offset_s", s.get("clock_offset_s", 0.0)),
                        "channels": c.channels(f"{k}.channels", s["channels"])}
+        if "bad_samples" in s:
+            if s["bad_samples"] not in BAD_SAMPLES:
+                c.fail(f"{k}.bad_samples", f"{s['bad_samples']!r}; use one of {list(BAD_SAMPLES)} (refuse a file "
+                                           "with infinite or absurd samples, or leave those rows out)")
+            out[sensor]["bad_samples"] = s["bad_samples"]
         if "sync" in s:
             allowed = {f.name for f in dataclasses.fields(SyncParams)}
             sy = c.mapping(f"{k}.sync", s["sync"], allowed, required=("channel", "daq_channel"))

@@ -129,6 +129,10 @@ def ingest(ctx) -> dict:
     if daq is not None and daq.dropped:   # accepted by daq.bad_samples: drop; said on the console too
         print(f"  {ctx.run}: daq: {daq.n_dropped} rows dropped ({daq.dropped})", file=sys.stderr, flush=True)
     refs = read_references(run.get("reference", {}), daq)
+    for sensor, ref in refs.items():   # accepted by reference.<sensor>.bad_samples: drop
+        if ref.dropped:
+            print(f"  {ctx.run}: reference {sensor}: {ref.n_dropped} rows dropped ({ref.dropped})",
+                  file=sys.stderr, flush=True)
     if live:   # frames recorded by `dicvd acquire`: sync on their frame ids and camera clock
         acquired = FrameStore(ctx.input_dir("acquire") / "frames.zarr")
         metas = {cam: acquired.meta(cam) for cam in acquired.cameras}
@@ -180,7 +184,9 @@ def ingest(ctx) -> dict:
             "daq_channels": list(daq.table.columns) if daq is not None else [],
             "daq_rate_hz": daq.sample_rate_hz if daq is not None else None,
             **({"daq_dropped": f"{daq.n_dropped} rows: {daq.dropped}"} if daq is not None and daq.dropped else {}),
-            "reference": {s: {"rows": len(r.table), "offset_s": r.sync.offset_s} for s, r in refs.items()},
+            "reference": {s: {"rows": len(r.table), "offset_s": r.sync.offset_s,
+                              **({"dropped": f"{r.n_dropped} rows: {r.dropped}"} if r.dropped else {})}
+                          for s, r in refs.items()},
             "sync": sync_info and sync_info["report"], "sync_ok": sync_info and sync_info["ok"],
             "sync_trustworthy": sync_info and sync_info["trustworthy"],
             "bursts": sync_info and len(sync_info["bursts"]),

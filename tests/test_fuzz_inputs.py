@@ -387,3 +387,102 @@ def test_daq_file_of_any_bytes_is_refused(tmp_path_factory, blob, suffix):
     path = tmp_path_factory.mktemp("daq") / f"daq{suffix}"
     path.write_bytes(blob)
     assert value_or_error(read_daq, _daq_spec(path)) is None
+
+
+# ---- reference-sensor readers: the DAQ's rule for bad samples ---------------------------------------------
+
+def _ref_spec(path, drop=False):
+    spec = {"file": str(path), "time": {"channel": "t", "unit": "s"}, "clock_offset_s": -0.5,
+            "channels": {"speed": {"channel": "v", "unit": "km/h"}, "slip_angle": {"channel": "angle", "unit": "deg"}}}
+    if drop:
+        spec["bad_samples"] = "drop"
+    return spec
+
+
+def _assert_clean_reference(ref):
+    """An accepted reference log holds no infinite or absurd value, and its time increases."""
+    tab = ref.table
+    for c in tab.columns:
+        v = tab[c].to_numpy(np.float64)
+        assert not np.isinf(v).any() and not (np.abs(v[np.isfinite(v)]) > MAX_ABS_SAMPLE * 10).any(), c
+    assert np.all(np.diff(tab["t_s"]) > 0)
+
+
+@FAST
+@given(n=st.integers(4, 40), edits=st.lists(st.tuples(st.integers(0, 39), st.integers(0, 2), cells), max_size=5),
+       ragged=st.lists(st.tuples(st.integers(0, 39), st.integers(0, 4)), max_size=2), drop=st.booleans())
+def test_csv_reference_with_bad_cells_and_ragged_rows(tmp_path_factory, n, edits, ragged, drop):
+    from dicvd.ingest.reference import read_reference
+    t = np.arange(n) / 100.0
+    rows = [[repr(float(a)), repr(50.0 + i), repr(0.1 * i)] for i, a in enumerate(t)]
+    for i, col, v in edits:
+        if i < n:
+            rows[i][col] = v if isinstance(v, str) else repr(v)
+    for i, k in ragged:
+        if i < n:
+            rows[i] = rows[i][:k] if k < 3 else rows[i] + ["7"] * (k - 3)
+    path = tmp_path_factory.mktemp("ref") / "correvit.csv"
+    path.write_text("t,v,angle\n" + "\n".join(",".join(r) for r in rows) + "\n")
+    ref = value_or_error(read_reference, "correvit", _ref_spec(path, drop))
+    changed = any(i < n for i, _, _ in edits) or any(i < n and k != 3 for i, k in ragged)
+    if not changed:    # the clean file is read as written
+        assert ref is not None and len(ref.table) == n and not ref.dropped
+        assert np.allclose(ref.table["t_s"], t - 0.5) and np.allclose(ref.table["speed_m_s"], (50.0 + np.arange(n)) / 3.6)
+    if ref is not None:
+        _assert_clean_reference(ref)
+        blank = sum(1 for r in rows if not r)
+        if ref.dropped:
+            assert drop and len(ref.table) == n - ref.n_dropped - blank
+
+
+@FAST
+@given(n=st.integers(4, 40), edits=float_edits, drop=st.booleans())
+def test_parquet_reference_with_bad_values(tmp_path_factory, n, edits, drop):
+    from dicvd.ingest.reference import read_reference
+    cols = {"t": np.arange(n) / 100.0, "v": 50.0 + np.arange(n), "angle": 0.1 * np.arange(n)}
+    for i, col, v in edits:
+        if i < n:
+            cols[["t", "v", "angle"][col]][i] = v
+    path = tmp_path_factory.mktemp("ref") / "correvit.parquet"
+    pd.DataFrame(cols).to_parquet(path)
+    ref = value_or_error(read_reference, "correvit", _ref_spec(path, drop))
+    if not any(i < n for i, _, _ in edits):
+        assert ref is not None and len(ref.table) == n and not ref.dropped
+    if ref is not None:
+        _assert_clean_reference(ref)
+        if ref.dropped:
+            assert drop and len(ref.table) == n - ref.n_dropped
+
+
+def test_reference_inf_and_huge_values_are_counted_and_refused_or_dropped(tmp_path):
+    """The DAQ's rule for a reference file: counted and refused naming the key, or left out with drop."""
+    from dicvd.ingest.reference import read_reference
+    path = tmp_path / "correvit.csv"
+    path.write_text("t,v,angle\n0.0,50,0.1\n0.01,inf,0.2\n0.02,52,1e300\n0.03,53,0.4\n")
+    with pytest.raises(DicvdError, match=r"reference\.correvit: correvit\.csv: 2 bad samples: channel 'v': 1 "
+                                         r"infinite \(row 1\); channel 'angle': 1 beyond 1e\+15 .*"
+                                         r"reference\.correvit\.bad_samples: drop"):
+        read_reference("correvit", _ref_spec(path), what="reference.correvit")
+    ref = read_reference("correvit", _ref_spec(path, drop=True), what="reference.correvit")
+    assert ref.table["t_sensor_s"].tolist() == [0.0, 0.03] and ref.n_dropped == 2 and "2 bad samples" in ref.dropped
+
+
+def test_reference_bad_samples_key_is_checked_in_the_spec(folder):
+    spec = spec_dict(folder)
+    refs = spec["runs"][0].get("reference") or {}
+    assert refs, "the recorded test run has a reference sensor"
+    sensor = next(iter(refs))
+    refs[sensor]["bad_samples"] = "drop"
+    assert validate_spec(copy.deepcopy(spec), folder)["runs"][0]["reference"][sensor]["bad_samples"] == "drop"
+    refs[sensor]["bad_samples"] = "ignore"
+    with pytest.raises(DicvdError, match=rf"runs\[0\]\.reference\.{sensor}\.bad_samples: 'ignore'"):
+        validate_spec(spec, folder)
+
+
+@FAST
+@given(blob=st.binary(max_size=600), suffix=st.sampled_from([".csv", ".parquet", ".mf4", ".tdms"]))
+def test_reference_file_of_any_bytes_is_refused(tmp_path_factory, blob, suffix):
+    from dicvd.ingest.reference import read_reference
+    path = tmp_path_factory.mktemp("ref") / f"correvit{suffix}"
+    path.write_bytes(blob)
+    assert value_or_error(read_reference, "correvit", _ref_spec(path)) is None

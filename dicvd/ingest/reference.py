@@ -36,8 +36,8 @@ import pandas as pd
 from scipy import signal as sps
 
 from dicvd.errors import DicvdError
-from dicvd.ingest.daq import (DaqLog, _resolve, channel_map, check_time, convert_channels,
-                              daq_signal, find_edges, read_channels)
+from dicvd.ingest.daq import (BAD_SAMPLES, DaqLog, _resolve, bad_samples, channel_map, check_time,
+                              convert_channels, daq_signal, find_edges, read_channels)
 from dicvd.ingest.units import quantity, to_canonical
 
 SYNC_METHODS = ("auto", "pulses", "xcorr", "offset")
@@ -108,6 +108,8 @@ class ReferenceLog:
     units: dict
     file: Path
     sync: SyncResult
+    dropped: str = ""           # the bad samples dropped (``bad_samples: drop``), or ""
+    n_dropped: int = 0
 
 
 def read_reference(sensor: str, spec: Mapping, daq: DaqLog | None = None, base_dir=None,
@@ -118,14 +120,18 @@ def read_reference(sensor: str, spec: Mapping, daq: DaqLog | None = None, base_d
     ----------
     sensor : its name in the spec (``correvit``, ``ins``, ``gps``, ``wheel``...).
     spec : ``{file, time: {channel, unit}, clock_offset_s, channels: {name: {channel, unit}},
-        sync: {channel, daq_channel, method, max_lag_s}}``.
+        sync: {channel, daq_channel, method, max_lag_s}, bad_samples: refuse|drop}``. Bad samples
+        (infinite or beyond 1e15 in any channel read, ragged CSV rows; see
+        :func:`dicvd.ingest.daq.bad_samples`) refuse the file with their count and where the first
+        is, unless ``bad_samples: drop``: their rows are left out, reported in ``dropped``.
     daq : the run's DAQ log (needed for ``sync``).
     base_dir : folder relative paths are resolved against.
 
     Raises
     ------
     DicvdError naming the file / channel: unknown channel (listing the available ones), unit
-    unknown, time not strictly increasing, sync without a DAQ log, no pulses, no correlation.
+    unknown, time not strictly increasing, bad samples, sync without a DAQ log, no pulses, no
+    correlation.
 
     Examples
     --------
@@ -149,8 +155,21 @@ def read_reference(sensor: str, spec: Mapping, daq: DaqLog | None = None, base_d
     if not cmap:
         raise DicvdError(f"{what}.channels: map at least one channel")
     sync = SyncParams.from_spec(spec["sync"], what) if spec.get("sync") else None
+    policy = spec.get("bad_samples", "refuse")
+    if policy not in BAD_SAMPLES:
+        raise DicvdError(f"{what}.bad_samples: {policy!r}; use one of {list(BAD_SAMPLES)}")
     raw = [c for c, _ in cmap.values()] + ([sync.channel] if sync else [])
-    t, data, file_units = read_channels(path, tspec["channel"], raw, what=what)
+    ragged: list = []
+    t, data, file_units = read_channels(path, tspec["channel"], raw, what=what, skipped_rows=ragged)
+    # the DAQ's rule (no trigger here: an empty cell is a missing value and stays NaN)
+    bad, report = bad_samples(data, None, ragged)
+    if report:
+        if policy != "drop":
+            raise DicvdError(f"{what}: {path.name}: {report}; fix the file, or accept them with "
+                             f"{what}.bad_samples: drop (those rows are left out of the run)")
+        t, data = t[~bad], {k: v[~bad] for k, v in data.items()}
+        if len(t) == 0:
+            raise DicvdError(f"{what}: {path.name}: every row is bad ({report})")
     t_sensor, _ = to_canonical(t, tunit)
     check_time(t_sensor, path, what, tspec["channel"])
     cols, units = convert_channels(path, data, file_units, cmap, what)
@@ -166,7 +185,7 @@ def read_reference(sensor: str, spec: Mapping, daq: DaqLog | None = None, base_d
                              f"{sync.daq_channel})")
     table = {"t_s": result.offset_s + result.rate * t_sensor, "t_sensor_s": t_sensor, **cols}
     return ReferenceLog(sensor, pd.DataFrame(table), {"t_s": "s", "t_sensor_s": "s", **units},
-                        path, result)
+                        path, result, dropped=report, n_dropped=int(bad.sum()) + len(ragged))
 
 
 def read_references(reference: Mapping, daq: DaqLog | None = None, base_dir=None,

@@ -43,6 +43,7 @@ runs:
         channels:
           speed: {channel: v, unit: km/h}
           slip_angle: {channel: angle, unit: deg}
+        bad_samples: refuse        # infinite/absurd values, ragged rows: refuse the file (default), or drop
     measurements:                  # what to measure on this run
       sideslip: {methods: [planar, pose]}   # + stereo on a stereo rig; optional segments: [{setpoint_deg, t_start_s, t_end_s}]
     params:                        # stage parameters for this run only

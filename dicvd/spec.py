@@ -231,8 +231,8 @@ def _rig(c: _Checker, rig) -> dict:
             out["calibration"] = {
                 "images": folders, **({"patterns": patterns} if patterns else {}),
                 "target": {"type": tgt["type"],
-                           "cols": int(c.number("rig.calibration.target.cols", tgt["cols"], True, False)),
-                           "rows": int(c.number("rig.calibration.target.rows", tgt["rows"], True, False)),
+                           "cols": int(c.number("rig.calibration.target.cols", tgt["cols"], True, False, integer=True)),
+                           "rows": int(c.number("rig.calibration.target.rows", tgt["rows"], True, False, integer=True)),
                            "square_mm": c.number(f"rig.calibration.target.{size_key}", tgt[size_key],
                                                  True, False)}}
     if "mount" in rig:

@@ -137,6 +137,20 @@ def test_bad_spec_refused_before_any_work(tiny, store_root, mutate, key):
     assert not (store_root / "campaigns").exists()
 
 
+@pytest.mark.parametrize("key, value", [("cols", 8.5), ("rows", 2.5), ("cols", "9")])
+def test_calibration_target_size_that_is_not_an_integer_is_refused(tiny, store_root, key, value):
+    """cols/rows were truncated by int(): 2.5 became 2, a different target than the user has."""
+    folder, _ = tiny
+    (folder / "calib" / "left").mkdir(parents=True)
+    spec = spec_dict(folder)
+    target = {"type": "chessboard", "cols": 9, "rows": 6, "square_mm": 25.0}
+    target[key] = value
+    spec["rig"] = {"calibration": {"images": {"left": "calib/left"}, "target": target}}
+    msg = bad(store_root, "campaign", "run", write_spec(folder, spec))
+    assert f": rig.calibration.target.{key}: expected an integer, got {value!r}" in msg, msg
+    assert not (store_root / "campaigns").exists()
+
+
 def test_bad_recorded_data_refused_and_store_unchanged(prefect, tiny, store_root):
     folder, spec = tiny
     (folder / "run01" / "cam0" / "000005.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")

@@ -6,6 +6,7 @@ after :func:`tasks.prefect_env.configure_prefect` has set its offline defaults f
 from __future__ import annotations
 
 import json
+import math
 import os
 import sys
 import time
@@ -478,23 +479,48 @@ def sim_cmd(scenario, out_dir, seed, sets):
     click.echo(f"wrote {scenario} to {out_dir}; process it with: dicvd campaign run {spec}")
 
 
+def _in_range(lo, hi, lo_open=False, unit=""):
+    """A click callback refusing a value outside [lo, hi] ((lo, hi] with ``lo_open``) or not
+    finite, as a DicvdError naming the option: checked while the command line is parsed, before
+    any camera is opened (a camera would only refuse some of them, after opening)."""
+    def check(ctx, param, value):
+        if value is None:
+            return value
+        low_ok = value > lo if lo_open else value >= lo
+        if not (math.isfinite(value) and low_ok and value <= hi):
+            raise DicvdError(f"{param.opts[0]} {value!r}: must be {'>' if lo_open else '>='} {lo:g} and "
+                             f"<= {hi:g}{unit}")
+        return value
+    return check
+
+
+# ranges of the camera options of `dicvd acquire` / `dicvd live`
+FRAMES_RANGE = _in_range(1, 100_000_000)
+SECONDS_RANGE = _in_range(0, 7 * 86400, lo_open=True, unit=" s")
+SIZE_RANGE = _in_range(1, 65535, unit=" px")             # GenICam Width/Height registers
+FPS_RANGE = _in_range(0, 1e6, lo_open=True, unit=" Hz")
+EXPOSURE_RANGE = _in_range(0, 1e8, lo_open=True, unit=" us")  # up to 100 s
+GAIN_RANGE = _in_range(-100, 100, unit=" dB")
+TIMEOUT_RANGE = _in_range(0, 86400, lo_open=True, unit=" s")
+
+
 @main.command("acquire")
 @click.argument("campaign", required=False)
 @click.argument("run", required=False)
 @click.option("--camera", "cameras", multiple=True, metavar="ID",
               help="GenICam device id (twice for a stereo pair: left, then right); default: the spec's.")
-@click.option("--frames", "n_frames", type=int, default=None, help="Stop after this many frames per camera.")
-@click.option("--seconds", type=float, default=None, help="Stop after this long (else: Ctrl-C).")
-@click.option("--width", type=int, default=None, help="Region of interest width (px).")
-@click.option("--height", type=int, default=None, help="Region of interest height (px).")
+@click.option("--frames", "n_frames", type=int, default=None, callback=FRAMES_RANGE, help="Stop after this many frames per camera.")
+@click.option("--seconds", type=float, default=None, callback=SECONDS_RANGE, help="Stop after this long (else: Ctrl-C).")
+@click.option("--width", type=int, default=None, callback=SIZE_RANGE, help="Region of interest width (px).")
+@click.option("--height", type=int, default=None, callback=SIZE_RANGE, help="Region of interest height (px).")
 @click.option("--pixel-format", default="Mono8", show_default=True, type=click.Choice(["Mono8", "Mono16"]))
-@click.option("--exposure-us", type=float, default=None)
-@click.option("--gain-db", type=float, default=None)
-@click.option("--fps", type=float, default=None, help="Frame rate (free run) or software-trigger rate.")
+@click.option("--exposure-us", type=float, default=None, callback=EXPOSURE_RANGE)
+@click.option("--gain-db", type=float, default=None, callback=GAIN_RANGE)
+@click.option("--fps", type=float, default=None, callback=FPS_RANGE, help="Frame rate (free run) or software-trigger rate.")
 @click.option("--trigger", default="free", show_default=True, type=click.Choice(["free", "software", "hardware"]))
 @click.option("--trigger-source", default="Line0", show_default=True, help="Hardware trigger line.")
 @click.option("--compressor", default="none", show_default=True, type=click.Choice(["none", "lz4", "zstd"]))
-@click.option("--startup-timeout", "startup_timeout_s", type=float, default=10.0, show_default=True,
+@click.option("--startup-timeout", "startup_timeout_s", type=float, default=10.0, callback=TIMEOUT_RANGE, show_default=True,
               metavar="S", help="Stop with a message when a camera sends no frame within S seconds of the "
               "start (with --trigger hardware: the first pulse must come within it).")
 @click.option("--list", "list_only", is_flag=True, help="List the cameras Aravis finds and exit.")
@@ -546,16 +572,16 @@ def acquire_cmd(obj, campaign, run, cameras, n_frames, seconds, width, height, p
 @click.option("--camera", "camera_id", required=True, metavar="ID", help="GenICam device id.")
 @click.option("--rig", "rig_file", type=click.Path(), default=None,
               help="Rig file for K and the mount when the campaign has no calibration in the store.")
-@click.option("--frames", "n_frames", type=int, default=None, help="Stop after this many frames.")
-@click.option("--seconds", type=float, default=None, help="Stop after this long (else: Ctrl-C).")
-@click.option("--width", type=int, default=None)
-@click.option("--height", type=int, default=None)
-@click.option("--exposure-us", type=float, default=None)
-@click.option("--fps", type=float, default=None)
+@click.option("--frames", "n_frames", type=int, default=None, callback=FRAMES_RANGE, help="Stop after this many frames.")
+@click.option("--seconds", type=float, default=None, callback=SECONDS_RANGE, help="Stop after this long (else: Ctrl-C).")
+@click.option("--width", type=int, default=None, callback=SIZE_RANGE)
+@click.option("--height", type=int, default=None, callback=SIZE_RANGE)
+@click.option("--exposure-us", type=float, default=None, callback=EXPOSURE_RANGE)
+@click.option("--fps", type=float, default=None, callback=FPS_RANGE)
 @click.option("--trigger", default="free", show_default=True, type=click.Choice(["free", "software", "hardware"]))
 @click.option("--method", "methods", multiple=True, type=click.Choice(["planar", "pose"]),
               help="Estimators to run live (default: planar and pose).")
-@click.option("--startup-timeout", "startup_timeout_s", type=float, default=10.0, show_default=True,
+@click.option("--startup-timeout", "startup_timeout_s", type=float, default=10.0, callback=TIMEOUT_RANGE, show_default=True,
               metavar="S", help="Stop with a message when the camera sends no frame within S seconds.")
 @click.pass_obj
 def live_cmd(obj, campaign, run, camera_id, rig_file, n_frames, seconds, width, height, exposure_us, fps,

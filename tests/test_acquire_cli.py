@@ -4,6 +4,7 @@ from __future__ import annotations
 import os
 
 import numpy as np
+import pytest
 
 from storage.frames import FrameStore
 from storage.store import Store
@@ -122,3 +123,27 @@ def test_unpublishable_recording_is_kept_and_named(store_root, monkeypatch):
     assert run_cli("acquire", "live", "run01", "--camera", "Fake_1", "--frames", "5", "--width", "64",
                    "--height", "48", store=store_root).exit_code == 0
     assert kept[0].is_dir()
+
+
+@pytest.mark.parametrize("cmd", ["acquire", "live"])
+@pytest.mark.parametrize("option, value, said", [
+    ("--frames", "0", "--frames 0: must be >= 1"), ("--frames", "-5", "--frames -5: must be >= 1"),
+    ("--fps", "0", "--fps 0.0: must be > 0"), ("--fps", "1e300", "--fps 1e+300: must be > 0 and <= 1e+06 Hz"),
+    ("--fps", "nan", "--fps nan"), ("--width", "0", "--width 0: must be >= 1"),
+    ("--height", "-48", "--height -48: must be >= 1"), ("--width", "1000000", "--width 1000000: must be >= 1 and <= 65535 px"),
+    ("--exposure-us", "-1", "--exposure-us -1.0: must be > 0"), ("--exposure-us", "inf", "--exposure-us inf"),
+    ("--seconds", "0", "--seconds 0.0: must be > 0"), ("--startup-timeout", "0", "--startup-timeout 0.0: must be > 0"),
+])
+def test_camera_options_out_of_range_are_refused_before_any_camera_work(store_root, monkeypatch, cmd, option,
+                                                                        value, said):
+    import dicvd.ingest.aravis as aravis
+
+    def no_camera(*a, **k):
+        raise AssertionError("a camera was opened for a refused option")
+    monkeypatch.setattr(aravis, "_aravis", no_camera)
+    args = [cmd, "live", "run01", "--camera", "Fake_1"] + ([] if option == "--frames" else ["--frames", "5"])
+    r = run_cli(*args, option, value, store=store_root)
+    assert r.exit_code == 2, r.output
+    err = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+    assert len(err) == 1 and said in err[0] and "Traceback" not in r.output, r.output
+    assert not store_root.exists() or not (store_root / "campaigns").exists()

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import numpy as np
 import pytest
@@ -457,6 +458,34 @@ def test_sim_command_writes_a_run_with_its_spec(tmp_path):
     assert r.exit_code == 2 and "n_frame" in r.output
     r = run_cli("sim", "nope", "--out", tmp_path / "u")
     assert r.exit_code == 2 and "no scenario 'nope'" in r.output
+
+
+@pytest.mark.parametrize("scenario, item, said", [
+    ("sideslip_flat", "n_frames=1e12", "n_frames: must be <= 100000"),
+    ("sideslip_flat", "n_frames=.inf", "n_frames: must be a finite number"),
+    ("sideslip_flat", "width_px=100000", "width_px: must be <= 8192"),
+    ("sideslip_flat", "supersample=1000", "supersample: must be <= 8"),
+    ("sideslip_flat", "calib_views=100000", "calib_views: must be <= 500"),
+    ("sideslip_flat", "transition_s=.nan", "transition_s: must be a finite number"),
+    ("sideslip_flat", "radius_m=.inf", "radius_m: must be a finite number"),
+    ("sideslip_flat", "camera_clock_drift_ppm=.nan", "camera_clock_drift_ppm: must be a finite number"),
+    ("sideslip_flat", "dist=[.nan, 0, 0, 0, 0]", "dist: must be finite numbers"),
+    ("sideslip_flat", "n_frames=50000", "pixels to render"),
+    ("sideslip_flat", "daq_rate_hz=1e12", "daq_rate_hz: must be <= 1e+07"),
+    ("terrain_profile", "amplitude_mm=.inf", "amplitude_mm: must be a finite number"),
+])
+def test_sim_set_values_out_of_range_are_refused_before_rendering(tmp_path, monkeypatch, scenario, item, said):
+    import dicvd.sim.scenarios as sc
+    from dicvd.sim.scenarios import SCENARIOS
+    for name, s in list(SCENARIOS.items()):     # any rendering fails the test
+        monkeypatch.setitem(SCENARIOS, name, dataclasses.replace(
+            s, writer=lambda *a, **k: pytest.fail("rendered with a refused --set value")))
+    extra = ["--set", "supersample=2"] if item.startswith("n_frames=50000") else []
+    r = run_cli("sim", scenario, "--out", tmp_path / "s", "--set", item, *extra)
+    assert r.exit_code == 2, r.output
+    err = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+    assert len(err) == 1 and said in err[0] and "Traceback" not in r.output, r.output
+    assert not (tmp_path / "s").exists()
 
 
 def test_changed_channel_map_in_the_spec_reruns_ingest(prefect, tiny, store_root):

@@ -90,6 +90,11 @@ def _bad(name: str, msg: str) -> DicvdError:
 # ---------------------------------------------------------------------------------------------
 # Parameters
 # ---------------------------------------------------------------------------------------------
+#: simulation size limits: a few hours of rendering on one core at most
+MAX_SIM_FRAMES = 100_000
+MAX_SIM_PIXELS = 2e10
+
+
 @dataclass(frozen=True)
 class RunParams:
     """Parameters every scenario has: camera, imaging, DAQ and layout.
@@ -151,6 +156,12 @@ class RunParams:
 
         if self.n_frames < 2:
             raise _bad("n_frames", f"must be >= 2 (motion needs two frames), got {self.n_frames!r}")
+        # absurd sizes are refused before any rendering (a typo must not render for days)
+        for name, hi in (("n_frames", MAX_SIM_FRAMES), ("width_px", 8192), ("height_px", 8192),
+                         ("supersample", 8), ("calib_views", 500), ("target_cols", 100),
+                         ("target_rows", 100), ("fps", 100_000.0), ("daq_rate_hz", 10e6)):
+            if getattr(self, name) > hi:
+                raise _bad(name, f"must be <= {hi:g}, got {getattr(self, name)!r}")
         for name in ("fps", "pixel_size_um", "focal_length_mm", "f_number", "exposure_ms", "daq_rate_hz",
                      "target_square_mm"):
             pos(name)
@@ -158,6 +169,11 @@ class RunParams:
             raise _bad("height_mm", f"must be > 0: the camera would be at or below the ground, got {self.height_mm!r}")
         if self.width_px < 16 or self.height_px < 16:
             raise _bad("width_px/height_px", f"must be >= 16 px, got {self.width_px}x{self.height_px}")
+        pixels = float(self.n_frames) * self.width_px * self.height_px * self.supersample ** 2
+        if pixels > MAX_SIM_PIXELS:
+            raise _bad("n_frames/width_px/height_px/supersample",
+                       f"{pixels:.3g} pixels to render (n_frames x width x height x supersample^2) is "
+                       f"beyond {MAX_SIM_PIXELS:g} (hours of rendering); simulate a shorter or smaller run")
         if self.exposure_ms >= 1000.0 / self.fps:
             raise _bad("exposure_ms", f"{self.exposure_ms} ms does not fit in a frame period at {self.fps} fps")
         if self.supersample < 1:
@@ -371,6 +387,15 @@ def _coerce(key: str, value, default):
             value = yaml.safe_load(value)
         except yaml.YAMLError:
             raise _bad(key, f"cannot parse {value!r}") from None
+        if isinstance(value, str) and isinstance(default, (int, float)) and not isinstance(default, bool):
+            try:   # YAML 1.1 reads 1e12 (no dot, no sign) as text
+                value = float(value)
+            except ValueError:
+                pass
+    if isinstance(value, float) and not isinstance(default, bool) and not np.isfinite(value):
+        raise _bad(key, f"must be a finite number, got {value!r}")
+    if isinstance(value, (list, tuple)) and any(isinstance(v, float) and not np.isfinite(v) for v in value):
+        raise _bad(key, f"must be finite numbers, got {list(value)!r}")
     if isinstance(default, bool):
         if isinstance(value, bool):
             return value

@@ -160,9 +160,25 @@ def run_cmd(obj, campaign, run, stage_name, force, sets):
     from flows.run import run_flow
     _announce_prefect()
     t0 = time.perf_counter()
-    states = run_flow(str(store.root), spec, run, sets=parsed, force=force_list,
-                      start_at=stage_name)
+    try:
+        states = run_flow(str(store.root), spec, run, sets=parsed, force=force_list,
+                          start_at=stage_name)
+    except Exception as exc:
+        # the stage runner put the run and stage on the exception (tasks.stage.StageRunner):
+        # say them, with the states so far and the calibration's warnings, as `campaign run` does
+        failed = getattr(exc, "dicvd_stage", None)
+        if failed is None:
+            raise
+        where = getattr(exc, "dicvd_run", run)
+        _print_states({where: {**(getattr(exc, "dicvd_states", None) or {}), failed: "Failed"}})
+        _echo_calibration_warnings(store, campaign)
+        if not isinstance(exc, DicvdError):   # a bug: keep its traceback, after the named line
+            click.echo(f"dicvd: error: {campaign}/{where}: stage {failed!r} failed with an internal error "
+                       f"({type(exc).__name__}: {exc})", err=True)
+            raise
+        raise DicvdError(f"{campaign}/{where}: stage {failed!r} failed: {exc}") from None
     _print_states({run: states})
+    _echo_calibration_warnings(store, campaign)
     click.echo(f"done in {time.perf_counter() - t0:.1f} s; artifacts in {store.run_dir(campaign, run)}")
 
 

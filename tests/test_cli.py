@@ -356,6 +356,30 @@ def test_campaign_goes_on_past_a_broken_run(prefect, tmp_path):
     assert r.exit_code == 2 and "no usable sample" in r.output
 
 
+def test_run_failure_names_the_run_and_stage_and_prints_the_calibration_warnings(prefect, tiny, store_root):
+    """`dicvd run` said neither which run nor which stage failed, and printed no calibration warning."""
+    folder, _ = tiny
+    path = _with_calibration(folder)
+    r = run_cli("campaign", "run", path, store=store_root)
+    assert r.exit_code == 0, r.output
+    warned = [ln for ln in r.output.splitlines() if ln.startswith("calibrate WARNING: ")]
+    assert warned, r.output
+    ref = folder / "run01" / "correvit.csv"       # the Correvit log gets an infinite speed cell
+    lines = ref.read_text().splitlines()
+    lines[5] = lines[5].split(",")[0] + ",inf," + lines[5].split(",")[2]
+    ref.write_text("\n".join(lines) + "\n")
+    r = run_cli("run", "tiny", "run01", store=store_root)
+    assert r.exit_code == 2, r.output
+    errors = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+    assert len(errors) == 1 and "Traceback" not in r.output, r.output
+    assert errors[0].startswith("dicvd: error: tiny/run01: stage 'ingest' failed: "), errors[0]
+    assert "reference.correvit: correvit.csv: 1 bad sample: channel 'v': 1 infinite (row 4)" in errors[0]
+    assert "ingest       Failed" in r.output, r.output
+    assert all(w in r.output for w in warned), r.output
+    r = run_cli("run", "tiny", "run01", "--stage", "report", store=store_root)   # and on success
+    assert r.exit_code == 0 and all(w in r.output for w in warned), r.output
+
+
 def test_rig_command_prints_the_thesis_example(tmp_path):
     rig = tmp_path / "rig.yaml"
     # thesis section 5.6: 4.8 mm sensor over 640 px, 4 mm lens, 300 mm up, 500 fps, 0.006 ms, 50 % overlap

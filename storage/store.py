@@ -174,7 +174,7 @@ class Store:
 
     @contextmanager
     def write_stage(self, campaign: str, run: str, stage: str, manifest: dict,
-                    lock_timeout_s: float | None = None, keep_unpublished: bool = False):
+                    lock_timeout_s: float | None = None, keep_unpublished=None):
         """Write a stage's outputs into a fresh directory; publish it atomically on success.
 
         Yields the directory to write into. On any exception nothing is published and the
@@ -182,8 +182,9 @@ class Store:
         outputs (digests), status, timings and library versions are added here (from the dict
         as it is when the block ends, so the block may add keys to it).
 
-        ``keep_unpublished``: what cannot be recomputed (recorded frames) is never deleted: on an
-        exception a non-empty directory is kept, unpublished, and the DicvdError raised names it.
+        ``keep_unpublished(directory) -> bool``: what cannot be recomputed (recorded frames) is
+        never deleted: on an exception a directory it says holds such data is kept, unpublished,
+        and the DicvdError raised names it.
         """
         run_dir = self.run_dir(campaign, run)
         stages = run_dir / "stages"
@@ -215,7 +216,7 @@ class Store:
                     published = True
                     _fsync_dir(stages)
                 except BaseException:
-                    if keep_unpublished and new.is_dir() and any(new.iterdir()):
+                    if keep_unpublished is not None and new.is_dir() and keep_unpublished(new):
                         kept = new
                     else:
                         shutil.rmtree(new, ignore_errors=True)

@@ -61,7 +61,8 @@ def record(store: Store, campaign: str, run: str, cameras: dict[str, str], confi
                 "libraries": library_versions()}
     bars = ProgressBars(f"{run}/acquire") if progress else None
     try:
-        with ctrl_c_stops(), store.write_stage(campaign, run, "acquire", manifest, keep_unpublished=True) as out:
+        with ctrl_c_stops(), store.write_stage(campaign, run, "acquire", manifest,
+                                                        keep_unpublished=_holds_frames) as out:
             try:
                 summary = acquire(cameras, out / "frames.zarr", n_frames=n_frames, seconds=seconds,
                                   config=config, progress=bars, on_frame=on_frame,
@@ -95,3 +96,8 @@ def record(store: Store, campaign: str, run: str, cameras: dict[str, str], confi
         if bars:
             bars.close()
     return summary
+
+
+def _holds_frames(stage_dir) -> bool:
+    """Whether an unpublished acquisition wrote any frame chunk (then it is kept, never deleted)."""
+    return any(p.is_file() for p in (stage_dir / "frames.zarr").glob("*/c/**/*"))

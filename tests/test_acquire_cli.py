@@ -104,8 +104,9 @@ def test_error_mid_recording_keeps_and_publishes_the_frames(prefect, store_root,
 
 
 def test_unpublishable_recording_is_kept_and_named(store_root, monkeypatch):
-    """No frame readable (the first chunk fails): nothing published, the directory kept and named."""
-    _fail_after(monkeypatch, 0)
+    """Chunks on disk but their store cannot be closed (no frame index): nothing published, the
+    directory kept and named."""
+    _fail_after(monkeypatch, 2)
     import storage.frames as frames
     monkeypatch.setattr(frames.FrameWriter, "close_partial",
                         lambda self: (_ for _ in ()).throw(OSError(28, "No space left on device")))

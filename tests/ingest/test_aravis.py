@@ -336,6 +336,8 @@ def test_gige_silent_camera_and_unknown_id_end_with_a_message(tmp_path, fake_gv)
         assert part in r.stderr, (part, r.stderr)
     for run in ("run01", "run02"):
         assert Store(store).manifest("gv", run, "acquire", missing_ok=True) is None
+        versions = Store(store).run_dir("gv", run) / "stages" / ".versions"
+        assert not list(versions.glob("acquire-*")), "an acquisition without frames left a directory"
 
 
 def test_startup_timeout_in_the_library(tmp_path, fake_gv):

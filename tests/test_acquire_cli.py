@@ -148,3 +148,35 @@ def test_camera_options_out_of_range_are_refused_before_any_camera_work(store_ro
     err = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
     assert len(err) == 1 and said in err[0] and "Traceback" not in r.output, r.output
     assert not store_root.exists() or not (store_root / "campaigns").exists()
+
+
+def test_full_filesystem_mid_recording_keeps_the_frames(prefect, tmp_path, monkeypatch):
+    """A real full disk: a 20 MB tmpfs, 200 VGA frames (61 MB) asked for."""
+    import json
+    import shutil
+    import subprocess
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    if os.geteuid() != 0 or shutil.which("mount") is None or subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=20m", "tmpfs", str(mnt)], capture_output=True).returncode:
+        pytest.skip("no tmpfs mount here (needs root); the patched-writer test covers the logic")
+    try:
+        root = mnt / "store"
+        r = run_cli("acquire", "live", "run01", "--camera", "Fake_1", "--frames", "200", "--width", "640",
+                    "--height", "480", "--fps", "100", store=root)
+        assert r.exit_code == 2, r.output
+        err = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
+        assert len(err) == 1 and "Traceback" not in r.output, r.output
+        assert "No space left on device" in err[0] and "kept and published as a partial recording" in err[0], err[0]
+        st = Store(root)
+        acq = st.stage_dir("live", "run01", "acquire")
+        fs = FrameStore(acq / "frames.zarr")
+        n = fs.n_frames("left")
+        assert 16 <= n < 200 and n % 16 == 0 and f"the {n} frames written before it" in err[0], (n, err[0])
+        assert np.all(np.diff(fs.meta("left")["frame_id"]) == 1) and fs.frames("left").shape[0] == n
+        assert st.manifest("live", "run01", "acquire")["recording"]["status"] == "partial"
+        assert json.loads((acq / "acquisition.json").read_text())["status"] == "partial"
+    finally:
+        subprocess.run(["umount", str(mnt)], capture_output=True)
+        if os.path.ismount(mnt):
+            subprocess.run(["umount", "-l", str(mnt)], capture_output=True)

@@ -346,7 +346,8 @@ def test_campaign_goes_on_past_a_broken_run(prefect, tmp_path):
     assert st.manifest(camp, "run02", "track", missing_ok=True) is None
     errors = [ln for ln in r.output.splitlines() if ln.startswith("dicvd: error:")]
     assert len(errors) == 1 and f"campaign {camp}: 1 of 3 runs failed" in errors[0], r.output
-    listed = [ln.split(None, 2) for ln in r.output.splitlines() if ln.startswith("  run0")]
+    after = r.output.split(errors[0], 1)[1]     # the failure rows follow the error line (not the stages' warnings)
+    listed = [ln.split(None, 2) for ln in after.splitlines() if ln.startswith("  run0")]
     assert [(x[0], x[1]) for x in listed] == [("run02", "track")], r.output
     assert "no usable sample" in listed[0][2]
     assert "run02:\n    ingest       Completed\n    track        Failed" in r.output, r.output

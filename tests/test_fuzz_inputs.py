@@ -400,12 +400,13 @@ def _ref_spec(path, drop=False):
 
 
 def _assert_clean_reference(ref):
-    """An accepted reference log holds no infinite or absurd value, and its time increases."""
+    """An accepted reference log holds no infinite or absurd value, and its time increases (the
+    sensor's strictly; on the DAQ clock, offset added, times 1e-20 s apart may round together)."""
     tab = ref.table
     for c in tab.columns:
         v = tab[c].to_numpy(np.float64)
         assert not np.isinf(v).any() and not (np.abs(v[np.isfinite(v)]) > MAX_ABS_SAMPLE * 10).any(), c
-    assert np.all(np.diff(tab["t_s"]) > 0)
+    assert np.all(np.diff(tab["t_sensor_s"]) > 0) and np.all(np.diff(tab["t_s"]) >= 0)
 
 
 @FAST

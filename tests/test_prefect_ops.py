@@ -140,7 +140,9 @@ def test_cached_campaign_runs_print_no_server_tracebacks(sideslip_spec):
            for i, r in enumerate(runs)}
     assert not any(bad.values()), {i: f"{len(b)} lines: {b[:3]}" for i, b in bad.items() if b}
     for r in runs:     # what the user sees instead: when Prefect's server starts and when it is up
-        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        # the stages' own warnings (a Correvit lag these short runs cannot determine) are the
+        # stages' business, printed by the run that computes them; nothing else may be there
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip() and " warning: " not in ln]
         assert len(lines) == 2 and "starting Prefect's local server" in lines[0] and "is up on" in lines[1], lines
     assert not list((store / ".prefect").glob("server-*.log")), "a server log with errors was kept"
     # and the server recorded every one of those task runs before it was stopped

@@ -176,7 +176,8 @@ def run_cmd(obj, campaign, run, stage_name, force, sets):
             click.echo(f"dicvd: error: {campaign}/{where}: stage {failed!r} failed with an internal error "
                        f"({type(exc).__name__}: {exc})", err=True)
             raise
-        raise DicvdError(f"{campaign}/{where}: stage {failed!r} failed: {exc}") from None
+        named = f"{campaign}/{where}: stage {failed!r}"
+        raise DicvdError(str(exc) if str(exc).startswith(named) else f"{named} failed: {exc}") from None
     _print_states({run: states})
     _echo_calibration_warnings(store, campaign)
     click.echo(f"done in {time.perf_counter() - t0:.1f} s; artifacts in {store.run_dir(campaign, run)}")

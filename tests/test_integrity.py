@@ -304,7 +304,8 @@ def test_full_disk_is_one_line_naming_stage_and_store(prefect, tmp_path, small_f
     assert r.exit_code == 2, r.output
     assert len(error_lines(r.output)) == 1 and "Traceback" not in r.output, r.output
     msg = error_lines(r.output)[0]
-    assert "stage 'ingest' could not be written to the store" in msg and str(store.root) in msg, msg
+    assert msg.startswith("dicvd: error: tiny/run01: stage 'ingest' could not be written to the store"), msg
+    assert str(store.root) in msg, msg
     assert "No space left on device" in msg and "previous version is kept" in msg
     assert store.manifest("tiny", "run01", "ingest") == before            # previous state intact
     versions = store.run_dir("tiny", "run01") / "stages" / ".versions"

@@ -101,6 +101,8 @@ def test_error_mid_recording_keeps_and_publishes_the_frames(prefect, store_root,
     assert r.exit_code == 0, r.output
     assert "WARNING: a partial recording (acquire stopped on an error" in r.output, r.output
     assert FrameStore(st.run_dir("live", "run01") / "frames.zarr").n_frames("left") == 32
+    html = (st.stage_dir("live", "run01", "report") / "report.html").read_text()
+    assert "partial" in html and "No space left on device" in html     # the report says so too
 
 
 def test_unpublishable_recording_is_kept_and_named(store_root, monkeypatch):

@@ -284,6 +284,8 @@ def ls_cmd(obj, campaign, run):
                     damaged.append((r, s.stage, chk))
                 elif chk.method == "legacy":
                     legacy.append(f"{r}/{s.stage}")
+                elif (s.manifest.get("recording") or {}).get("status") == "partial":
+                    status = "partial"   # an acquisition that stopped on an error: what was kept
             cache = _cache_state(store, spec, campaign, r, s) if status != "damaged" else "-"
             t = f"{s.duration_s:.2f}" if s.duration_s is not None else "-"
             click.echo(f"{r:<14} {s.stage:<11} {status:<9} {cache:<8} {t:>8} "

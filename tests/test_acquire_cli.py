@@ -96,6 +96,8 @@ def test_error_mid_recording_keeps_and_publishes_the_frames(prefect, store_root,
     assert np.all(np.diff(fs.meta("left")["frame_id"]) == 1)
     assert fs.frames("left").shape == (32, 48, 64)
     assert st.check_stage("live", "run01", "acquire", full=True).ok
+    assert any(ln.split()[:3] == ["run01", "acquire", "partial"]
+               for ln in run_cli("ls", "live", "run01", store=store_root).output.splitlines())
     monkeypatch.undo()
     r = run_cli("run", "live", "run01", store=store_root)    # later stages see it is partial
     assert r.exit_code == 0, r.output

@@ -83,11 +83,17 @@ def calibrate(ctx) -> dict:
                           min_views=p.min_views, exclude_outliers=p.exclude_outliers,
                           refine_passes=p.refine_passes)
         left = _images(cal, "left")
+
+        def views(label, done, total, unit="view"):   # the fit's bar appears when the views are done
+            if ctx.progress:
+                ctx.progress(label, done, total, unit)
+                if done == total:
+                    ctx.progress("fit, quality, plots", 0, 3, "step")
         if "right" in cal["images"]:
             result = calibrate_stereo_images(left, _images(cal, "right"), target, StereoParams(
-                mono=mono, refine_intrinsics=p.refine_intrinsics, alpha=p.alpha))
+                mono=mono, refine_intrinsics=p.refine_intrinsics, alpha=p.alpha), progress=views)
         else:
-            result = calibrate_mono_images(left, target, mono, camera="left")
+            result = calibrate_mono_images(left, target, mono, camera="left", progress=views)
         source = "target images"
     elif cal:
         result, source = calib_io.load_calibration(cal["file"]), cal["file"]
@@ -108,6 +114,10 @@ def calibrate(ctx) -> dict:
     else:
         return {"source": "none", "note": "no rig.calibration in the spec: measurements that need "
                                           "intrinsics will refuse to run"}
+    def step(done):   # after the views: the fit is done; the quality report and plots take the rest
+        if ctx.progress and source == "target images":
+            ctx.progress("fit, quality, plots", done, 3, "step")
+    step(1)
     calib_io.save_calibration(result, ctx.out / "calibration.json")
     stereo = hasattr(result, "R1")
     if stereo:
@@ -117,9 +127,11 @@ def calibrate(ctx) -> dict:
         quality = calib_report.quality_report(result, camera="left") if result.n_views else {}
         mono_views = {"left": result} if result.n_views else {}
     (ctx.out / "quality.json").write_text(json.dumps(quality, indent=1, default=float))
+    step(2)
     for cam, c in mono_views.items():
         calib_report.plot_view_errors(c, ctx.out / f"view_errors_{cam}.png", title=f"{cam}: per-view RMS")
         calib_report.plot_coverage(c, ctx.out / f"coverage_{cam}.png", title=f"{cam}: target coverage")
+    step(3)
     left = result.left if stereo else result
     summary = {"source": str(source), "kind": "stereo" if stereo else "mono",
                "rms_px": float(result.rms_px), "fx_px": float(left.K[0][0]), "fy_px": float(left.K[1][1]),

@@ -261,7 +261,8 @@ def calibrate_mono(detections: Sequence[Detection], target: TargetSpec, params: 
 
 def calibrate_mono_images(images: Sequence[np.ndarray | str | Path], target: TargetSpec,
                           params: MonoParams = MonoParams(), *, names: Sequence[str] | None = None,
-                          detection: DetectionParams = DetectionParams(), camera: str = "camera") -> Calibration:
+                          detection: DetectionParams = DetectionParams(), camera: str = "camera",
+                          progress=None) -> Calibration:
     """Detect the target in ``images`` (arrays or paths) and calibrate.
 
     Example
@@ -269,5 +270,6 @@ def calibrate_mono_images(images: Sequence[np.ndarray | str | Path], target: Tar
     >>> cal = calibrate_mono_images(["l01.png", "l02.png", ...], TargetSpec("chessboard", 9, 6, 25.0))  # doctest: +SKIP
     """
     images = list(images)
-    dets = detect_targets(images, target, names=names, params=detection)
+    dets = detect_targets(images, target, names=names, params=detection, progress=progress,
+                          label=f"{camera} target views")
     return calibrate_mono(dets, target, params, images=images, camera=camera)

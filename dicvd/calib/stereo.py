@@ -281,7 +281,8 @@ def calibrate_stereo_images(left_images: Sequence[np.ndarray | str | Path],
                             right_images: Sequence[np.ndarray | str | Path], target: TargetSpec,
                             params: StereoParams = StereoParams(), *, left_names: Sequence[str] | None = None,
                             right_names: Sequence[str] | None = None,
-                            detection: DetectionParams = DetectionParams()) -> StereoCalibration:
+                            detection: DetectionParams = DetectionParams(),
+                            progress=None) -> StereoCalibration:
     """Detect the target in simultaneous left/right images (same order) and calibrate the rig.
 
     Example
@@ -300,6 +301,8 @@ def calibrate_stereo_images(left_images: Sequence[np.ndarray | str | Path],
         left_names = [Path(p).name if isinstance(p, (str, Path)) else f"left{k:03d}" for k, p in enumerate(left_images)]
     if right_names is None:
         right_names = [Path(p).name if isinstance(p, (str, Path)) else f"right{k:03d}" for k, p in enumerate(right_images)]
-    dl = detect_targets(left_images, target, names=left_names, params=detection)
-    dr = detect_targets(right_images, target, names=right_names, params=detection)
+    dl = detect_targets(left_images, target, names=left_names, params=detection, progress=progress,
+                        label="left target views")
+    dr = detect_targets(right_images, target, names=right_names, params=detection, progress=progress,
+                        label="right target views")
     return calibrate_stereo(dl, dr, target, params, left_images=left_images, right_images=right_images)

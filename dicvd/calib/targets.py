@@ -283,17 +283,24 @@ def detect_target(image: np.ndarray | str | Path, spec: TargetSpec, *, name: str
 
 def detect_targets(images: Sequence[np.ndarray | str | Path], spec: TargetSpec, *,
                    names: Sequence[str] | None = None,
-                   params: DetectionParams = DetectionParams()) -> list[Detection]:
+                   params: DetectionParams = DetectionParams(),
+                   progress=None, label: str = "target views") -> list[Detection]:
     """Detect the target in every image; views without a detection come back with ``found=False``.
 
     All images must have the same size (one camera); unreadable files raise DicvdError.
+    ``progress(label, done, total, unit)``, when given, is called after each image (detection
+    and its sub-pixel refinement are most of a calibration's time).
     """
     images = list(images)
     if names is None:
         names = [Path(im).name if isinstance(im, (str, Path)) else f"view{k:03d}" for k, im in enumerate(images)]
     if len(names) != len(images):
         raise DicvdError(f"{len(names)} names given for {len(images)} calibration images")
-    dets = [detect_target(im, spec, name=n, params=params) for im, n in zip(images, names)]
+    dets = []
+    for im, n in zip(images, names):
+        dets.append(detect_target(im, spec, name=n, params=params))
+        if progress is not None:
+            progress(label, len(dets), len(images), unit="view")
     sizes = {d.image_size_px for d in dets}
     if len(sizes) > 1:
         by_size = {s: [d.name for d in dets if d.image_size_px == s][:3] for s in sizes}

@@ -35,7 +35,7 @@ from dicvd.sideslip.pose import PoseParams, pose_sample
 from dicvd.sideslip.stereo import StereoParams, as_stereo, stereo_sample, windowed_rates
 from dicvd.sideslip.track import INTERVAL_COLUMNS, XYZ_COLUMNS, SamplingParams, TrackParams
 from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, STEREO_COLUMNS, as_mount, empty_row, rows_to_frame,
-                                    slip_angle_deg)
+                                    slip_angle_deg, contiguous_runs)
 
 __all__ = ["METHODS", "PARAMS", "estimate_from_tracks", "finish_samples", "mean_heading", "method_params",
            "tracking_params"]
@@ -121,14 +121,7 @@ def mean_heading(df: pd.DataFrame) -> pd.DataFrame:
     yaw = np.array([float(v[2]) if isinstance(v, tuple) else np.nan for v in df["_rotvec"]])
     ok &= np.isfinite(yaw)
     vx, vy = df["vx_m_s"].to_numpy(float).copy(), df["vy_m_s"].to_numpy(float).copy()
-    i, n = 0, len(df)
-    while i < n:
-        if not ok[i]:
-            i += 1
-            continue
-        j = i
-        while j + 1 < n and ok[j + 1] and abs(t0[j + 1] - t1[j]) < 1e-9:
-            j += 1
+    for i, j in contiguous_runs(ok, t0, t1):
         if j > i:
             tb = np.concatenate([[t0[i]], t1[i:j + 1]])
             psi = np.concatenate([[0.0], np.cumsum(yaw[i:j + 1])])
@@ -138,7 +131,6 @@ def mean_heading(df: pd.DataFrame) -> pd.DataFrame:
                 d = mean - 0.5 * (psi[m] + psi[m + 1])
                 c, s = np.cos(-d), np.sin(-d)
                 vx[k], vy[k] = c * vx[k] - s * vy[k], s * vx[k] + c * vy[k]
-        i = j + 1
     df["vx_m_s"], df["vy_m_s"] = vx, vy
     df["slip_angle_deg"] = slip_angle_deg(vx, vy)
     return df

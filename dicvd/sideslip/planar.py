@@ -42,7 +42,7 @@ from dicvd.sideslip.params import coerce_fields
 from dicvd.sideslip.track import (KeyFrameOdometry, SamplingParams, TrackParams, TrackResult,
                                   _no_usable, direction_ransac, feed, normalise_px, track_run)
 from dicvd.sideslip.vehicle import (SAMPLE_COLUMNS, Mount, camera_to_vehicle, empty_row, motion_row,
-                                    rows_to_frame, slip_angle_deg)
+                                    rows_to_frame, slip_angle_deg, contiguous_runs)
 
 __all__ = ["PlanarParams", "direction_ransac", "planar_sample", "PlanarOdometry", "estimate_planar", "run_pipeline"]
 
@@ -191,14 +191,7 @@ def smooth_yaw(df: pd.DataFrame, window_s: float, f_px: float, mount: Mount) -> 
     t0, t1 = df["t0_s"].to_numpy(float), df["t1_s"].to_numpy(float)
     v = df[["vx_m_s", "vy_m_s"]].to_numpy(float).copy()
     rot = list(df["_rotvec"])
-    i, n = 0, len(df)
-    while i < n:
-        if not ok[i]:
-            i += 1
-            continue
-        j = i
-        while j + 1 < n and ok[j + 1] and abs(t0[j + 1] - t1[j]) < 1e-9:
-            j += 1
+    for i, j in contiguous_runs(ok, t0, t1):
         tb = np.concatenate([[t0[i]], t1[i:j + 1]])
         dts = np.diff(tb)
         phi = np.array([geo[k][5] for k in range(i, j + 1)])
@@ -216,7 +209,6 @@ def smooth_yaw(df: pd.DataFrame, window_s: float, f_px: float, mount: Mount) -> 
             vb, wb = planar_velocity((mx, my), (cx, cy), sc, phi_k, tb[m + 1] - tb[m], f_px, mount)
             v[k] = vb[:2]
             rot[k] = (np.nan, np.nan, float(wb[2] * (tb[m + 1] - tb[m])))
-        i = j + 1
     df["vx_m_s"], df["vy_m_s"] = v[:, 0], v[:, 1]
     df["speed_m_s"] = np.hypot(v[:, 0], v[:, 1])
     df["slip_angle_deg"] = slip_angle_deg(v[:, 0], v[:, 1])

@@ -80,7 +80,7 @@ from dicvd.sideslip.stereomatch import (StereoGeometry, as_stereo, ground_depth_
                                         match_stereo)
 from dicvd.sideslip.track import KeyFrameOdometry, SamplingParams, TrackParams, TrackResult, track_run
 from dicvd.sideslip.vehicle import (STEREO_COLUMNS, Mount, camera_to_vehicle, empty_row, fit_plane, mid_interval,
-                                    motion_row)
+                                    motion_row, contiguous_runs)
 
 __all__ = ["StereoParams", "StereoGeometry", "as_stereo", "kabsch", "kabsch_ransac", "match_stereo",
            "ground_depth_mm", "stereo_sample", "StereoOdometry", "estimate_stereo", "plane_attitude",
@@ -308,15 +308,7 @@ def windowed_rates(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
     rates = df[["roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"]].to_numpy().copy()
     win = np.column_stack([t0, t1]).astype(float)
     win[~ok] = np.nan
-    i = 0
-    n = len(df)
-    while i < n:
-        if not ok[i]:
-            i += 1
-            continue
-        j = i
-        while j + 1 < n and ok[j + 1] and abs(t0[j + 1] - t1[j]) < 1e-9:
-            j += 1
+    for i, j in contiguous_runs(ok, t0, t1):
         # attitude at the sample boundaries of the run i..j: A[0] = I at t0[i], A[m+1] after sample m
         seg = range(i, j + 1)
         A = [np.eye(3)]
@@ -330,7 +322,6 @@ def windowed_rates(df: pd.DataFrame, window_s: float) -> pd.DataFrame:
             w = cv2.Rodrigues(R_ab)[0].ravel() / (tb[b] - tb[a])
             rates[k] = np.degrees(w)
             win[k] = tb[a], tb[b]
-        i = j + 1
     df[["roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s"]] = rates
     df["rate_t0_s"], df["rate_t1_s"] = win[:, 0], win[:, 1]
     return df

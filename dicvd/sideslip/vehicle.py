@@ -102,6 +102,30 @@ def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     return n, d, float(s[2] / np.sqrt(len(X)))
 
 
+def contiguous_runs(ok, t0_s, t1_s):
+    """Runs ``(i, j)`` (inclusive) of good samples each starting where the previous one ended.
+
+    The mid-interval heading, planar yaw window and stereo rate window are formed over such runs:
+    a flagged sample or a gap in time ends one.
+
+    Examples
+    --------
+    >>> list(contiguous_runs([True, True, False, True], [0, 1, 2, 3], [1, 2, 3, 4]))
+    [(0, 1), (3, 3)]
+    """
+    ok = np.asarray(ok, bool)
+    i, n = 0, len(ok)
+    while i < n:
+        if not ok[i]:
+            i += 1
+            continue
+        j = i
+        while j + 1 < n and ok[j + 1] and abs(t0_s[j + 1] - t1_s[j]) < 1e-9:
+            j += 1
+        yield i, j
+        i = j + 1
+
+
 def slip_angle_deg(vx_m_s, vy_m_s):
     """``degrees(atan2(vy, vx))`` in (-180, 180], positive to the left; NaN where the speed is 0.
 

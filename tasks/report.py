@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 import re
 from dataclasses import dataclass
-
+from typing import Callable
 
 from dicvd.report import Section, channels_figure, frame_timing_figure, html_report, markdown_report
 from dicvd.errors import DicvdError
@@ -31,7 +31,25 @@ def _stage_section(name: str, ref: dict, manifest: dict) -> Section:
     return Section(f"Stage {name}", items=items)
 
 
-@stage("report", version="5", params=ReportParams, upstream=("ingest", "calibrate"), optional=("compare",))
+# The sections each measurement branch adds to the run's page: {the branch's last stage: builder(ctx) ->
+# [Section]}. A branch's task module registers its own with @report_sections(stage), so the branches
+# stay out of this file; the stage names are the report's optional inputs below.
+SECTION_BUILDERS: dict[str, Callable] = {}
+BRANCH_ENDS = ("compare", "compare_slip", "register", "profile")   # side-slip, slip ratio, terrain
+
+
+def report_sections(stage_name: str):
+    """Register ``fn(ctx) -> list[Section]`` for the report of runs whose flow feeds ``stage_name``."""
+    if stage_name not in BRANCH_ENDS:
+        raise ValueError(f"report: {stage_name!r} is not one of its optional inputs {BRANCH_ENDS}")
+
+    def register(fn):
+        SECTION_BUILDERS[stage_name] = fn
+        return fn
+    return register
+
+
+@stage("report", version="5", params=ReportParams, upstream=("ingest", "calibrate"), optional=BRANCH_ENDS)
 def report(ctx) -> dict:
     def step(done):   # the figures and their rendering take the time: progress in five steps
         if ctx.progress:
@@ -68,9 +86,10 @@ def report(ctx) -> dict:
         sync = json.loads(sync_path.read_text())
         sections.append(Section("Trigger sync", text=sync["report"],
                                 items={k: v for k, v in sync.items() if k != "report"}))
-    if "compare" in ctx.inputs:
-        sections += _sideslip_sections(ctx)
-    for name in [n for n in ("calibrate", "ingest", "track", "estimate", "compare") if n in ctx.inputs]:
+    for name in BRANCH_ENDS:
+        if name in ctx.inputs:
+            sections += SECTION_BUILDERS[name](ctx)
+    for name in [n for n in ("calibrate", "ingest") + BRANCH_ENDS if n in ctx.inputs]:
         ref = ctx.inputs[name]
         manifest = ctx.store.manifest(ref["campaign"], ref["run"], name)
         sections.append(_stage_section(name, ref, manifest))
@@ -84,6 +103,7 @@ def report(ctx) -> dict:
     return {"report": "report.html", "sections": [s.heading for s in sections]}
 
 
+@report_sections("compare")
 def _sideslip_sections(ctx) -> list[Section]:
     d = ctx.input_dir("compare")
     out = []

@@ -1,7 +1,8 @@
 """Seeded road height fields z = h(x, y) in mm, and displacement PSD / ISO 8608 classification.
 
 Roads: flat, sinusoid (thesis section 7.4: 60 mm amplitude, 1800 mm wavelength), Belgian
-paving on a low-frequency profile, ISO 8608 random roads of class A-H. All are functions of
+paving on a low-frequency profile, ISO 8608 random roads of class A-H, and a measured road
+surface read from an OpenCRG file (``crg_surface``: the real Belgian block of the ASAM samples). All are functions of
 world (x, y) in mm evaluable at arbitrary float coordinates (``height_mm``), plus a fast
 ``raster`` on a regular grid that the renderers interpolate.
 
@@ -29,11 +30,13 @@ import functools
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import signal
 
 from dicvd.errors import DicvdError
 from dicvd.sim._threads import one_blas_thread
 from dicvd.sim.textures import PavingLayout, brick_random
+# the PSD and the ISO 8608 classing are the measurement's (dicvd.terrain.profile): the simulator's
+# checks use the very functions the profile stage reports with
+from dicvd.terrain.profile import ISO8608_GD0_M3, ISO8608_N0_CYC_M, displacement_psd, iso8608_class
 
 __all__ = [
     "HeightField",
@@ -41,19 +44,18 @@ __all__ = [
     "Sinusoid",
     "CosineSum",
     "BelgianPaving",
+    "CrgSurface",
     "flat",
     "sinusoid",
     "iso8608_road",
     "belgian_paving",
+    "crg_surface",
     "displacement_psd",
     "iso8608_class",
     "ISO8608_GD0_M3",
     "ISO8608_N0_CYC_M",
 ]
 
-ISO8608_N0_CYC_M = 0.1
-#: geometric-mean Gd(n0) of each ISO 8608 class, m^3 (= m^2 / (cycles/m))
-ISO8608_GD0_M3 = {c: 16e-6 * 4 ** i for i, c in enumerate("ABCDEFGH")}
 
 
 class HeightField:
@@ -378,51 +380,82 @@ def belgian_paving(seed: int = 0, *, layout: PavingLayout = PavingLayout(), crow
     return BelgianPaving(layout, int(seed), float(crown_mm), float(joint_depth_mm), float(seat_jitter_mm), 1.5, base)
 
 
-def displacement_psd(profile_mm, spacing_mm: float, *, segment_m: float = 20.0, detrend: str = "linear"):
-    """One-sided displacement PSD of a road profile (Welch, Hann window).
+@dataclass(frozen=True, eq=False)
+class CrgSurface(HeightField):
+    """A measured road surface from an OpenCRG file, laid straight along x.
 
-    Parameters
+    World (x, y) maps to the road's (u, v) as u = u_start + x, v = y: the surface the file's
+    reference line carries, with the line's plan-view curvature dropped (the belgian_block
+    sample bends 0.35 rad over its 10 m) -- what a profiler driving along it would measure.
+    Heights are OpenCRG's: the elevations at the nodes as the ASAM C API evaluates them, bilinear
+    in between (OpenCRG's own interpolation); outside the grid the border value holds (OpenCRG's
+    default border mode).
+
+    Attributes
     ----------
-    profile_mm : array
-        Heights along the track, equally spaced.
-    spacing_mm : float
-        Sample spacing.
-    segment_m : float
-        Welch segment length (sets the frequency resolution 1 / segment_m cycles/m).
-
-    Returns
-    -------
-    n_cyc_m : ndarray
-        Spatial frequencies, cycles/m (DC dropped).
-    gd_m3 : ndarray
-        PSD in m^3 (m^2 per cycle/m), comparable with ISO 8608's Gd(n).
+    z_mm : (nu, nv) heights at the nodes, mm.
+    x0_mm, y0_mm : world position of node (0, 0), mm.
+    step_mm : node spacing (equal along and across), mm.
+    path : the CRG file.
     """
-    h = np.asarray(profile_mm, float) / 1000.0
-    if h.ndim != 1 or h.size < 16:
-        raise DicvdError(f"displacement_psd: profile_mm must be a 1-D profile of >= 16 samples, got shape {h.shape}")
-    if not spacing_mm > 0:
-        raise DicvdError(f"displacement_psd: spacing_mm must be positive, got {spacing_mm!r}")
-    fs = 1000.0 / spacing_mm  # samples per metre
-    nperseg = int(min(h.size, max(16, round(segment_m * fs))))
-    n, g = signal.welch(h, fs=fs, window="hann", nperseg=nperseg, detrend=detrend, scaling="density")
-    return n[1:], g[1:]
+
+    z_mm: np.ndarray = field(default_factory=lambda: np.zeros((2, 2)))
+    x0_mm: float = 0.0
+    y0_mm: float = 0.0
+    step_mm: float = 10.0
+    path: str = ""
+
+    def __post_init__(self) -> None:
+        z = np.asarray(self.z_mm, float)
+        if z.ndim != 2 or min(z.shape) < 2 or not np.all(np.isfinite(z)):
+            raise DicvdError(f"CRG surface {self.path}: the simulator needs a full grid of finite heights "
+                             f"(shape {z.shape}, {int((~np.isfinite(z)).sum())} NaN)")
+        object.__setattr__(self, "z_mm", z)
+        object.__setattr__(self, "bounds_mm", (float(z.min()), float(z.max())))
+        gx, gy = np.gradient(z, float(self.step_mm))
+        object.__setattr__(self, "max_slope", float(np.max(np.hypot(gx, gy))) * 1.5)
+        # the grid's cells are the features: marching finer than a cell sees every bilinear patch
+        object.__setattr__(self, "feature_mm", float(self.step_mm) / 2.0)
+        object.__setattr__(self, "raster_mm", 1.0)
+
+    @property
+    def extent_mm(self) -> tuple[float, float, float, float]:
+        """(x_min, x_max, y_min, y_max) of the nodes in the world."""
+        nu, nv = self.z_mm.shape
+        return (self.x0_mm, self.x0_mm + (nu - 1) * self.step_mm, self.y0_mm, self.y0_mm + (nv - 1) * self.step_mm)
+
+    def height_mm(self, x_mm, y_mm) -> np.ndarray:
+        x = np.asarray(x_mm, float)
+        y = np.asarray(y_mm, float)
+        shape = np.broadcast(x, y).shape
+        nu, nv = self.z_mm.shape
+        # bilinear on the node grid, clamped at the borders: a handful of numpy operations, the
+        # same as scipy's RegularGridInterpolator, without its per-call set-up in the ray marcher
+        fu = np.clip((np.broadcast_to(x, shape) - self.x0_mm) / self.step_mm, 0.0, nu - 1.0)
+        fv = np.clip((np.broadcast_to(y, shape) - self.y0_mm) / self.step_mm, 0.0, nv - 1.0)
+        i = np.minimum(fu.astype(np.int64), nu - 2)
+        j = np.minimum(fv.astype(np.int64), nv - 2)
+        a, b = fu - i, fv - j
+        z = self.z_mm
+        return ((1 - a) * (1 - b) * z[i, j] + a * (1 - b) * z[i + 1, j]
+                + (1 - a) * b * z[i, j + 1] + a * b * z[i + 1, j + 1])
 
 
-def iso8608_class(n_cyc_m, gd_m3, *, band_cyc_m: tuple[float, float] = (0.011, 2.83), waviness: float = 2.0):
-    """Classify a displacement PSD into ISO 8608 A-H.
+def crg_surface(path, *, u_start_m: float | None = None, lead_in_m: float = 0.5) -> CrgSurface:
+    """The road of an OpenCRG file as a height field, world x = 0 at u = ``u_start_m``.
 
-    Fits Gd(n0) with the waviness fixed (least squares in log space over ``band_cyc_m``) and
-    returns ``(class_letter, gd0_m3)``; class limits are the geometric midpoints between class
-    means (A < 32e-6 <= B < 128e-6 <= C ...).
+    ``u_start_m`` defaults to the start of the road plus ``lead_in_m`` (so the cameras' view
+    behind the first frame is still on the road). The heights are mm relative to the road's
+    mean elevation, so a rig mounted at ``height_mm`` above z = 0 stands that high above it.
     """
-    n = np.asarray(n_cyc_m, float)
-    g = np.asarray(gd_m3, float)
-    sel = (n >= band_cyc_m[0]) & (n <= band_cyc_m[1]) & (g > 0)
-    if sel.sum() < 3:
-        raise DicvdError(f"iso8608_class: fewer than 3 PSD points in band {band_cyc_m} cycles/m; "
-                         "use a longer profile or a finer segment")
-    # log Gd(n) = log Gd0 - w log(n / n0): mean of the residual is the LS estimate of log Gd0
-    log_gd0 = float(np.mean(np.log(g[sel]) + waviness * np.log(n[sel] / ISO8608_N0_CYC_M)))
-    gd0 = float(np.exp(log_gd0))
-    k = int(np.clip(np.floor(np.log(gd0 / 32e-6) / np.log(4.0)) + 1, 0, 7))
-    return "ABCDEFGH"[k], gd0
+    from dicvd.terrain.crg import read_crg, road_to_grid
+
+    road = read_crg(path)
+    g = road_to_grid(road)
+    if not np.all(np.isfinite(g["height_mm"])):
+        raise DicvdError(f"CRG surface {path}: {int((~np.isfinite(g['height_mm'])).sum())} nodes have no "
+                         "elevation; the simulator needs a full grid")
+    u0 = float(road.u_m[0]) + float(lead_in_m) if u_start_m is None else float(u_start_m)
+    z = g["height_mm"].astype(float)
+    return CrgSurface(z - float(np.mean(z)), x0_mm=g["x0_mm"] - u0 * 1000.0, y0_mm=g["y0_mm"],
+                      step_mm=g["step_mm"], path=str(path))

@@ -324,7 +324,11 @@ class SlipRatioParams(RunParams):
 class TerrainParams(RunParams):
     """Terrain profiling (thesis chapter 7): a stereo rig (6 mm lenses) carried at
     ``speed_km_h`` over ``variant`` terrain: flat, sinusoid (``amplitude_mm``, ``wavelength_mm``),
-    belgian (paving on a low-frequency profile) or iso8608_B / iso8608_C random roads."""
+    belgian (paving on a low-frequency profile) or iso8608_B / iso8608_C random roads.
+
+    ``surface: crg FILE`` replaces the variant by a measured road from an OpenCRG file (e.g. the
+    ASAM Belgian block), laid straight along x from 0.5 m after the road's start
+    (:func:`dicvd.sim.heightfield.crg_surface`); the run must stay on it."""
 
     n_frames: int = 40
     fps: float = 20.0
@@ -340,11 +344,18 @@ class TerrainParams(RunParams):
     body_response: bool = True
     truth_step_mm: float = 2.0
     ins_clock_offset_s: float = -120.25
+    surface: str = ""
 
     def __post_init__(self) -> None:
         super().__post_init__()
         if not np.isfinite(self.speed_km_h) or self.speed_km_h <= 0:
             raise _bad("speed_km_h", f"must be > 0 km/h, got {self.speed_km_h!r}")
+        if self.surface:
+            kind, _, path = self.surface.strip().partition(" ")
+            if kind != "crg" or not path.strip():
+                raise _bad("surface", f"must be 'crg FILE' (an OpenCRG road), got {self.surface!r}")
+            if not Path(path.strip()).expanduser().is_file():
+                raise _bad("surface", f"CRG file {path.strip()!r} not found")
         if self.variant not in ("flat", "sinusoid", "belgian", "iso8608_B", "iso8608_C"):
             raise _bad("variant", f"must be flat, sinusoid, belgian, iso8608_B or iso8608_C, got {self.variant!r}")
         if self.amplitude_mm < 0 or self.wavelength_mm <= 0:
@@ -835,16 +846,19 @@ def _write_terrain(name: str, p: TerrainParams, root: Path, seed: int, progress:
     run_dir.mkdir(parents=True)
     ft = _frame_times(p)
     t0_daq, t1_daq = daqlog.record_window_s(ft, p.daq_rate_hz, p.fps, duty=p.trigger_duty, pre_s=0.02, post_s=0.02)
-    surface, params = _surface(p.variant, seed, p.amplitude_mm, p.wavelength_mm)
+    if p.surface:
+        surface, params = _crg_surface(p, ft)
+    else:
+        surface, params = _surface(p.variant, seed, p.amplitude_mm, p.wavelength_mm)
     motion = mo.straight_run(mo.constant_speed(p.speed_km_h), 0.0)
-    if p.body_response and p.variant != "flat":
+    if p.body_response and (p.variant != "flat" or p.surface):
         motion = mo.body_response(motion, surface.height_mm, t1_daq + 0.1, t_start_s=0.0)
     mount = mo.Mount(p.height_mm, tuple(p.mount_rpy_deg))
     cam = _camera(p)
     rig = StereoRig.canonical(cam, p.baseline_mm, p.toe_in_deg)
     tr = motion.sample(ft)
     ride = _check_clearance(tr, mount, surface.height_mm)
-    texture = _texture(p.texture, p.variant, seed)
+    texture = _texture(p.texture, "crg" if p.surface else p.variant, seed)
     calibration = _write_calibration(p, root, cam, rig, seed, progress) if p.calib_views else None
     frames = _render_ground_frames(p, run_dir, motion, ft, cam, rig, mount, surface, texture, seed, progress)
     ins = se.ins(motion, t0_daq, t1_daq, se.InsParams(clock_offset_s=p.ins_clock_offset_s), seed=seed)
@@ -862,6 +876,24 @@ def _write_terrain(name: str, p: TerrainParams, root: Path, seed: int, progress:
                 "measurements": {"terrain": {}}, "truth": f"{run}/truth.parquet"}
     return {"run": run_spec, "cam": cam, "mount": mount, "calibration": calibration,
             "stereo": (p.baseline_mm, p.toe_in_deg)}
+
+
+def _crg_surface(p: TerrainParams, ft: np.ndarray):
+    """(height field, truth parameters) of ``surface: crg FILE``; refuses a run longer than the road."""
+    from dicvd.sim import heightfield as hf
+
+    path = Path(p.surface.strip().partition(" ")[2].strip()).expanduser().resolve()
+    surface = hf.crg_surface(path)
+    x_lo, x_hi, _, _ = surface.extent_mm
+    travel_mm = p.speed_km_h / 3.6 * float(ft[-1]) * 1000.0
+    # what the cameras see ahead of and behind the rig: the margin the truth grid takes (_write_height_truth)
+    view_mm = 0.5 * max(p.width_px, p.height_px) * p.pixel_size_um / 1000.0 / p.focal_length_mm * (p.height_mm + 100.0) + 50.0
+    if travel_mm + view_mm > x_hi or -view_mm < x_lo:
+        raise _bad("surface", f"the run ({travel_mm / 1000:.2f} m plus {view_mm / 1000:.2f} m of view) does not fit "
+                              f"on the road of {path} ({x_hi / 1000:.2f} m after the start); lower n_frames or "
+                              "speed_km_h")
+    return surface, {"type": "crg", "file": str(path), "x0_mm": surface.x0_mm, "y0_mm": surface.y0_mm,
+                     "step_mm": surface.step_mm}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -976,7 +1008,7 @@ SCENARIOS: dict[str, Scenario] = {
                                  "Contact-patch camera on a braked tyre test rig (wheel, GPS, WFT references)"),
     "terrain_profile": Scenario("terrain_profile", TerrainParams(), _write_terrain,
                                 "Stereo rig over a 60 mm x 1800 mm sinusoid (variant: flat, sinusoid, belgian, "
-                                "iso8608_B, iso8608_C)"),
+                                "iso8608_B, iso8608_C; or surface: crg FILE, a measured OpenCRG road)"),
     "calibration": Scenario("calibration", CalibrationParams(), _write_sideslip,
                             "Chessboard views for the rig calibration (stereo=true for a stereo rig) + a short run"),
 }

@@ -309,12 +309,16 @@ def rig_from_dict(d: dict, *, source: str = "rig") -> Rig:
     m = d.get("mount")
     if m is None:
         raise DicvdError(f"{source}: missing key 'mount' ({{height_mm: ..., rpy_deg: [r, p, y]}})")
-    _check_keys(m, {"height_mm", "rpy_deg"}, f"{source}: mount")
+    _check_keys(m, {"height_mm", "rpy_deg", "xyz_mm"}, f"{source}: mount")
+    xyz = m.get("xyz_mm", [0.0, 0.0, 0.0])   # optical centre off the vehicle origin (a contact-patch camera)
+    if not isinstance(xyz, (list, tuple)) or len(xyz) != 3 or not all(
+            isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in xyz):
+        raise DicvdError(f"{source}: mount.xyz_mm: expected [x, y, z] in mm, got {xyz!r}")
     rpy = m.get("rpy_deg", [180.0, 0.0, -90.0])
     if not isinstance(rpy, (list, tuple)) or len(rpy) != 3 or not all(
             isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in rpy):
         raise DicvdError(f"{source}: mount.rpy_deg: expected [roll, pitch, yaw] in degrees, got {rpy!r}")
-    mount = Mount(_num(m, "height_mm", f"{source}: mount"), tuple(float(v) for v in rpy))
+    mount = Mount(_num(m, "height_mm", f"{source}: mount"), tuple(float(v) for v in rpy), float(xyz[0]), float(xyz[1]))
     ds = d.get("design") or {}
     _check_keys(ds, {"overlap", "blur_px", "circle_of_confusion_mm", "focus_distance_mm", "disparity_step_px"},
                 f"{source}: design")

@@ -389,6 +389,8 @@ def _stage_params(c: _Checker, key, value) -> dict:
 
 def _measurement(c: _Checker, key, name, value) -> dict:
     value = {} if value is None else value
+    if name == "slip_ratio":
+        return _slip_ratio(c, key, value)
     if name != "sideslip":
         return dict(c.mapping(key, value, set(value) if isinstance(value, dict) else set()))
     m = c.mapping(key, value, {"methods", "segments"})
@@ -423,6 +425,70 @@ def _measurement(c: _Checker, key, name, value) -> dict:
     return out
 
 
+SLIP_CHANNELS = {"wheel_speed": "angular_rate", "road_speed": "speed", "force": "force", "brake_pressure": None,
+                 "rolling_radius": "length"}
+SLIP_WINDOW = {"column_px": False, "contact_row_px": False, "half_width_px": True, "above_px": True,
+               "below_px": True, "road_gap_px": True, "road_rows_px": True, "road_half_width_px": True}
+
+
+def _slip_ratio(c: _Checker, key, value) -> dict:
+    """measurements.slip_ratio: the contact camera's mount, its window, and the channels eq. 6.1 reads."""
+    m = c.mapping(key, value, {"mount", "window", *SLIP_CHANNELS})
+    out = {}
+    if "mount" in m:
+        mt = c.mapping(f"{key}.mount", m["mount"], {"height_mm", "rpy_deg", "xyz_mm"}, required=("height_mm",))
+        mount = {"height_mm": c.number(f"{key}.mount.height_mm", mt["height_mm"], True, False)}
+        for k in ("rpy_deg", "xyz_mm"):
+            if k in mt:
+                if not isinstance(mt[k], list) or len(mt[k]) != 3:
+                    c.fail(f"{key}.mount.{k}", f"expected 3 numbers, got {mt[k]!r}")
+                mount[k] = [c.number(f"{key}.mount.{k}[{i}]", v) for i, v in enumerate(mt[k])]
+        out["mount"] = mount
+    if "window" in m:
+        w = c.mapping(f"{key}.window", m["window"], set(SLIP_WINDOW))
+        win = {}
+        for k, v in w.items():
+            x = c.number(f"{key}.window.{k}", v, positive=True, integer=SLIP_WINDOW[k])
+            if SLIP_WINDOW[k] and x < 4:
+                c.fail(f"{key}.window.{k}", f"must be >= 4 px, got {v!r}")
+            if x > 65535:
+                c.fail(f"{key}.window.{k}", f"must be <= 65535 px (an image position), got {v!r}")
+            win[k] = int(x) if SLIP_WINDOW[k] else x
+        out["window"] = win
+    for k in SLIP_CHANNELS:
+        if k in m:
+            v = m[k]
+            if not isinstance(v, str) or v.count(".") != 1 or not all(v.split(".")):
+                c.fail(f"{key}.{k}", f"expected SOURCE.CHANNEL (daq.wheel_speed, wheel.wheel_speed, gps.speed ...), "
+                                     f"got {v!r}")
+            if v.split(".")[0] not in ("daq",) + SENSORS:
+                c.fail(f"{key}.{k}", f"source {v.split('.')[0]!r} unknown; use daq or one of {list(SENSORS)}")
+            out[k] = v
+    return out
+
+
+def _slip_channels(c: _Checker, key, run: dict) -> None:
+    """Each SOURCE.CHANNEL of measurements.slip_ratio names a channel of the run, of the right kind."""
+    m = run["measurements"].get("slip_ratio")
+    if m is None:
+        return
+    for k, want in SLIP_CHANNELS.items():
+        if k not in m:
+            continue
+        source, name = m[k].split(".")
+        chans = (run.get("daq") or {}).get("channels") if source == "daq" else \
+            (run["reference"].get(source) or {}).get("channels")
+        if chans is None:
+            c.fail(f"{key}.measurements.slip_ratio.{k}", f"{m[k]!r}: the run has no {source!r} "
+                                                          f"({'daq' if source == 'daq' else 'reference.' + source})")
+        if name not in chans:
+            c.fail(f"{key}.measurements.slip_ratio.{k}", f"{m[k]!r}: {source} has no channel {name!r}; "
+                                                          f"its channels: {sorted(chans)}")
+        if want and UNIT_DIMENSION[chans[name]["unit"]] != want:
+            c.fail(f"{key}.measurements.slip_ratio.{k}", f"{m[k]!r} is a {UNIT_DIMENSION[chans[name]['unit']]} "
+                                                          f"({chans[name]['unit']}); {k} needs a {want}")
+
+
 def _run(c: _Checker, key, run, rig) -> dict:
     r = c.mapping(key, run, {"name", "frames", "fps", "daq", "reference", "measurements", "params",
                              "notes", "truth"},
@@ -440,6 +506,7 @@ def _run(c: _Checker, key, run, rig) -> dict:
     c.mapping(f"{key}.measurements", meas, set(MEASUREMENTS))
     out["measurements"] = {m: _measurement(c, f"{key}.measurements.{m}", m, v) for m, v in meas.items()}
     out["params"] = _stage_params(c, f"{key}.params", r.get("params", {}))
+    _slip_channels(c, key, out)
     if "right" in out["frames"] and "stereo_baseline_mm" not in rig and "calibration" not in rig:
         c.fail(f"{key}.frames.right", "a stereo run needs rig.stereo_baseline_mm or a rig calibration")
     return out

@@ -7,6 +7,7 @@
     ingest ── frames.zarr, daq.parquet, reference/*.parquet
         │
         ├── side-slip (measurements.sideslip):  track ── estimate ── compare (Correvit, INS, truth)
+        ├── slip ratio (measurements.slip_ratio): track_contact ── classify ── slip ── compare_slip
         │
     report ── report.html per run
 
@@ -67,6 +68,11 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
         tracks = runner("track", ingest, calibration)
         samples = runner("estimate", tracks, calibration)
         measured.append(runner("compare", samples, ingest))
+    if "slip_ratio" in run_spec.get("measurements", {}):
+        contact = runner("track_contact", ingest, calibration)
+        classified = runner("classify", contact)
+        slip = runner("slip", classified, ingest, calibration)
+        measured.append(runner("compare_slip", slip, ingest))
     runner("report", ingest, calibration, *measured)
 
     return {**states, **runner.states}

@@ -985,7 +985,12 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
                     "wheel": _reference_entry(ws, run, {"wheel_speed": "wheel_rpm", "rolling_radius": "radius"}),
                     "gps": _reference_entry(gps, run, {"speed": "speed"}),
                     "wft": _reference_entry(wft, run, {"fx": "fx", "fz": "fz", "torque": "my"})},
-                "measurements": {"slip_ratio": {}}, "truth": f"{run}/truth.parquet"}
+                "measurements": {"slip_ratio": {
+                    # the first frame's contact row as a user reads it off the image (whole pixels)
+                    "window": {"contact_row_px": float(np.round(rows[0])) if np.isfinite(rows[0]) else 240.0},
+                    "wheel_speed": "daq.wheel_speed", "road_speed": "gps.speed", "force": "daq.fx",
+                    "brake_pressure": "daq.brake_pressure", "rolling_radius": "wheel.rolling_radius"}},
+                "truth": f"{run}/truth.parquet"}
     return {"run": run_spec, "cam": cam, "mount": mount, "calibration": calibration, "stereo": None}
 
 

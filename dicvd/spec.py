@@ -486,7 +486,7 @@ def _slip_channels(c: _Checker, key, run: dict) -> None:
                                                           f"its channels: {sorted(chans)}")
         if want and UNIT_DIMENSION[chans[name]["unit"]] != want:
             c.fail(f"{key}.measurements.slip_ratio.{k}", f"{m[k]!r} is a {UNIT_DIMENSION[chans[name]['unit']]} "
-                                                          f"({chans[name]['unit']}); {k} needs a {want}")
+                                                          f"({chans[name]['unit']}); {k} needs a channel of dimension {want}")
 
 
 def _run(c: _Checker, key, run, rig) -> dict:

@@ -27,6 +27,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Iterable
 
+import warnings
+
 import cv2
 import numpy as np
 import pandas as pd
@@ -176,10 +178,13 @@ def edge_row(a, b, H, column_px, r0, r1, band_px, factor, min_level) -> float:
     inside = (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
     res = np.abs(a[r0:r1 + 1, c0:c1 + 1].astype(np.float32) - warped.astype(np.float32))
     res = np.where(inside, res, np.nan)
-    with np.errstate(all="ignore"):
-        prof = np.nanmean(res, axis=1)        # one value per row
     n_road = max(3, (r1 - r0) // 5)
-    base = np.nanmedian(prof[-n_road:])
+    if not np.isfinite(res[-n_road:]).any():
+        return float("nan")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # rows wholly outside frame b are NaN
+        prof = np.nanmean(res, axis=1)        # one value per row
+        base = np.nanmedian(prof[-n_road:])
     if not np.isfinite(base):
         return float("nan")
     thr = max(factor * base, base + min_level)

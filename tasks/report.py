@@ -107,6 +107,12 @@ def report(ctx) -> dict:
 def _sideslip_sections(ctx) -> list[Section]:
     d = ctx.input_dir("compare")
     out = []
+    ground = json.loads((d / "ground.json").read_text()) if (d / "ground.json").exists() else {}
+    if ground.get("relief_mm") is not None:   # planar ran: its verdict on the ground, first
+        out.append(Section("Side-slip: ground under the camera",
+                           text=ground["message"] or "flat enough for the planar method",
+                           items={k: ground[k] for k in ("relief_mm", "relief_p90_mm", "rough_share", "rough",
+                                                         "recommended")}))
     truth = d / "truth_errors.parquet"
     if truth.exists():
         out.append(Section("Side-slip: error against ground truth", tables=[read_table(truth)],

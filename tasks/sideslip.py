@@ -81,6 +81,8 @@ class EstimateStageParams:
     # DAQ times: any finite time (Parquet timestamps give seconds since 1970)
     offset_t0_s: float = param(float("nan"), ge=-1e12, le=1e12, nan="no offset calibration")
     offset_t1_s: float = param(float("nan"), ge=-1e12, le=1e12, nan="no offset calibration")
+    # relief under the camera (from planar's residual, dicvd.sideslip.ground) above which planar is not trusted
+    max_relief_mm: float = param(3.0, gt=0, le=1000)
 
     def __post_init__(self):
         coerce_fields(self)
@@ -171,7 +173,8 @@ def track(ctx) -> dict:
     return {"frames": len(t_s), "stereo": stereo, **summary}
 
 
-@stage("estimate", version="3", params=EstimateStageParams, upstream=("track", "calibrate"),
+# v4: the verdict on the ground under the camera (ground.json; a warning when planar runs over rough ground)
+@stage("estimate", version="4", params=EstimateStageParams, upstream=("track", "calibrate"),
        spec_keys=("measurements", "frames"), resolved=_resolved_estimators)
 def estimate(ctx) -> dict:
     from storage.tables import read_table, write_table
@@ -181,7 +184,7 @@ def estimate(ctx) -> dict:
     groups = json.loads((ctx.input_dir("track") / "groups.json").read_text())
     tracked_with = ctx.store.manifest(ctx.campaign, ctx.run, "track")["params"]
     stereo = hasattr(cal, "R1")
-    summary = {}
+    summary, all_samples = {}, {}
     methods = methods_for(ctx.spec)
     for k, method in enumerate(methods):
         _step(ctx, "", k, len(methods), "method")
@@ -199,12 +202,20 @@ def estimate(ctx) -> dict:
                                           params, rig=cal if stereo else None)
         if np.isfinite(p.offset_t0_s) and np.isfinite(p.offset_t1_s):
             samples = ss.apply_offset(samples, ss.calibrate_offset(samples, p.offset_t0_s, p.offset_t1_s))
-        write_table(samples, ctx.out / f"samples_{method}.parquet", _units(samples))
+        write_table(samples, ctx.out / f"samples_{method}.parquet", _units(samples),
+                    meta={"method": method, "columns": {c: d for c, d in ss.COLUMN_DOCS.items() if c in samples}})
+        all_samples[method] = samples
         good = samples[samples["quality_ok"].astype(bool)]
         summary[method] = {"samples": len(samples), "good": len(good),
                            "slip_angle_mean_deg": float(good["slip_angle_deg"].mean()) if len(good) else None,
                            "speed_mean_m_s": float(good["speed_m_s"].mean()) if len(good) else None}
     _step(ctx, "", len(methods), len(methods), "method")
+    # planar over rough ground is told, whatever else ran (the runner prints the warning, also when Cached)
+    ground = ss.assess_ground(all_samples, mount["height_mm"], p.max_relief_mm)
+    (ctx.out / "ground.json").write_text(json.dumps(ground, indent=1))
+    summary["ground"] = {k: v for k, v in ground.items() if k != "message"}
+    if ground["message"]:
+        summary["console_warnings"] = [ground["message"]]
     return summary
 
 
@@ -261,7 +272,8 @@ def _segments(ctx, params: CompareStageParams):
     return None
 
 
-@stage("compare", version="3", params=CompareStageParams, upstream=("estimate", "ingest"),
+# v4: ground.json (the estimate's verdict on the ground, for the report)
+@stage("compare", version="4", params=CompareStageParams, upstream=("estimate", "ingest"),
        spec_keys=("measurements", "truth"))
 def compare(ctx) -> dict:
     import pandas as pd
@@ -321,8 +333,11 @@ def compare(ctx) -> dict:
         plt.close(fig)
     _step(ctx, "", 1 + len(figs), 1 + len(figs), "step")
     _prefect_table(ctx, cmp.table)
+    ground = json.loads((est / "ground.json").read_text()) if (est / "ground.json").exists() else {}
+    (ctx.out / "ground.json").write_text(json.dumps(ground, indent=1))
     return {"segments": int(cmp.table["segment"].nunique()), "lags_s": cmp.lags.to_dict("records"),
-            "lag_note": lag_note, "truth_errors": truth_rows}
+            "lag_note": lag_note, "truth_errors": truth_rows,
+            "recommended_method": ground.get("recommended")}
 
 
 def _prefect_table(ctx, table) -> None:

@@ -500,4 +500,8 @@ class StageRunner:
             raise
         if state.name != "Cached":
             self.rerun.add(name)
+        # what a stage found the user must know (e.g. planar over rough ground): said on every
+        # run of the flow, Cached or not, since the numbers it qualifies are read every time
+        for w in (ref.get("summary") or {}).get("console_warnings", []):
+            console(f"  {self.run} {name}: warning: {w}")
         return ref

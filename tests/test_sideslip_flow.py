@@ -39,6 +39,8 @@ def test_sideslip_flow_against_truth(prefect, flat_run, tmp_path):
     assert sorted(table["setpoint_deg"]) == [0.0, 2.0, 5.0, 10.0]
     html = (st.stage_dir(camp, "run01", "report") / "report.html").read_text()
     assert "Side-slip: error against ground truth" in html and "thesis table 5.1" in html
+    # flat asphalt: planar is trusted, and nothing is said about the ground on the console
+    assert "flat enough for the planar method" in html and "rough ground" not in r.output
     # a new estimator parameter reruns estimate and downstream, not tracking
     r = run_cli("run", camp, "run01", "--set", "estimate.pose={threshold_px: 0.8}", store=store)
     assert r.exit_code == 0, r.output
@@ -88,3 +90,27 @@ def test_a_new_library_default_recomputes(prefect, flat_run, tmp_path, monkeypat
     r = run_cli("run", camp, "run01", store=store)
     assert r.exit_code == 0, r.output
     assert "ingest       Cached" in r.output and "track        Completed" in r.output
+
+
+def test_planar_over_rough_ground_is_told_on_every_run(prefect, tmp_path):
+    # issue 17: the demo's rough run (Belgian paving, 5-15 km/h) on a mono rig runs planar and pose
+    # by default; planar's slip is not trusted there, and the console, the compare summary and the
+    # report say so and name pose -- also when every stage is Cached
+    from dicvd.sim.scenarios import write_scenario
+    spec = write_scenario("sideslip_rough", tmp_path / "sim", seed=1, overrides={"n_frames": 40})
+    store = tmp_path / "store"
+    for state in ("Completed", "Cached"):
+        r = run_cli("campaign", "run", spec, store=store)
+        assert r.exit_code == 0, r.output
+        assert f"estimate     {state}" in r.output, r.output
+        assert "run01 estimate: warning: rough ground under the camera" in r.output, r.output
+        assert "read pose on this run" in r.output
+    st = Store(store)
+    camp = st.campaigns()[0]
+    ref = st.manifest(camp, "run01", "compare")
+    assert ref["status"] == "complete"
+    html = (st.stage_dir(camp, "run01", "report") / "report.html").read_text()
+    assert "Side-slip: ground under the camera" in html and "read pose on this run" in html
+    # the samples table says what its columns mean (the frame of vx/vy/vz, its signs)
+    cols = read_table(st.stage_dir(camp, "run01", "estimate") / "samples_pose.parquet").attrs["meta"]["columns"]
+    assert "vehicle frame at the sample's mean heading" in cols["vx_m_s"] and "left" in cols["vy_m_s"]

@@ -160,6 +160,24 @@ SAMPLE_COLUMNS = ("t_s", "t0_s", "t1_s", "vx_m_s", "vy_m_s", "vz_m_s", "speed_m_
                   "roll_rate_deg_s", "pitch_rate_deg_s", "yaw_rate_deg_s", "flow_px", "n_features", "n_inliers",
                   "residual", "tracker", "quality_ok", "reason")
 STEREO_COLUMNS = SAMPLE_COLUMNS[:11] + ("roll_deg", "pitch_deg", "height_mm") + SAMPLE_COLUMNS[11:]
+#: What each sample column means, written into every samples table's metadata
+#: (``read_table(path).attrs["meta"]["columns"]``) so the file says it, not only the README.
+COLUMN_DOCS = {
+    "t_s": "middle of the sample interval [t0_s, t1_s], DAQ clock",
+    "vx_m_s": "velocity of the vehicle origin (the mount's reference point on the ground) along x, forward, "
+              "in the vehicle frame at the sample's mean heading; mean over the interval",
+    "vy_m_s": "the same along y, to the left: vy > 0 is a velocity to the left of the heading",
+    "vz_m_s": "the same along z, up (NaN for planar: not observable)",
+    "slip_angle_deg": "atan2(vy, vx), positive to the left, over the full circle",
+    "roll_rate_deg_s": "body angular velocity about x (positive lowers the right side), over the rate window",
+    "pitch_rate_deg_s": "body angular velocity about y (positive lowers the nose), over the rate window",
+    "yaw_rate_deg_s": "body angular velocity about z (positive turns left)",
+    "roll_deg": "stereo: roll of the rig relative to the plane fitted through the tracked ground points in view "
+                "(about the camera's footprint), not to gravity; on paving it follows the setts' local surface",
+    "pitch_deg": "stereo: pitch relative to that local ground plane (as roll_deg)",
+    "height_mm": "stereo: height of the vehicle origin's camera mount over that local ground plane",
+    "quality_ok": "False: every value NaN, the reason says why",
+}
 _VALUE_COLUMNS = ("vx_m_s", "vy_m_s", "vz_m_s", "speed_m_s", "slip_angle_deg", "roll_rate_deg_s",
                   "pitch_rate_deg_s", "yaw_rate_deg_s", "roll_deg", "pitch_deg", "height_mm")
 

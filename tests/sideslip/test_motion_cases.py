@@ -69,8 +69,10 @@ def test_cornering(speed_km_h, n_frames, fps):
     # was biased -2.27 deg at 1-2 km/h, -0.14 at 5-15 km/h; pose +omega dt / 2 (slip of the start
     # frame stamped at the middle) and its yaw rate 20.30. Measured now: bias <= 0.008 deg for
     # both, pose yaw rate 19.96 / 19.99 / 20.03 / 20.19 deg/s. At 40 km/h a sample turns by
-    # 0.08 deg, and 0.5 % of it is 0.004 px at the image edge: below what the tracking resolves
-    # (the per-sample yaw scatters by 1.3 %); 1 % is asserted there.
+    # 0.08 deg, and 0.5 % of it is 0.004 px at the image edge. There the error is a bias, not
+    # scatter: +0.6 to +0.8 % on 120-frame runs (seeds 0-2) with a per-sample scatter of only
+    # 0.1-0.3 %, so a few millipixels of systematic LK error across the image; 1 % is asserted
+    # there, and the 0.5 % goal at 40 km/h stays open (issue 17).
     c = scenes.clip(speed_km_h, 5.0, n_frames, fps=fps, yaw_rate_deg_s=20.0)
     res = run(c)
     for name, df in res.items():

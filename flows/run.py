@@ -8,6 +8,7 @@
         │
         ├── side-slip (measurements.sideslip):  track ── estimate ── compare (Correvit, INS, truth)
         ├── slip ratio (measurements.slip_ratio): track_contact ── classify ── slip ── compare_slip
+        ├── terrain (measurements.terrain):     stereo (organised point cloud per sample)
         │
     report ── report.html per run
 
@@ -73,6 +74,8 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
         classified = runner("classify", contact)
         slip = runner("slip", classified, ingest, calibration)
         measured.append(runner("compare_slip", slip, ingest))
+    if "terrain" in run_spec.get("measurements", {}):
+        clouds = runner("stereo", ingest, calibration)
     runner("report", ingest, calibration, *measured)
 
     return {**states, **runner.states}

@@ -8,3 +8,4 @@ first; :func:`register_all` imports the stage modules, which registers their sta
 def register_all() -> None:
     from tasks import acquire, calibrate, ingest, report, sideslip  # noqa: F401
     from tasks import slipratio  # noqa: F401
+    from tasks import terrain_stereo  # noqa: F401

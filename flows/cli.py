@@ -705,6 +705,21 @@ def _live_spec(store, campaign, run, cameras, fps) -> dict:
     return spec
 
 
+@main.command("export")
+@click.argument("campaign")
+@click.argument("run")
+@click.argument("stage_name", metavar="STAGE", type=click.Choice(["stereo"]))
+@click.option("--sample", "sample", type=int, required=True, help="Sample index (samples.parquet's 'sample').")
+@click.option("--ply", "ply_path", type=click.Path(dir_okay=False), required=True, help="PLY file to write.")
+@click.pass_obj
+def export_cmd(obj, campaign, run, stage_name, sample, ply_path):
+    """Write one stored sample's point cloud (valid points, grey as colour, mm) as a PLY file."""
+    from tasks.terrain_stereo import export_ply
+    r = export_ply(_store(obj), campaign, run, sample, ply_path)
+    click.echo(f"{campaign}/{run} stereo sample {sample} (frame {r['frame']}, t = {r['t_s']:.4f} s): "
+               f"{r['points']} points -> {r['path']}")
+
+
 @main.command("rig")
 @click.argument("rigfile", type=click.Path())
 def rig_cmd(rigfile):

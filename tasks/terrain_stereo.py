@@ -55,6 +55,10 @@ class StereoStageParams:
     uniqueness_ratio: int = param(10, ge=0, le=100)         # 0: off
     speckle_window_px: int = param(100, ge=0, le=1_000_000)  # 0: off
     speckle_range_px: int = param(1, ge=0, le=64)
+    # dense Gauss-Newton sub-pixel refinement of SGBM's disparities (0: SGBM's parabola values)
+    subpixel_window_px: int = param(9, ge=3, le=63, odd=True, or_zero=True)
+    subpixel_iters: int = param(3, ge=1, le=20)
+    subpixel_max_px: float = param(1.0, gt=0, le=16)
     compressor: str = param("zstd", choices=("lz4", "zstd", "none"))
 
     def __post_init__(self):
@@ -123,10 +127,13 @@ def sgbm_params(p: StereoStageParams, d0: int, n: int):
     return SgbmParams(min_disparity_px=int(d0), num_disparities_px=int(n), block_size_px=p.block_size_px,
                       p1=p.p1, p2=p.p2, mode=p.mode, pre_filter_cap=p.pre_filter_cap,
                       lr_max_diff_px=p.lr_max_diff_px, uniqueness_ratio=p.uniqueness_ratio,
-                      speckle_window_px=p.speckle_window_px, speckle_range_px=p.speckle_range_px)
+                      speckle_window_px=p.speckle_window_px, speckle_range_px=p.speckle_range_px,
+                      subpixel_window_px=p.subpixel_window_px, subpixel_iters=p.subpixel_iters,
+                      subpixel_max_px=p.subpixel_max_px)
 
 
-# v1: rectified SGBM with left-right check, uniqueness and speckle filters; organised clouds per sample
+# v1: rectified SGBM over the full width, left-right check, uniqueness and speckle filters, dense sub-pixel
+#     refinement; organised clouds per sample
 @stage("stereo", version="1", params=StereoStageParams, upstream=("ingest", "calibrate"), spec_keys=("frames",))
 def stereo(ctx) -> dict:
     import pandas as pd
@@ -209,3 +216,27 @@ def stereo(ctx) -> dict:
             "disparity_px": [int(d0), int(d0 + nd - 1)], "valid_share_mean": float(share.mean()),
             "valid_share_min": float(share.min()), "depth_median_mm": float(np.nanmedian(depth_med))
             if np.isfinite(depth_med).any() else None, "notes": notes, "warnings": warnings}
+
+
+def export_ply(store, campaign: str, run: str, sample: int, path) -> dict:
+    """``dicvd export CAMPAIGN RUN stereo --sample N --ply FILE``: one stored sample as PLY."""
+    import pandas as pd
+    import zarr
+    from dicvd.terrain.stereo import write_ply
+    from storage.tables import read_table
+    m = store.manifest(campaign, run, "stereo")
+    if m.get("status") != "complete":
+        raise DicvdError(f"{campaign}/{run}: stage 'stereo' did not complete; rerun it: "
+                         f"dicvd run {campaign} {run} --stage stereo")
+    chk = store.check_stage(campaign, run, "stereo", manifest=m)
+    if not chk.ok:
+        raise DicvdError(f"{campaign}/{run}: stage 'stereo' is damaged in the store ({chk.describe()}); "
+                         f"recompute it: dicvd run {campaign} {run} --stage stereo --force")
+    d = store.stage_dir(campaign, run, "stereo")
+    samples: pd.DataFrame = read_table(d / "samples.parquet")
+    if not 0 <= sample < len(samples):
+        raise DicvdError(f"--sample {sample}: {campaign}/{run} has samples 0..{len(samples) - 1}")
+    g = zarr.open_group(str(d / "clouds.zarr"), mode="r")
+    n = write_ply(path, g["xyz_mm"][sample], g["grey"][sample], g["valid"][sample])
+    row = samples.iloc[sample]
+    return {"points": n, "frame": int(row["frame"]), "t_s": float(row["t_s"]), "path": str(path)}

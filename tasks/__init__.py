@@ -9,3 +9,4 @@ def register_all() -> None:
     from tasks import acquire, calibrate, ingest, report, sideslip  # noqa: F401
     from tasks import slipratio  # noqa: F401
     from tasks import terrain_stereo  # noqa: F401
+    from tasks import terrain_grid  # noqa: F401

@@ -55,8 +55,7 @@ class DetrendStageParams:
     """:class:`dicvd.terrain.detrend.DetrendParams`."""
 
     method: str = param("poly2", choices=("poly2", "highpass", "ins"))
-    cutoff_wavelength_mm: float = param(10_000.0, gt=0, le=1e7)  # highpass and ins
-    order: int = param(2, ge=1, le=8)                            # Butterworth order (run forward and back)
+    cutoff_wavelength_mm: float = param(10_000.0, gt=0, le=1e7)  # highpass and ins: half amplitude here
 
     def __post_init__(self):
         coerce_fields(self)
@@ -232,10 +231,10 @@ def _ins_heights(ctx) -> tuple[np.ndarray, np.ndarray]:
         raise DicvdError(f"{ctx.campaign}/{ctx.run}: detrend.method=ins but the run has no INS reference "
                          "(runs[].reference.ins with a z channel); use method poly2 or highpass")
     ins = read_table(f)
-    col = next((c for c in ("z_m", "z_mm", "z") if c in ins.columns), None)
-    if col is None:
-        raise DicvdError(f"{f}: no height channel (z_m); map the INS height as reference.ins.channels.z")
-    z = ins[col].to_numpy(float) * (1.0 if col == "z_mm" else 1000.0)
+    if "z_m" not in ins.columns:
+        raise DicvdError(f"{f}: no height channel z_m; map the INS height as reference.ins.channels.z "
+                         "(a length unit), or use method poly2 or highpass")
+    z = ins["z_m"].to_numpy(float) * 1000.0
     return ins["t_s"].to_numpy(float), z
 
 
@@ -245,7 +244,7 @@ def detrend(ctx) -> dict:
     from storage.grid_store import GridReader, GridWriter
     from storage.tables import read_table
 
-    p = dt.DetrendParams(ctx.params.method, ctx.params.cutoff_wavelength_mm, ctx.params.order)
+    p = dt.DetrendParams(ctx.params.method, ctx.params.cutoff_wavelength_mm)
     src = GridReader(ctx.input_dir("subsample") / "grid.zarr")
     ny = src.ny
 
@@ -262,8 +261,8 @@ def detrend(ctx) -> dict:
     elif p.method == "highpass":
         hp = dt.highpass_trend(rows(), src.step_mm, ny, p)
         trend = hp
-        doc.update({"cutoff_wavelength_mm": p.cutoff_wavelength_mm, "order": p.order,
-                    "filter": "Butterworth low-pass, forward and backward (zero phase), subtracted",
+        doc.update({"cutoff_wavelength_mm": p.cutoff_wavelength_mm,
+                    "filter": "zero-phase low-pass 1/(1+(cutoff/wavelength)^4) (smoothing spline) subtracted",
                     "block_mm": hp.block_nodes * src.step_mm})
     else:
         track = read_table(ctx.input_dir("subsample") / "track.parquet")
@@ -277,7 +276,7 @@ def detrend(ctx) -> dict:
         def trend(x):
             # beyond the track's ends the drift is held at its end values
             return np.repeat(-np.interp(x, xs, drift)[:, None], ny, axis=1)
-        doc.update({"cutoff_wavelength_mm": p.cutoff_wavelength_mm, "order": p.order,
+        doc.update({"cutoff_wavelength_mm": p.cutoff_wavelength_mm,
                     "drift_max_mm": float(np.max(np.abs(drift))), "ins_samples": int(t_ins.size)})
 
     out = GridWriter(ctx.out / "grid.zarr", src.x0_mm, src.y0_mm, src.step_mm, src.nx, ny, src.chunk_nx,

@@ -9,11 +9,14 @@ fit in memory (the grid is read in chunks along x, twice):
   The fit uses x scaled to [-1, 1] (a 1 km run at 1 mm stays well conditioned); the coefficients
   are given in mm per metre**k of x.
 * ``highpass`` (the profilers' usual): each lateral line of the grid filtered along the track by
-  a zero-phase Butterworth high-pass (order 2, run forward and backward) at the cut-off
-  wavelength. The low-pass part (the removed trend) is computed on block means of the line
-  (blocks of 1/20 of the cut-off wavelength, far below it) and interpolated back to every node,
-  so the filter never holds a whole line at full resolution. Gaps along a line are bridged
-  linearly for the filter; nodes without a height stay NaN.
+  a zero-phase high-pass at the cut-off wavelength: the removed low-pass part has the response
+  ``1 / (1 + (lambda_c / lambda)**4)`` (a 2nd-order Butterworth run forward and backward: half
+  the amplitude at the cut-off). It is realised as scipy's cubic smoothing spline with the
+  penalty that gives this response (:func:`lowpass`), which needs no padding at the ends of a
+  run (the forward-backward IIR filter's end transients reach a cut-off wavelength into it). The
+  low-pass is computed on block means of the line (blocks of 1/20 of the cut-off wavelength)
+  and interpolated back to every node, so it never holds a whole line at full resolution. Gaps
+  along a line are bridged by the spline; nodes without a height stay NaN.
 * ``ins``: slow GPS/INS heights constrain the long wavelengths (7.5): the difference between the
   INS height of the vehicle and the height the registration gives it, low-passed along the track
   at the cut-off wavelength, is the drift; it is anchored at the start of the run (zero there) and
@@ -31,7 +34,7 @@ from numpy.polynomial import Polynomial
 
 from dicvd.errors import DicvdError
 
-__all__ = ["DetrendParams", "Poly2Fit", "poly2_fit", "poly2_trend", "HighpassTrend", "highpass_trend",
+__all__ = ["DetrendParams", "lowpass", "Poly2Fit", "poly2_fit", "poly2_trend", "HighpassTrend", "highpass_trend",
            "ins_drift", "METHODS"]
 
 METHODS = ("poly2", "highpass", "ins")
@@ -39,12 +42,10 @@ METHODS = ("poly2", "highpass", "ins")
 
 @dataclass(frozen=True)
 class DetrendParams:
-    """method : poly2 (thesis), highpass or ins; cutoff_wavelength_mm : of highpass and ins;
-    order : Butterworth order of highpass and of the ins drift's low-pass (run forward and back)."""
+    """method : poly2 (thesis), highpass or ins; cutoff_wavelength_mm : of highpass and ins."""
 
     method: str = "poly2"
     cutoff_wavelength_mm: float = 10_000.0
-    order: int = 2
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -52,8 +53,22 @@ class DetrendParams:
         v = self.cutoff_wavelength_mm
         if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
             raise DicvdError(f"DetrendParams.cutoff_wavelength_mm: must be a finite number > 0, got {v!r}")
-        if not (isinstance(self.order, int) and 1 <= self.order <= 8):
-            raise DicvdError(f"DetrendParams.order: must be an integer in [1, 8], got {self.order!r}")
+
+
+def lowpass(x_mm: np.ndarray, z: np.ndarray, cutoff_wavelength_mm: float) -> np.ndarray:
+    """Zero-phase low-pass of z(x) on evenly spaced x with the response 1 / (1 + (lambda_c / lambda)**4).
+
+    A cubic smoothing spline (scipy.interpolate.make_smoothing_spline): with sample spacing h the
+    penalty lam = 1 / (h (2 pi / lambda_c)**4) gives exactly that response away from the ends, and
+    the spline's natural ends need no padding. Fewer than 5 samples: their mean.
+    """
+    from scipy.interpolate import make_smoothing_spline
+    x, z = np.asarray(x_mm, float), np.asarray(z, float)
+    if x.size < 5:
+        return np.full(x.shape, float(np.mean(z)))
+    h = float(np.mean(np.diff(x)))
+    lam = 1.0 / (h * (2.0 * np.pi / float(cutoff_wavelength_mm)) ** 4)
+    return make_smoothing_spline(x, z, lam=lam)(x)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -148,8 +163,7 @@ def block_nodes_for(cutoff_wavelength_mm: float, step_mm: float) -> int:
 def highpass_trend(blocks: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], step_mm: float, ny: int,
                    params: DetrendParams) -> HighpassTrend:
     """The low-pass (removed) part of each lateral line, from chunks (x_mm, height_mm, use) of rows
-    in order along x. Block means of ``block_nodes_for`` rows, then the zero-phase Butterworth."""
-    from scipy import signal
+    in order along x: block means of ``block_nodes_for`` rows, low-passed (see :func:`lowpass`)."""
     nb = block_nodes_for(params.cutoff_wavelength_mm, step_mm)
     sums, cnts, centres = [], [], []
     carry_x, carry_h, carry_u = None, None, None
@@ -175,25 +189,20 @@ def highpass_trend(blocks: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]], 
     S, C, xc = np.vstack(sums), np.vstack(cnts), np.concatenate(centres)
     with np.errstate(invalid="ignore", divide="ignore"):
         means = S / C
-    dx = nb * step_mm
-    wn = dx / (0.5 * params.cutoff_wavelength_mm)       # cut-off frequency / Nyquist of the blocks
     low = np.full(means.shape, np.nan)
-    if wn >= 1.0 or means.shape[0] < 3:
-        # the run is shorter than the filter can resolve: the line's mean is its trend
-        for j in range(ny):
-            col = means[:, j]
-            if np.isfinite(col).any():
-                low[:, j] = np.nanmean(col)
-        return HighpassTrend(xc, low, nb)
-    sos = signal.butter(params.order, wn, btype="low", output="sos")
-    pad = min(3 * max(int(round(1.0 / wn)), 1) * params.order, means.shape[0] - 1)
     for j in range(ny):
         col = means[:, j]
         good = np.isfinite(col)
-        if not good.any():
-            continue
-        filled = np.interp(xc, xc[good], col[good])     # bridge the gaps linearly for the filter
-        low[:, j] = signal.sosfiltfilt(sos, filled, padtype="even", padlen=pad)
+        if good.sum() >= 5:
+            # the spline bridges gaps; its penalty assumes the blocks' even spacing, kept by weighting
+            # the missing blocks 0 (a tiny weight: the solver needs positive weights)
+            from scipy.interpolate import make_smoothing_spline
+            h = float(nb * step_mm)
+            lam = 1.0 / (h * (2.0 * np.pi / params.cutoff_wavelength_mm) ** 4)
+            w = np.where(good, 1.0, 1e-9)
+            low[:, j] = make_smoothing_spline(xc, np.where(good, col, 0.0), w=w, lam=lam)(xc)
+        elif good.any():
+            low[:, j] = float(np.mean(col[good]))
     return HighpassTrend(xc, low, nb)
 
 
@@ -212,7 +221,6 @@ def ins_drift(track_x_mm: np.ndarray, track_z_mm: np.ndarray, t_track_s: np.ndar
     cut-off wavelength, zero at the first sample. The grid's corrected height is
     ``height + drift(x)`` (the trend removed is ``-drift``).
     """
-    from scipy import signal
     tx, tz, tt = (np.asarray(a, float) for a in (track_x_mm, track_z_mm, t_track_s))
     ti, zi = np.asarray(t_ins_s, float), np.asarray(z_ins_mm, float)
     ok = np.isfinite(ti) & np.isfinite(zi)
@@ -235,11 +243,5 @@ def ins_drift(track_x_mm: np.ndarray, track_z_mm: np.ndarray, t_track_s: np.ndar
                          "the INS drift needs a monotonic track")
     xs = np.arange(x[0], x[-1] + spacing_mm, spacing_mm)
     # mean of the INS differences per regular x bin (many INS samples per bin at walking speed)
-    d = np.interp(xs, x, diff)
-    wn = spacing_mm / (0.5 * params.cutoff_wavelength_mm)
-    if wn < 1.0 and xs.size > 3 * params.order + 1:
-        sos = signal.butter(params.order, wn, btype="low", output="sos")
-        d = signal.sosfiltfilt(sos, d, padtype="even", padlen=min(xs.size - 1, int(3 / wn)))
-    else:
-        d = np.full_like(d, float(np.mean(d)))
+    d = lowpass(xs, np.interp(xs, x, diff), params.cutoff_wavelength_mm)
     return xs, d - d[0]

@@ -334,7 +334,8 @@ def _extrapolate(block: GridBlock, clouds: Sequence[Cloud], spec: GridSpec, para
     Clouds are ranked per node by the distance to their start (x_0,0, y_0,0); the boundary of the
     closest is searched for its nearest point (a scipy KD-tree over the boundary points stands for
     the boundary search), then the next cloud's, until a cloud's nearest point is no closer than
-    the one kept (the thesis' halting rule).
+    the one kept (the thesis' halting rule; clouds with nothing within max_extrapolation_mm are
+    passed over).
     """
     from scipy.spatial import cKDTree
     empty = ~np.isfinite(block.height_mm)
@@ -361,8 +362,10 @@ def _extrapolate(block: GridBlock, clouds: Sequence[Cloud], spec: GridSpec, para
                 tree = trees[ci] = cKDTree(near[ci].boundary_xyz_mm[:, :2])
             d, idx = tree.query(q[sel], distance_upper_bound=params.max_extrapolation_mm)
             closer = d < best_d[sel]
-            # halting: this cloud's nearest point is no closer than the one kept -> stop (once one is kept)
-            active[sel[~closer & np.isfinite(best_d[sel])]] = False
+            # halting: this cloud's nearest point is no closer than the one kept -> stop. A cloud with no
+            # point within max_extrapolation_mm is passed over (not a halt): it cannot hold the nearest
+            # point, and so the result does not depend on which clouds a chunk of the grid loaded.
+            active[sel[~closer & np.isfinite(best_d[sel]) & np.isfinite(d)]] = False
             upd = sel[closer]
             best_d[upd] = d[closer]
             best_z[upd] = near[ci].boundary_xyz_mm[idx[closer], 2]

@@ -145,6 +145,48 @@ def test_detrend_poly2_keeps_the_sinusoid_amplitude_and_smooth_error(sinusoid_ru
     assert abs(amp - 60.0) <= 0.05 * 60.0, amp
 
 
+def test_register_poses_with_drift_and_the_ins_constraint(sinusoid_run, tmp_path):
+    """Poses from a register stage whose heights drift 80 mm (quadratic) over the run; the INS
+    heights (10 mm noise at 100 Hz) give the long wavelengths back: the sinusoid and its level
+    within 3 mm RMS of the truth (but for a constant), where poly2 would have removed them."""
+    from tasks import terrain_grid as tgr
+    *_, scene = sinusoid_run
+    n = len(scene.clouds_cam)
+    _write_stereo(tmp_path / "stereo", scene)
+    (tmp_path / "calibrate").mkdir()
+    (tmp_path / "calibrate" / "rig.json").write_text(json.dumps({"mount": MOUNT}))
+    reg = tmp_path / "register"
+    reg.mkdir()
+    T = scene.T_world_cam.copy()
+    drift = 80.0 * (scene.x_vehicle_mm / scene.x_vehicle_mm[-1]) ** 2
+    T[:, 2, 3] += drift
+    np.save(reg / "transforms.npy", T)
+    pd.DataFrame({"sample": np.arange(n), "frame": 2 * np.arange(n), "t_s": 0.02 + 0.1 * np.arange(n)}
+                 ).to_parquet(reg / "poses.parquet")
+    ref = tmp_path / "ingest" / "reference"
+    ref.mkdir(parents=True)
+    t_ins = np.arange(-0.5, 4.5, 0.01)
+    # the vehicle rides over the surface (truth_scene: z = surface under the origin + heave)
+    z_ins = np.interp(t_ins, 0.02 + 0.1 * np.arange(n), scene.z_vehicle_mm) / 1000.0 + 123.0
+    z_ins += np.random.default_rng(5).normal(0, 0.010, t_ins.size)
+    pd.DataFrame({"t_s": t_ins, "z_m": z_ins}).to_parquet(ref / "ins.parquet")
+    spec = {"name": "run01"}
+    ctx = _ctx(tmp_path, "subsample", {"poses": "register", "radius_mm": 5.0, "step_mm": 2.0},
+               {"stereo": tmp_path / "stereo", "register": reg, "calibrate": tmp_path / "calibrate"}, spec)
+    assert tgr.subsample(ctx)["poses"] == "register"
+    ctx2 = _ctx(tmp_path, "detrend", {"method": "ins", "cutoff_wavelength_mm": 2000.0},
+                {"subsample": ctx.out, "ingest": tmp_path / "ingest"}, spec)
+    doc = tgr.detrend(ctx2)
+    assert doc["method"] == "ins" and 60.0 < doc["drift_max_mm"] < 100.0
+    r = GridReader(ctx2.out / "grid.zarr")
+    h = r["height_mm"][:]
+    meas = np.isfinite(h) & ~r["extrapolated"][:]
+    e = (h - _truth_on(r, scene.surface))[meas]
+    raw = (GridReader(ctx.out / "grid.zarr")["height_mm"][:] - _truth_on(r, scene.surface))[meas]
+    assert float(np.std(raw)) > 15.0                     # the drift, before
+    assert float(np.std(e)) < 3.0                        # after: INS noise low-passed at 2 m, and the IDW
+
+
 def test_poses_truth_refused_without_truth(tmp_path):
     scene = truth_scene(n_samples=2)
     with pytest.raises(DicvdError, match="poses=truth needs the run's truth file"):

@@ -151,12 +151,12 @@ def subsample(ctx) -> dict:
     # pass 1: each cloud's world bounds (the grid's extent and which clouds reach each chunk)
     bounds, skipped = {}, []
     for k in range(len(samples)):
-        try:
-            c = tg.organised_cloud(xyz[k], T[k], sample=int(samples["sample"].iloc[k]))
-        except DicvdError as e:
-            skipped.append(f"sample {int(samples['sample'].iloc[k])}: {e}")
+        b = tg.cloud_bounds(xyz[k], T[k])
+        if b is None or not (b[2] > b[0] and b[3] > b[1]):
+            why = "no finite pose" if not np.all(np.isfinite(T[k])) else "no valid point"
+            skipped.append(f"sample {int(samples['sample'].iloc[k])}: {why}")
             continue
-        bounds[k] = c.bounds_mm
+        bounds[k] = b
         if ctx.progress:
             ctx.progress("bounds", k + 1, len(samples), "cloud")
     if not bounds:
@@ -183,11 +183,18 @@ def subsample(ctx) -> dict:
         hi = spec.x0_mm + (ix1 - 1) * spec.step_mm + reach
         need = [k for k, b in bounds.items() if b[2] >= lo and b[0] <= hi]
         for k in list(cache):
-            if k not in need:
+            if k not in need and cache[k] is not None:
                 del cache[k]
         for k in need:
             if k not in cache:
-                cache[k] = tg.organised_cloud(xyz[k], T[k], sample=int(samples["sample"].iloc[k]))
+                try:
+                    cache[k] = tg.organised_cloud(xyz[k], T[k], sample=int(samples["sample"].iloc[k]))
+                except DicvdError as e:      # too few points for the index model: left out, said once
+                    skipped.append(str(e))
+                    console(f"  {ctx.run} subsample: warning: left out {e}")
+                    del bounds[k]
+                    cache[k] = None
+        need = [k for k in need if cache.get(k) is not None]
         blk = tg.idw_block([cache[k] for k in need], spec, idw, ix0, ix1)
         writer.write(ix0, height_mm=blk.height_mm, count=blk.count, spread_mm=blk.spread_mm,
                      extrapolated=blk.extrapolated)

@@ -40,7 +40,7 @@ from numba import njit
 
 from dicvd.errors import DicvdError
 
-__all__ = ["IdwParams", "GridSpec", "Cloud", "GridBlock", "organised_cloud", "grid_covering", "idw_block",
+__all__ = ["IdwParams", "GridSpec", "Cloud", "GridBlock", "organised_cloud", "cloud_bounds", "grid_covering", "idw_block",
            "structured_idw", "kdtree_idw", "poses_from_trajectory", "MIN_DISTANCE_MM"]
 
 #: distances below this count as this (a point on a node would get an infinite weight): the node
@@ -138,9 +138,34 @@ class GridBlock:
 
 
 def _boundary(valid: np.ndarray) -> np.ndarray:
-    from scipy import ndimage
-    inner = ndimage.binary_erosion(valid, structure=ndimage.generate_binary_structure(2, 1), border_value=0)
+    """Valid points with an invalid or outside 4-neighbour (OpenCV's erosion: ~10x scipy's here)."""
+    import cv2
+    v8 = np.zeros((valid.shape[0] + 2, valid.shape[1] + 2), np.uint8)   # outside the image: invalid
+    v8[1:-1, 1:-1] = valid
+    inner = cv2.erode(v8, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))[1:-1, 1:-1].astype(bool)
     return valid & ~inner
+
+
+def _to_world(xyz: np.ndarray, T: np.ndarray) -> np.ndarray:
+    # per component: ~5x faster than a batched (H, W, 3) @ (3, 3) matmul
+    out = np.empty(xyz.shape, dtype=np.float64)
+    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
+    for r in range(3):
+        out[..., r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
+    return out
+
+
+def cloud_bounds(xyz_mm: np.ndarray, T_world_cloud: np.ndarray) -> tuple | None:
+    """(x_min, y_min, x_max, y_max) of the cloud's valid points in the world; None without any."""
+    T = np.asarray(T_world_cloud, dtype=np.float64)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        return None
+    w = _to_world(np.asarray(xyz_mm), T)
+    ok = np.isfinite(w[..., 0]) & np.isfinite(w[..., 1]) & np.isfinite(w[..., 2])
+    if not ok.any():
+        return None
+    x, y = w[..., 0][ok], w[..., 1][ok]
+    return float(x.min()), float(y.min()), float(x.max()), float(y.max())
 
 
 def organised_cloud(xyz_mm: np.ndarray, T_world_cloud: np.ndarray | None = None, sample: int = -1) -> Cloud:
@@ -149,27 +174,34 @@ def organised_cloud(xyz_mm: np.ndarray, T_world_cloud: np.ndarray | None = None,
 
     Raises DicvdError when fewer than 3 valid points span the rows and columns (no index model).
     """
-    xyz = np.asarray(xyz_mm, dtype=np.float64)
+    xyz = np.asarray(xyz_mm)
     if xyz.ndim != 3 or xyz.shape[2] != 3:
         raise DicvdError(f"organised_cloud: expected an (H, W, 3) array, got shape {xyz.shape}")
     if T_world_cloud is not None:
         T = np.asarray(T_world_cloud, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DicvdError(f"organised_cloud: sample {sample}: T_world_cloud must be a finite 4 x 4 matrix")
-        xyz = xyz @ T[:3, :3].T + T[:3, 3]
-    valid = np.all(np.isfinite(xyz), axis=2)
+        xyz = _to_world(xyz, T)
+    else:
+        xyz = np.array(xyz, dtype=np.float64)
+    valid = np.isfinite(xyz[..., 0]) & np.isfinite(xyz[..., 1]) & np.isfinite(xyz[..., 2])
     H, W = valid.shape
     n_valid = int(valid.sum())
-    ii, jj = np.nonzero(valid)
-    if n_valid < 3 or np.ptp(ii) == 0 or np.ptp(jj) == 0:
+    rows, cols = valid.any(axis=1), valid.any(axis=0)
+    if n_valid < 3 or rows.sum() < 2 or cols.sum() < 2:
         raise DicvdError(f"organised_cloud: sample {sample}: {n_valid} valid points, too few for the "
                          "row/column model of eqs 7.8-7.9")
     xyz[~valid] = np.nan
-    # eqs 7.8-7.9: x, y as planes in (i, j), least squares over (at most ~20k) valid points
-    take = np.arange(0, n_valid, max(1, n_valid // 20000))
-    A = np.column_stack([np.ones(take.size), ii[take], jj[take]]).astype(np.float64)
-    pts = xyz[ii[take], jj[take]]
-    coef, *_ = np.linalg.lstsq(A, pts[:, :2], rcond=None)
+    # eqs 7.8-7.9: x, y as planes in (i, j), least squares over the valid points of a sub-grid
+    # (~20k points: the plane's 6 numbers do not need more)
+    k = max(1, int(np.sqrt(n_valid / 20000)))
+    sv = valid[::k, ::k]
+    if sv.sum() < 3 or not (sv.any(axis=1).sum() >= 2 and sv.any(axis=0).sum() >= 2):
+        k, sv = 1, valid
+    ii, jj = np.nonzero(sv)
+    ii, jj = ii * k, jj * k
+    A = np.column_stack([np.ones(ii.size), ii, jj]).astype(np.float64)
+    coef, *_ = np.linalg.lstsq(A, xyz[ii, jj, :2], rcond=None)
     origin = coef[0]
     steps = coef[1:].T                      # [[x_i, x_j], [y_i, y_j]]
     det = float(np.linalg.det(steps))
@@ -178,36 +210,40 @@ def organised_cloud(xyz_mm: np.ndarray, T_world_cloud: np.ndarray | None = None,
         raise DicvdError(f"organised_cloud: sample {sample}: the cloud's rows and columns do not span the "
                          "ground plane (degenerate index steps)")
     inv = np.linalg.inv(steps)
-    gi, gj = np.mgrid[0:H, 0:W]
-    plane = origin + np.stack([gi, gj], axis=-1) @ steps.T
+    ia, ja = np.arange(H, dtype=np.float64)[:, None], np.arange(W, dtype=np.float64)[None, :]
+    lookup = np.empty((H, W, 2))
+    lookup[..., 0] = origin[0] + steps[0, 0] * ia + steps[0, 1] * ja
+    lookup[..., 1] = origin[1] + steps[1, 0] * ia + steps[1, 1] * ja
     # invalid points: the plane plus the residual (point - plane) of the nearest valid point, which
     # follows the perspective and relief the plane leaves out (a hole then costs no index error)
-    from scipy import ndimage
-    resid = np.where(valid[..., None], xyz[..., :2] - plane, 0.0)
+    resid = np.where(valid[..., None], xyz[..., :2] - lookup, 0.0)
     if n_valid < H * W:
-        _, (ni, nj) = ndimage.distance_transform_edt(~valid, return_indices=True)
+        from scipy import ndimage
+        ni, nj = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
         resid = resid[ni, nj]
-    lookup = plane + resid
+    lookup += resid
     # The window (eqs 7.12-7.13 with the offset set to R): index extent of a circle of radius R is
     # R * |row of the inverse step matrix|. Local steps (perspective, relief) differ from the fitted
-    # ones, so the largest local inverse over the cloud is used.
-    with np.errstate(invalid="ignore"):
-        dxi, dxj = np.gradient(xyz[..., 0])    # NaN next to invalid points: left out
-        dyi, dyj = np.gradient(xyz[..., 1])
-        detl = dxi * dyj - dxj * dyi
-        ri = np.hypot(dyj, dxj) / np.abs(detl)       # rows of the local inverse [[dyj, -dxj], [-dyi, dxi]]/det
-        rj = np.hypot(dyi, dxi) / np.abs(detl)
+    # ones, so the largest local inverse over the cloud is used (forward differences; NaN next to
+    # invalid points: left out).
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x, y = xyz[..., 0], xyz[..., 1]
+        dxi, dxj = x[1:, :-1] - x[:-1, :-1], x[:-1, 1:] - x[:-1, :-1]
+        dyi, dyj = y[1:, :-1] - y[:-1, :-1], y[:-1, 1:] - y[:-1, :-1]
+        detl = np.abs(dxi * dyj - dxj * dyi)
+        ri = np.hypot(dyj, dxj) / detl       # rows of the local inverse [[dyj, -dxj], [-dyi, dxi]] / det
+        rj = np.hypot(dyi, dxi) / detl
+    boundary = _boundary(valid)
     g_ri, g_rj = float(np.hypot(*inv[0])), float(np.hypot(*inv[1]))
-    ok = valid & np.isfinite(ri) & np.isfinite(rj)
+    ok = np.isfinite(ri) & np.isfinite(rj)
     # a few wild points (stereo outliers) must not blow the window up: at most 4x the fitted one
     w_ri = min(float(np.max(ri[ok])) if ok.any() else g_ri, 4 * g_ri)
     w_rj = min(float(np.max(rj[ok])) if ok.any() else g_rj, 4 * g_rj)
     w_ri, w_rj = max(w_ri, g_ri), max(w_rj, g_rj)
-    b = _boundary(valid)
-    vx, vy = xyz[valid, 0], xyz[valid, 1]
-    return Cloud(xyz, origin, steps, inv, np.ascontiguousarray(lookup), 
+    vx, vy = xyz[..., 0][valid], xyz[..., 1][valid]
+    return Cloud(xyz, origin, steps, inv, lookup,
                  (float(vx.min()), float(vy.min()), float(vx.max()), float(vy.max())),
-                 (w_ri, w_rj), xyz[b], n_valid, int(sample))
+                 (w_ri, w_rj), xyz[boundary], n_valid, int(sample))
 
 
 def grid_covering(clouds: Sequence[Cloud] | Sequence[tuple], step_mm: float) -> GridSpec:

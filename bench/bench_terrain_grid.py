@@ -1,0 +1,134 @@
+"""Sub-sampling cost: the structured IDW grid (thesis eqs 7.6-7.13) against the KD-tree IDW, same run.
+
+Clouds: full-size stereo-like organised clouds (640 x 480, the terrain scenario's 6 mm lens at
+600 mm: ~0.56 mm point spacing, ~360 x 270 mm each) from the simulator's exact geometry over the
+thesis sinusoid, with rig motion (roll, pitch, heave) and 10 % holes, one every 100 mm (about the
+thesis' 50 % overlap). Both grids at 1 mm, R = 1 mm, P = 2, over the same nodes:
+
+* structured: :func:`dicvd.terrain.grid.idw_block` (the index-structured neighbour search, with
+  the extrapolation of the nodes no point reaches), one core, numba compiled beforehand;
+* kdtree: :func:`dicvd.terrain.grid.kdtree_idw` (scipy cKDTree over all points of the clouds
+  reaching the rows, built in the timing: it is part of that method), one core.
+
+Printed: ms per metre of track for each, the ratio (target: structured >= 3x faster), and the
+largest difference between them where both are defined (the test's 1e-6 m). ``--stages`` also
+times the subsample and detrend stages (on the same clouds written as a stereo stage output,
+poses: truth) chunk by chunk, for the 10 m figure of issue 15 (frames to grid <= 60 s: add the
+stereo and register stages' own benchmarks for that).
+
+Run: .venv/bin/python bench/bench_terrain_grid.py [--metres 2] [--stages]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("NUMBA_NUM_THREADS", "1")
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+from dicvd.terrain import grid as tg  # noqa: E402
+from tests.terrain.grid_scenes import truth_scene  # noqa: E402
+
+
+def clouds_for(metres: float, spacing_mm: float = 100.0):
+    n = int(round(metres * 1000 / spacing_mm)) + 1
+    rng = np.random.default_rng(0)
+    sc = truth_scene(n_samples=n, spacing_mm=spacing_mm, width_px=640, height_px=480, pixel_size_um=5.6,
+                     roll_deg=rng.normal(0, 1, n), pitch_deg=rng.normal(0, 1, n), heave_mm=rng.normal(0, 5, n),
+                     hole_share=0.1, seed=0)
+    return sc, [tg.organised_cloud(c, T, k) for k, (c, T) in enumerate(zip(sc.clouds_cam, sc.T_world_cam))]
+
+
+def bench_methods(metres: float) -> None:
+    t0 = time.perf_counter()
+    sc, clouds = clouds_for(metres)
+    print(f"{len(clouds)} clouds of 640x480 over {metres:g} m (made in {time.perf_counter() - t0:.1f} s)")
+    p = tg.IdwParams(step_mm=1.0, power=2.0, radius_mm=1.0)
+    spec = tg.grid_covering(clouds, p.step_mm)
+    length_m = spec.nx * spec.step_mm / 1000
+    print(f"grid {spec.nx} x {spec.ny} nodes ({length_m:.2f} m x {spec.ny * spec.step_mm / 1000:.2f} m at 1 mm)")
+    tg.idw_block(clouds, tg.GridSpec(spec.x0_mm, spec.y0_mm, 1.0, 5, 5), p)   # compile (cached on disk)
+    chunk = 1000
+    ts = tk = 0.0
+    worst = 0.0
+    n_ext = n_def = 0
+    for ix0 in range(0, spec.nx, chunk):
+        ix1 = min(ix0 + chunk, spec.nx)
+        t = time.perf_counter()
+        s = tg.idw_block(clouds, spec, p, ix0, ix1)
+        ts += time.perf_counter() - t
+        t = time.perf_counter()
+        k = tg.kdtree_idw(clouds, spec, p, ix0, ix1)
+        tk += time.perf_counter() - t
+        both = np.isfinite(k.height_mm) & ~s.extrapolated
+        worst = max(worst, float(np.max(np.abs(s.height_mm[both] - k.height_mm[both]), initial=0.0)))
+        n_ext += int(s.extrapolated.sum())
+        n_def += int(both.sum())
+    print(f"structured IDW (+ extrapolation): {ts:6.2f} s = {1000 * ts / length_m:7.0f} ms/m")
+    print(f"KD-tree IDW (reference):          {tk:6.2f} s = {1000 * tk / length_m:7.0f} ms/m")
+    print(f"structured is {tk / ts:.1f}x faster (target >= 3x); largest difference where both are defined "
+          f"{worst * 1e-3:.1e} m over {n_def} nodes; {n_ext} nodes extrapolated")
+
+
+def bench_stages(metres: float) -> None:
+    import json
+    import tempfile
+
+    import pandas as pd
+    import zarr
+
+    from storage.store import Store
+    from tasks import terrain_grid as tgr
+    from tasks.stage import StageContext
+    sc, clouds = clouds_for(metres)
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        st = tmp / "stereo"
+        st.mkdir()
+        n = len(sc.clouds_cam)
+        g = zarr.open_group(str(st / "clouds.zarr"), mode="w")
+        a = g.create_array("xyz_mm", shape=(n, 480, 640, 3), chunks=(1, 480, 640, 3), dtype=np.float32)
+        for k, c in enumerate(sc.clouds_cam):
+            a[k] = c
+        pd.DataFrame({"sample": np.arange(n), "frame": np.arange(n), "t_s": 0.1 * np.arange(n),
+                      "valid_share": 0.9}).to_parquet(st / "samples.parquet")
+        (st / "rectification.json").write_text(json.dumps({"R1": np.eye(3).tolist()}))
+        pd.DataFrame({"frame": np.arange(n), "x_mm": sc.x_vehicle_mm, "y_mm": 0.0, "z_mm": sc.z_vehicle_mm,
+                      "roll_deg": 0.0, "pitch_deg": 0.0, "yaw_deg": 0.0}).to_parquet(tmp / "truth.parquet")
+        cal = tmp / "calibrate"
+        cal.mkdir()
+        (cal / "rig.json").write_text(json.dumps({"mount": {"height_mm": 600.0, "rpy_deg": [180, 0, -90]}}))
+        store = Store(tmp)
+        spec = {"name": "run01", "truth": str(tmp / "truth.parquet")}
+        refs = {k: {"path": k, "run": "run01", "fingerprint": k} for k in ("stereo", "calibrate")}
+        out = tmp / "subsample"
+        out.mkdir()
+        ctx = StageContext(store, "c", "run01", "subsample", tgr.SubsampleStageParams(poses="truth"), out, refs, spec)
+        t = time.perf_counter()
+        s = tgr.subsample(ctx)
+        t_sub = time.perf_counter() - t
+        out2 = tmp / "detrend"
+        out2.mkdir()
+        ctx2 = StageContext(store, "c", "run01", "detrend", tgr.DetrendStageParams(), out2,
+                            {"subsample": {"path": "subsample", "run": "run01", "fingerprint": "s"}}, spec)
+        t = time.perf_counter()
+        tgr.detrend(ctx2)
+        t_det = time.perf_counter() - t
+        print(f"subsample stage over {s['length_m']:.2f} m ({n} clouds): {t_sub:.1f} s "
+              f"({1000 * t_sub / s['length_m']:.0f} ms/m; grid {s['nx']} x {s['ny']}); detrend {t_det:.1f} s")
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--metres", type=float, default=2.0)
+    ap.add_argument("--stages", action="store_true")
+    a = ap.parse_args()
+    bench_methods(a.metres)
+    if a.stages:
+        bench_stages(a.metres)

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+from numba import njit
 from scipy import linalg, signal
 
 from dicvd.errors import DicvdError
@@ -55,6 +56,8 @@ __all__ = [
     "profile_along",
     "psd_peaks",
     "fill_gaps",
+    "LineMetrics",
+    "line_metrics",
 ]
 
 ISO8608_N0_CYC_M = 0.1
@@ -294,6 +297,27 @@ class GoldenCar:
 GOLDEN_CAR = GoldenCar()
 
 
+@njit(cache=True)
+def _rectified_slope(st, pr, z0, slope):  # pragma: no cover - compiled
+    """|z_s' - z_u'| after each step of z_i = ST z_(i-1) + PR s_i.
+
+    Hand-written (compiled with numba): the standard's recursion is four states over every
+    sample, and a dicvd grid profile is 1 mm -- a million steps per km, ~4 s as a numpy loop and
+    ~10 ms compiled. scipy.signal.dlsim is the same Python loop; a transfer-function filter
+    (lfilter) would need the poles, which sit within 1e-3 of 1 at 1 mm steps, as polynomial
+    coefficients -- ill-conditioned.
+    """
+    z = z0.copy()
+    out = np.empty(slope.size)
+    t = np.empty(4)
+    for i in range(slope.size):
+        for r in range(4):
+            t[r] = st[r, 0] * z[0] + st[r, 1] * z[1] + st[r, 2] * z[2] + st[r, 3] * z[3] + pr[r] * slope[i]
+        z[:] = t
+        out[i] = abs(z[0] - z[2])
+    return out
+
+
 def iri(x_m, h_m, *, segment_m: float = 100.0, start_m: float | None = None, base_m: float = 0.25,
         init_m: float = 11.0, car: GoldenCar = GOLDEN_CAR) -> pd.DataFrame:
     """International Roughness Index per segment of a longitudinal profile (ASTM E1926).
@@ -366,13 +390,7 @@ def iri(x_m, h_m, *, segment_m: float = 100.0, start_m: float | None = None, bas
     i_init = min(int(round(init_m / dx)), hs.size - 1)
     s0 = (hs[i_init] - hs[0]) / (i_init * dx)
     st, pr = car.matrices(dx)
-    z = np.array([s0, 0.0, s0, 0.0])
-    rs = np.empty(n_steps)
-    # A 4-state recursion: a loop is clearer than scipy.signal.lsim's continuous-time resampling and
-    # reproduces the standard's discretisation exactly; 1 km at 0.25 m is 4000 steps (~10 ms).
-    for i in range(n_steps):
-        z = st @ z + pr * slope[i]
-        rs[i] = abs(z[0] - z[2])
+    rs = _rectified_slope(st, pr, np.array([s0, 0.0, s0, 0.0]), np.ascontiguousarray(slope))
     per_seg = max(1, int(round(segment_m / dx)))
     rows = []
     for a in range(0, n_steps, per_seg):
@@ -380,3 +398,96 @@ def iri(x_m, h_m, *, segment_m: float = 100.0, start_m: float | None = None, bas
         rows.append({"start_m": float(x[i0] + a * dx), "end_m": float(x[i0] + b * dx),
                      "iri_m_km": float(rs[a:b].mean() * 1000.0), "complete": b - a == per_seg})
     return pd.DataFrame(rows, columns=["start_m", "end_m", "iri_m_km", "complete"])
+
+
+# ---------------------------------------------------------------------------------------------
+# One line of a grid: everything the profile stage reports
+# ---------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class LineMetrics:
+    """The metrics of one longitudinal profile.
+
+    profile : DataFrame x_m, height_mm (NaN where not measured), filled (interpolated over a
+        short hole), extrapolated (a node the grid extrapolated: left out of the metrics).
+    psd : DataFrame n_cyc_m, gd_m3 (Welch over the longest continuous piece).
+    octaves : :func:`octave_bands` of that PSD.
+    iri : DataFrame of :func:`iri` per continuous piece (``piece`` column), ``flag`` saying
+        why a row is not a full segment.
+    iso_class, gd0_m3 : ISO 8608 class and fitted Gd(n0); ``iso_note`` when it cannot be given.
+    notes : what the reader must know (holes, pieces, profile shorter than a segment).
+    """
+
+    profile: pd.DataFrame
+    psd: pd.DataFrame
+    octaves: pd.DataFrame
+    iri: pd.DataFrame
+    iso_class: str
+    gd0_m3: float
+    iso_note: str
+    notes: tuple
+
+
+def _pieces(finite: np.ndarray, min_len: int) -> list[tuple[int, int]]:
+    edges = np.diff(np.concatenate(([0], finite.view(np.int8), [0])))
+    return [(int(a), int(b)) for a, b in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1))
+            if b - a >= min_len]
+
+
+def line_metrics(x_m, height_mm, *, extrapolated=None, max_gap_mm: float = 50.0, iri_segment_m: float = 20.0,
+                 psd_segment_m: float = 5.0, min_piece_m: float = 1.0) -> LineMetrics:
+    """Profile, PSD, ISO 8608 class and IRI of one line of a terrain grid.
+
+    Heights the grid extrapolated are not measurements: they are left out (NaN); holes up to
+    ``max_gap_mm`` are bridged linearly (``filled``); the profile then falls into continuous
+    pieces, and no metric is computed across a hole: IRI per piece (the car starts afresh on
+    each, ASTM's 11 m lead-in slope), PSD over the longest piece.
+
+    Raises
+    ------
+    DicvdError
+        When no piece of at least ``min_piece_m`` (and 16 samples) is left.
+    """
+    x = np.asarray(x_m, float)
+    h = np.asarray(height_mm, float).copy()
+    ext = np.zeros(h.size, bool) if extrapolated is None else np.asarray(extrapolated, bool)
+    h[ext] = np.nan
+    dx_m = float(np.median(np.diff(x))) if x.size > 1 else 0.0
+    if not dx_m > 0:
+        raise DicvdError(f"line_metrics: the profile needs >= 2 increasing positions, got {x.size}")
+    h_f, filled = fill_gaps(h, int(np.floor(max_gap_mm / (dx_m * 1000.0) + 1e-9)))
+    profile = pd.DataFrame({"x_m": x, "height_mm": h_f, "filled": filled, "extrapolated": ext})
+    pieces = _pieces(np.isfinite(h_f), max(16, int(np.ceil(min_piece_m / dx_m))))
+    if not pieces:
+        raise DicvdError(f"line_metrics: no continuous stretch of at least {min_piece_m:g} m on this line "
+                         f"({int(np.isfinite(h_f).sum())} of {h.size} nodes measured)")
+    notes = []
+    if ext.any():
+        notes.append(f"{int(ext.sum())} extrapolated nodes left out")
+    if filled.any():
+        notes.append(f"{int(filled.sum())} nodes bridged over holes <= {max_gap_mm:g} mm")
+    used = sum(b - a for a, b in pieces)
+    if len(pieces) > 1 or used < h.size:
+        notes.append(f"{len(pieces)} continuous piece(s) over {used * dx_m:.2f} of {h.size * dx_m:.2f} m")
+    rows = []
+    for k, (a, b) in enumerate(pieces):
+        seg = iri(x[a:b], h_f[a:b] / 1000.0, segment_m=iri_segment_m)
+        seg.insert(0, "piece", k)
+        length = b - a
+        seg["flag"] = np.where(seg["complete"], "", f"shorter than {iri_segment_m:g} m")
+        if (length - 1) * dx_m < 11.0:
+            seg["flag"] = [f + ("; " if f else "") + "lead-in slope over less than 11 m" for f in seg["flag"]]
+        rows.append(seg)
+    iri_df = pd.concat(rows, ignore_index=True)
+    a, b = max(pieces, key=lambda p: p[1] - p[0])
+    n, g = displacement_psd(h_f[a:b], dx_m * 1000.0, segment_m=psd_segment_m)
+    psd = pd.DataFrame({"n_cyc_m": n, "gd_m3": g})
+    octaves = octave_bands(n, g, 0.5, min(20.0, 0.5 / dx_m))
+    try:
+        cls, gd0 = iso8608_class(n, g)
+        iso_note = ""
+        if n[0] > 0.1:
+            iso_note = (f"Gd(n0) extrapolated from {n[0]:.2g}-2.83 cycles/m with w = 2: the stretch "
+                        f"({(b - a) * dx_m:.1f} m, Welch {psd_segment_m:g} m) does not reach n0 = 0.1 cycles/m")
+    except DicvdError as e:
+        cls, gd0, iso_note = "", float("nan"), str(e)
+    return LineMetrics(profile, psd, octaves, iri_df, cls, gd0, iso_note, tuple(notes))

@@ -448,6 +448,29 @@ def show_cmd(obj, campaign, run, stage_name, rows, with_manifest):
         click.echo(json.dumps(m, indent=2))
 
 
+@main.command("export")
+@click.argument("campaign")
+@click.argument("run")
+@click.argument("stage_name", metavar="STAGE", type=click.Choice(["profile"]))
+@click.option("--crg", "crg_file", type=click.Path(dir_okay=False), default=None,
+              help="OpenCRG file of the detrended terrain grid (for vehicle-simulation tools).")
+@click.option("--ply", "ply_file", type=click.Path(dir_okay=False), default=None,
+              help="PLY point cloud of the grid's measured nodes (mm).")
+@click.option("--parquet", "parquet_file", type=click.Path(dir_okay=False), default=None,
+              help="Parquet table of the longitudinal profiles.")
+@click.option("--step-mm", "step_mm", type=float, default=None,
+              help="Average the grid to this step (a whole multiple of its own) for --crg / --ply.")
+@click.pass_obj
+def export_cmd(obj, campaign, run, stage_name, crg_file, ply_file, parquet_file, step_mm):
+    """Export a stage's results to files other tools read: profile -> --crg, --ply, --parquet."""
+    from tasks import register_all
+    from tasks.terrain_profile import export_profile
+    register_all()
+    for line in export_profile(_store(obj), campaign, run, crg=crg_file, ply=ply_file, parquet=parquet_file,
+                               step_mm=step_mm):
+        click.echo(line)
+
+
 @main.command("demo")
 @click.option("--data", "data_dir", type=click.Path(), default="./dicvd-demo",
               show_default=True, help="Where the simulated campaign's recordings are written.")

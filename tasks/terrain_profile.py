@@ -16,6 +16,7 @@ says which and why.
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -200,3 +201,120 @@ def _profile_sections(ctx) -> list:
     return [Section("Terrain: road metrics (profiles, PSD and ISO 8608 class, IRI)", items=items,
                     tables=[iri, octaves[["line", "y_mm", "n_lo_cyc_m", "n_hi_cyc_m", "points", "power_mm2"]]],
                     figures=figs)]
+
+
+# ---------------------------------------------------------------------------------------------
+# dicvd export CAMPAIGN RUN profile --crg / --ply / --parquet
+# ---------------------------------------------------------------------------------------------
+def _checked_stage_dir(store, campaign: str, run: str, name: str, what: str):
+    from storage.store import recompute_command
+
+    m = store.manifest(campaign, run, name)
+    if m["status"] != "complete":
+        raise DicvdError(f"{campaign}/{run}: stage {name!r} did not complete; {what} needs it: "
+                         f"dicvd run {campaign} {run} --stage {name}")
+    chk = store.check_stage(campaign, run, name, manifest=m)
+    if not chk.ok:
+        raise DicvdError(f"{campaign}/{run}: stage {name!r} is damaged in the store ({chk.describe()}); "
+                         f"recompute it: {recompute_command(campaign, run, name)}")
+    return store.stage_dir(campaign, run, name)
+
+
+def _block_mean(h, ext, factor: int, keep_extrapolated: bool):
+    """The grid averaged over factor x factor blocks, read chunk by chunk (NaN-aware)."""
+    nx, ny = h.shape
+    nbx, nby = nx // factor, ny // factor
+    out = np.empty((nbx, nby), np.float32)
+    rows = max(factor, (int(h.chunks[0]) // factor) * factor if h.chunks else 1000)
+    for a in range(0, nbx * factor, rows):
+        b = min(a + rows, nbx * factor)
+        blk = np.asarray(h[a:b, :nby * factor], np.float32)
+        if ext is not None and not keep_extrapolated:
+            blk = np.where(np.asarray(ext[a:b, :nby * factor], bool), np.nan, blk)
+        blk = blk.reshape((b - a) // factor, factor, nby, factor)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)   # all-NaN blocks stay NaN
+            out[a // factor:b // factor] = np.nanmean(blk, axis=(1, 3))
+    return out
+
+
+def export_profile(store, campaign: str, run: str, *, crg=None, ply=None, parquet=None, step_mm: float | None = None,
+                   limit_bytes: int | None = None) -> list[str]:
+    """Write the run's terrain as OpenCRG (``crg``), PLY (``ply``) and its profiles as Parquet.
+
+    The CRG and PLY are the detrended grid the profile stage read (detrend's ``grid.zarr``), at its
+    step or averaged to ``step_mm`` (a whole multiple of it). The CRG carries every node (a vehicle
+    simulation needs a full surface: extrapolated nodes included, counted in its comment); the PLY
+    only measured nodes. Files are written beside the target and renamed into place when complete.
+    Returns the lines to print.
+    """
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from dicvd.params import BUFFER_LIMIT_BYTES
+    from dicvd.terrain import crg as crgio
+    from storage.tables import read_table
+
+    prof_dir = _checked_stage_dir(store, campaign, run, "profile", "export")
+    targets = [(k, Path(v)) for k, v in (("crg", crg), ("ply", ply), ("parquet", parquet)) if v]
+    if not targets:
+        raise DicvdError("dicvd export ... profile: give --crg FILE, --ply FILE and/or --parquet FILE")
+    for _, t in targets:
+        if not t.parent.is_dir():
+            raise DicvdError(f"export: folder {t.parent} does not exist")
+    out = []
+
+    def atomic(target: Path, write):
+        fd, tmp = tempfile.mkstemp(prefix=f".{target.name}.", suffix=target.suffix, dir=target.parent)
+        os.close(fd)
+        try:
+            res = write(tmp)
+            os.replace(tmp, target)
+            return res
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+
+    if any(k in ("crg", "ply") for k, _ in targets):
+        det_dir = _checked_stage_dir(store, campaign, run, "detrend", "export")
+        _, h, ext, x0, y0, step = open_grid(det_dir / "grid.zarr")
+        factor = 1 if step_mm is None else int(round(step_mm / step))
+        if step_mm is not None and (factor < 1 or abs(factor * step - step_mm) > 1e-6 * step):
+            raise DicvdError(f"export --step-mm {step_mm:g}: must be a whole multiple of the grid's {step:g} mm")
+        nx, ny = h.shape[0] // factor, h.shape[1] // factor
+        need = nx * ny * 8 * 2
+        limit = BUFFER_LIMIT_BYTES if limit_bytes is None else limit_bytes
+        if need > limit:
+            least = step * int(np.ceil(np.sqrt(need / limit)))
+            raise DicvdError(f"export: the grid ({h.shape[0]} x {h.shape[1]} nodes at {step:g} mm) needs "
+                             f"{need / 2**30:.1f} GiB in memory as one surface; give --step-mm {least:g} or more")
+        step_out = step * factor
+        for kind, target in targets:
+            if kind == "crg":
+                grid = _block_mean(h, ext, factor, keep_extrapolated=True) if factor > 1 else np.asarray(h[:], np.float32)
+                n_ext = int(np.asarray(ext[:], bool).sum()) if ext is not None else 0
+                comment = [f"dicvd terrain: {campaign} / {run}, detrended grid (stage detrend), step {step_out:g} mm",
+                           "u = x along the track, v = y to the left (m), z up (m)",
+                           f"{n_ext} of {h.shape[0] * h.shape[1]} nodes extrapolated by the grid stage"]
+                info = atomic(target, lambda tmp: crgio.write_grid_crg(tmp, grid, x0_mm=x0, y0_mm=y0, step_mm=step_out,
+                                                                       comment="\n".join(comment)))
+                out.append(f"wrote {target}: OpenCRG KRBI, {info['nu']} x {info['nv']} nodes at {step_out:g} mm, "
+                           f"u {info['u0_m']:.3f} .. {info['u0_m'] + (info['nu'] - 1) * step_out / 1000:.3f} m"
+                           + (f", {info['filled']} holes filled across" if info["filled"] else ""))
+            elif kind == "ply":
+                if factor > 1:
+                    grid, keep = _block_mean(h, ext, factor, keep_extrapolated=False), None
+                else:
+                    grid = np.asarray(h[:], np.float32)
+                    keep = None if ext is None else ~np.asarray(ext[:], bool)
+                n = atomic(target, lambda tmp: crgio.write_ply(tmp, grid, x0_mm=x0, y0_mm=y0, step_mm=step_out,
+                                                               keep=keep))
+                out.append(f"wrote {target}: {n} measured nodes (x, y, z in mm, grid frame), height-coloured")
+    for kind, target in targets:
+        if kind == "parquet":
+            prof = read_table(prof_dir / "profiles.parquet")
+            atomic(target, lambda tmp: crgio.write_profiles_parquet(tmp, prof))
+            out.append(f"wrote {target}: {prof['line'].nunique()} profile(s), {len(prof)} rows "
+                       "(line, y_mm, x_m, height_mm, filled, extrapolated)")
+    return out

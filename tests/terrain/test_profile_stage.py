@@ -127,3 +127,62 @@ def test_profile_params_are_checked():
     with pytest.raises(ParamError, match="ProfileParams.iri_segment_m"):
         ProfileParams(iri_segment_m=0)
     assert ProfileParams(lines_y_mm=[10, 20]).lines_y_mm == (10.0, 20.0)
+
+
+def _publish(store, stage_name, write, inputs=None):
+    """A stage published through the store's atomic write, as the stage machinery does."""
+    m = {"stage": stage_name, "version": "t", "fingerprint": f"{stage_name}-fp", "params": {},
+         "inputs": inputs or {}}
+    with store.write_stage("c", "r", stage_name, m) as out:
+        return write(out)
+
+
+def test_export_crg_ply_parquet(tmp_path):
+    """`dicvd export c r profile`: the CRG reads back through the ASAM C API with z = the grid's
+    detrended heights within 1e-6 m; PLY holds the measured nodes; Parquet the stage's profiles.
+    A damaged detrend stage is refused, and no file is left behind."""
+    import open3d as o3d
+    import pycrg
+
+    from tests.helpers import run_cli
+
+    road = hf.iso8608_road("C", seed=1, n_components=200)
+    step = 5.0
+    h = road.raster(1000.0, -60.0, step, 801, 25).T
+    ext = np.zeros(h.shape, bool)
+    ext[:, :2] = True
+    store = Store(tmp_path / "store")
+    _publish(store, "detrend", lambda out: write_grid(out / "grid.zarr", h, 1000.0, -60.0, step, ext))
+    rel = str(store.stage_dir("c", "r", "detrend").relative_to(store.root))
+
+    def run_stage(out):
+        ctx = StageContext(store, "c", "r", "profile", ProfileParams(lines_y_mm=[0.0]), out,
+                           {"detrend": {"path": rel, "run": "r", "stage": "detrend", "fingerprint": "x"}}, {})
+        return profile(ctx)
+    _publish(store, "profile", run_stage)
+
+    res = run_cli("export", "c", "r", "profile", "--crg", tmp_path / "road.crg", "--ply", tmp_path / "road.ply",
+                  "--parquet", tmp_path / "prof.parquet", store=store.root)
+    assert res.exit_code == 0, res.output
+    assert "OpenCRG KRBI, 801 x 25 nodes at 5 mm" in res.output
+    with pycrg.DataSet.open(str(tmp_path / "road.crg")) as ds:
+        cp = ds.create_contact_point()
+        uu, vv = np.meshgrid((1000.0 + step * np.arange(801)) / 1000, (-60.0 + step * np.arange(25)) / 1000,
+                             indexing="ij")
+        z = np.asarray(cp.uv_to_z_many(uu.ravel(), vv.ravel())).reshape(uu.shape)
+    np.testing.assert_allclose(z, h / 1000.0, atol=1e-6)
+    assert len(o3d.io.read_point_cloud(str(tmp_path / "road.ply")).points) == 801 * 23
+    np.testing.assert_allclose(read_table(tmp_path / "prof.parquet")["height_mm"], h[:, 12], atol=1e-4)
+    # averaged to 10 mm: the block means
+    res = run_cli("export", "c", "r", "profile", "--crg", tmp_path / "road10.crg", "--step-mm", "10",
+                  store=store.root)
+    assert res.exit_code == 0 and "400 x 12 nodes at 10 mm" in res.output, res.output
+    res = run_cli("export", "c", "r", "profile", "--crg", tmp_path / "x.crg", "--step-mm", "7", store=store.root)
+    assert res.exit_code == 2 and "whole multiple" in res.output
+    # damage the grid: refused, nothing written
+    victim = next(p for p in (store.stage_dir("c", "r", "detrend") / "grid.zarr").rglob("*") if p.is_file()
+                  and p.stat().st_size > 100)
+    victim.write_bytes(b"x" * victim.stat().st_size)
+    res = run_cli("export", "c", "r", "profile", "--crg", tmp_path / "bad.crg", store=store.root)
+    assert res.exit_code == 2 and "detrend" in res.output and "damaged" in res.output, res.output
+    assert not (tmp_path / "bad.crg").exists() and not list(tmp_path.glob(".bad.crg*"))

@@ -448,29 +448,6 @@ def show_cmd(obj, campaign, run, stage_name, rows, with_manifest):
         click.echo(json.dumps(m, indent=2))
 
 
-@main.command("export")
-@click.argument("campaign")
-@click.argument("run")
-@click.argument("stage_name", metavar="STAGE", type=click.Choice(["profile"]))
-@click.option("--crg", "crg_file", type=click.Path(dir_okay=False), default=None,
-              help="OpenCRG file of the detrended terrain grid (for vehicle-simulation tools).")
-@click.option("--ply", "ply_file", type=click.Path(dir_okay=False), default=None,
-              help="PLY point cloud of the grid's measured nodes (mm).")
-@click.option("--parquet", "parquet_file", type=click.Path(dir_okay=False), default=None,
-              help="Parquet table of the longitudinal profiles.")
-@click.option("--step-mm", "step_mm", type=float, default=None,
-              help="Average the grid to this step (a whole multiple of its own) for --crg / --ply.")
-@click.pass_obj
-def export_cmd(obj, campaign, run, stage_name, crg_file, ply_file, parquet_file, step_mm):
-    """Export a stage's results to files other tools read: profile -> --crg, --ply, --parquet."""
-    from tasks import register_all
-    from tasks.terrain_profile import export_profile
-    register_all()
-    for line in export_profile(_store(obj), campaign, run, crg=crg_file, ply=ply_file, parquet=parquet_file,
-                               step_mm=step_mm):
-        click.echo(line)
-
-
 @main.command("demo")
 @click.option("--data", "data_dir", type=click.Path(), default="./dicvd-demo",
               show_default=True, help="Where the simulated campaign's recordings are written.")
@@ -731,16 +708,37 @@ def _live_spec(store, campaign, run, cameras, fps) -> dict:
 @main.command("export")
 @click.argument("campaign")
 @click.argument("run")
-@click.argument("stage_name", metavar="STAGE", type=click.Choice(["stereo"]))
-@click.option("--sample", "sample", type=int, required=True, help="Sample index (samples.parquet's 'sample').")
-@click.option("--ply", "ply_path", type=click.Path(dir_okay=False), required=True, help="PLY file to write.")
+@click.argument("stage_name", metavar="STAGE", type=click.Choice(["stereo", "profile"]))
+@click.option("--sample", "sample", type=int, default=None,
+              help="stereo: sample index (samples.parquet's 'sample').")
+@click.option("--ply", "ply_path", type=click.Path(dir_okay=False), default=None,
+              help="PLY file to write (stereo: the sample's cloud; profile: the grid's measured nodes, mm).")
+@click.option("--crg", "crg_file", type=click.Path(dir_okay=False), default=None,
+              help="profile: OpenCRG file of the detrended terrain grid (for vehicle-simulation tools).")
+@click.option("--parquet", "parquet_file", type=click.Path(dir_okay=False), default=None,
+              help="profile: Parquet table of the longitudinal profiles.")
+@click.option("--step-mm", "step_mm", type=float, default=None,
+              help="profile: average the grid to this step (a whole multiple of its own) for --crg / --ply.")
 @click.pass_obj
-def export_cmd(obj, campaign, run, stage_name, sample, ply_path):
-    """Write one stored sample's point cloud (valid points, grey as colour, mm) as a PLY file."""
-    from tasks.terrain_stereo import export_ply
-    r = export_ply(_store(obj), campaign, run, sample, ply_path)
-    click.echo(f"{campaign}/{run} stereo sample {sample} (frame {r['frame']}, t = {r['t_s']:.4f} s): "
-               f"{r['points']} points -> {r['path']}")
+def export_cmd(obj, campaign, run, stage_name, sample, ply_path, crg_file, parquet_file, step_mm):
+    """Export a stage's results to files other tools read: stereo --sample N --ply FILE (one sample's
+    point cloud, valid points, grey as colour, mm); profile --crg / --ply / --parquet FILE."""
+    if stage_name == "stereo":
+        if sample is None or ply_path is None or crg_file or parquet_file or step_mm is not None:
+            raise DicvdError("dicvd export ... stereo: give --sample N and --ply FILE (and nothing else)")
+        from tasks.terrain_stereo import export_ply
+        r = export_ply(_store(obj), campaign, run, sample, ply_path)
+        click.echo(f"{campaign}/{run} stereo sample {sample} (frame {r['frame']}, t = {r['t_s']:.4f} s): "
+                   f"{r['points']} points -> {r['path']}")
+        return
+    if sample is not None:
+        raise DicvdError("dicvd export ... profile: --sample is for the stereo stage")
+    from tasks import register_all
+    from tasks.terrain_profile import export_profile
+    register_all()
+    for line in export_profile(_store(obj), campaign, run, crg=crg_file, ply=ply_path, parquet=parquet_file,
+                               step_mm=step_mm):
+        click.echo(line)
 
 
 @main.command("rig")

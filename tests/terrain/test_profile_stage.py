@@ -179,6 +179,8 @@ def test_export_crg_ply_parquet(tmp_path):
     assert res.exit_code == 0 and "400 x 12 nodes at 10 mm" in res.output, res.output
     res = run_cli("export", "c", "r", "profile", "--crg", tmp_path / "x.crg", "--step-mm", "7", store=store.root)
     assert res.exit_code == 2 and "whole multiple" in res.output
+    res = run_cli("export", "c", "r", "profile", "--sample", "2", "--crg", tmp_path / "x.crg", store=store.root)
+    assert res.exit_code == 2 and "--sample is for the stereo stage" in res.output
     # damage the grid: refused, nothing written
     victim = next(p for p in (store.stage_dir("c", "r", "detrend") / "grid.zarr").rglob("*") if p.is_file()
                   and p.stat().st_size > 100)

@@ -240,3 +240,24 @@ def export_ply(store, campaign: str, run: str, sample: int, path) -> dict:
     n = write_ply(path, g["xyz_mm"][sample], g["grey"][sample], g["valid"][sample])
     row = samples.iloc[sample]
     return {"points": n, "frame": int(row["frame"]), "t_s": float(row["t_s"]), "path": str(path)}
+
+
+def stereo_sections(store, campaign: str, run: str) -> list:
+    """The stereo stage's part of a run's report (for the terrain branch's report builder, which
+    the register stage registers): the clouds' summary, the valid share per sample and the first,
+    middle and last samples' images and depth maps."""
+    import zarr
+    from dicvd.report import Section
+    from dicvd.terrain.stereo import sample_figure
+    from storage.tables import read_table
+    d = store.stage_dir(campaign, run, "stereo")
+    summary = json.loads((d / "summary.json").read_text())
+    samples = read_table(d / "samples.parquet")
+    g = zarr.open_group(str(d / "clouds.zarr"), mode="r")
+    picks = sorted({0, len(samples) // 2, len(samples) - 1})
+    figs = [sample_figure(g["grey"][i], g["xyz_mm"][i], g["valid"][i],
+                          f"sample {i} (frame {int(samples['frame'].iloc[i])}, t = {samples['t_s'].iloc[i]:.3f} s)")
+            for i in picks]
+    items = {k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in summary.items()}
+    return [Section("Terrain: stereo point clouds", text="one organised cloud per sample (stages/stereo/clouds.zarr)",
+                    items=items, tables=[samples.describe().T.reset_index()], figures=figs)]

@@ -99,7 +99,7 @@ class SgbmParams:
     block_size_px: int = 5
     p1: int = 0
     p2: int = 0
-    mode: str = "hh"
+    mode: str = "sgbm"
     pre_filter_cap: int = 63
     lr_max_diff_px: float = 1.0
     uniqueness_ratio: int = 10
@@ -213,10 +213,9 @@ def disparity_px(left: np.ndarray, right: np.ndarray, p: SgbmParams = SgbmParams
     """
     _check_pair(left, right)
     if p.lr_max_diff_px < 0:    # without the check nothing would reject the padding's matches
-        return _to_px(_matcher(p, filters=True).compute(left, right), p)
-    d = _padded_px(left, right, p)
-    if p.lr_max_diff_px >= 0:
-        d = _left_right_check(d, _right_view_px(left, right, p), p.lr_max_diff_px)
+        d = _to_px(_matcher(p, filters=True).compute(left, right), p)
+    else:
+        d = _left_right_check(_padded_px(left, right, p), _right_view_px(left, right, p), p.lr_max_diff_px)
     if p.subpixel_window_px:
         d = refine_subpixel(left, right, d, p.subpixel_window_px, p.subpixel_iters, p.subpixel_max_px)
     return d
@@ -388,3 +387,26 @@ def write_ply(path, xyz_mm: np.ndarray, grey: np.ndarray, valid: np.ndarray) -> 
     if not o3d.io.write_point_cloud(str(path), pcd, write_ascii=False):
         raise DicvdError(f"{path}: Open3D could not write the PLY file (check the folder and the name's .ply)")
     return int(pts.shape[0])
+
+
+def sample_figure(grey: np.ndarray, xyz_mm: np.ndarray, valid: np.ndarray, title: str = ""):
+    """One sample at a glance: the rectified left image and its depth map (Z, mm; blank where
+    invalid), side by side (a matplotlib Figure)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    z = np.where(valid, xyz_mm[..., 2], np.nan)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.4))
+    a.imshow(grey, cmap="gray", vmin=0, vmax=255)
+    a.set_title("rectified left")
+    if np.isfinite(z).any():
+        lo, hi = np.nanpercentile(z, [1, 99])
+        im = b.imshow(z, cmap="viridis", vmin=lo, vmax=hi)
+        fig.colorbar(im, ax=b, label="Z (mm)")
+    b.set_title(f"depth, {np.mean(valid):.0%} valid")
+    for ax in (a, b):
+        ax.set_xticks([])
+        ax.set_yticks([])
+    if title:
+        fig.suptitle(title)
+    return fig

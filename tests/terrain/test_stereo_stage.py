@@ -134,3 +134,15 @@ def test_mono_calibration_is_refused(prefect, terrain_run, tmp_path):
     r = run_cli("campaign", "run", path, store=tmp_path / "store")
     assert r.exit_code == 2
     assert "stereo" in r.output and "needs a stereo calibration" in r.output
+
+
+def test_report_sections(processed):
+    from dicvd.report import html_report
+    from tasks.terrain_stereo import stereo_sections
+    store, st, camp = processed
+    sections = stereo_sections(st, camp, "run01")
+    assert [s.heading for s in sections] == ["Terrain: stereo point clouds"]
+    n = sections[0].items["samples"]     # 4, or 2 after the stride test
+    assert n >= 2 and len(sections[0].figures) == min(3, n)
+    html = html_report("t", sections)
+    assert html.count("<img") == min(3, n) and "valid_share" in html

@@ -175,13 +175,15 @@ def _yaml(text: str, what: str):
 
 def validate_spec(raw, base: Path, source: str = "campaign spec") -> dict:
     c = _Checker(Path(base), source)
-    top = c.mapping("", raw, {"campaign", "rig", "runs", "defaults", "store", "description"},
+    top = c.mapping("", raw, {"campaign", "rig", "runs", "defaults", "store", "description", "execution"},
                     required=("campaign", "runs"))
     spec = {"campaign": c.name("campaign", top["campaign"], "campaign"),
             "description": c.text("description", top.get("description")), "base": str(base),
             "store": top.get("store")}
     if spec["store"] is not None and (not isinstance(spec["store"], str) or not spec["store"]):
         c.fail("store", f"expected the store's path (or fsspec URL), got {spec['store']!r}")
+    if "execution" in top:
+        spec["execution"] = execution(top["execution"], "execution", c.fail)
     spec["rig"] = _rig(c, top.get("rig", {}))
     spec["defaults"] = _stage_params(c, "defaults", top.get("defaults", {}))
     runs = top["runs"]
@@ -193,6 +195,51 @@ def validate_spec(raw, base: Path, source: str = "campaign spec") -> dict:
     if dup:
         c.fail("runs", f"run names must be unique; repeated: {sorted(dup)}")
     return spec
+
+
+#: keys of the spec's ``execution:`` section (and of ``dicvd campaign run --workers/--dask``)
+EXECUTION_KEYS = ("workers", "threads_per_worker", "dask")
+MAX_WORKERS = 256
+_DASK_ADDRESS = re.compile(r"^(tcp|tls)://[A-Za-z0-9._\-]+:\d{1,5}$|^(tcp|tls)://\[[0-9A-Fa-f:]+\]:\d{1,5}$")
+
+
+def execution(value, key: str = "execution", fail=None) -> dict:
+    """The ``execution:`` section: where a campaign's runs are processed.
+
+    ``workers: N`` -- a local Dask cluster of N worker processes (0: in this process, one run
+    after the other, the default); ``threads_per_worker`` (default 1: one run at a time per
+    worker); ``dask: tcp://HOST:PORT`` -- an existing Dask scheduler (then ``workers`` is not
+    given: the cluster has its own). Returns {workers, threads_per_worker, dask} with defaults.
+    """
+    def bad(k, msg):
+        if fail is not None:
+            fail(k, msg)
+        raise DicvdError(f"{k}: {msg}")
+
+    if not isinstance(value, dict):
+        bad(key, f"expected a mapping with keys {list(EXECUTION_KEYS)}, got {value!r}")
+    for k in value:
+        if k not in EXECUTION_KEYS:
+            hint = _closest(k, EXECUTION_KEYS)
+            bad(f"{key}.{k}", f"unknown key{f'; did you mean {hint!r}' if hint else ''}; "
+                              f"valid keys here: {list(EXECUTION_KEYS)}")
+    out = {"workers": 0, "threads_per_worker": 1, "dask": None}
+    for k, lo in (("workers", 0), ("threads_per_worker", 1)):
+        if k in value:
+            v = value[k]
+            if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= MAX_WORKERS:
+                bad(f"{key}.{k}", f"expected an integer from {lo} to {MAX_WORKERS}, got {v!r}")
+            out[k] = v
+    if value.get("dask") is not None:
+        addr = value["dask"]
+        if not isinstance(addr, str) or not _DASK_ADDRESS.match(addr) or not 0 < int(addr.rsplit(":", 1)[1]) < 65536:
+            bad(f"{key}.dask", f"expected a Dask scheduler address tcp://HOST:PORT (e.g. tcp://127.0.0.1:8786), "
+                               f"got {addr!r}")
+        if value.get("workers"):
+            bad(f"{key}.workers", "give either workers (a local cluster) or dask (an existing scheduler, "
+                                  "whose workers are its own), not both")
+        out["dask"] = addr
+    return out
 
 
 def _rig(c: _Checker, rig) -> dict:

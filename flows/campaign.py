@@ -5,17 +5,32 @@
     calibrate ── once per campaign (a failure here stops the campaign: every run needs it)
         │
     run_flow(run) for each run ── a run that fails does not stop the others
-        │
+        │                         in this process one after the other, or on Dask workers at once
     spec.json ── stored with the campaign once its inputs were accepted (store_accepted_spec)
+
+Execution (the spec's ``execution:`` section, ``dicvd campaign run --workers N / --dask ADDRESS``):
+without workers the runs go through this process one after the other. With them, each run is one
+Prefect task (:func:`run_on_worker`) submitted through prefect-dask's ``DaskTaskRunner`` to a local
+cluster of N worker processes, or to an existing scheduler; the task calls the run flow, so the run
+is still a flow run of its own (a child of the campaign's) with its stage tasks, all executed in the
+worker's process. Whole runs are distributed, not stages or frames: a Prefect task on Dask costs
+0.2-0.4 s (bench/bench_campaign_dask.py), a stage's Prefect task in-process 5-12 ms. Workers need
+the store's path and the package, nothing else: stage inputs and outputs are in the store, the
+task's arguments are the spec and small references. The calibration is computed here before any
+run is submitted, so no two workers ever write one stage (each run's stages are its own; the
+store's stage locks back that up).
 """
 from __future__ import annotations
 
-from prefect import flow
+import os
+import uuid
+
+from prefect import flow, task
 
 from dicvd.errors import DicvdError
 from flows.run import rig_runner, run_flow
 from storage.store import Store
-from tasks.prefect_env import spec_flow_run_name
+from tasks.prefect_env import note_task_run, spec_flow_run_name
 
 #: stages that read the run's recorded inputs: a failure there means the spec's inputs were refused
 INPUT_STAGES = ("acquire", "ingest")
@@ -41,32 +56,187 @@ def _failure(run: str, exc: BaseException) -> dict:
     return {"run": run, "stage": getattr(exc, "dicvd_stage", None), "message": msg}
 
 
+def _failed_states(exc: BaseException, failure: dict) -> dict:
+    return dict(getattr(exc, "dicvd_states", None) or {}) or {failure["stage"] or "run": "Failed"}
+
+
+def resolve_execution(spec: dict, execution: dict | None = None) -> dict:
+    """Where the runs go: the spec's ``execution:`` section, overridden by ``execution``
+    ({workers} or {dask}: the command line's --workers / --dask); validated like the spec."""
+    from dicvd.spec import execution as check
+    base = dict((spec.get("execution") or {}))
+    given = {k: v for k, v in (execution or {}).items() if v is not None}
+    if "dask" in given:
+        base.pop("workers", None)
+    if given.get("workers") is not None:
+        base.pop("dask", None)
+    return check({**base, **given}, "execution")
+
+
+def distributed(ex: dict) -> bool:
+    return bool(ex.get("dask") or ex.get("workers"))
+
+
 @flow(name="dicvd-campaign", log_prints=False, flow_run_name="{spec[campaign]}")
 def campaign_flow(store_root: str, spec: dict, sets: dict | None = None,
-                  force: list[str] | None = None, runs: list[str] | None = None) -> dict:
+                  force: list[str] | None = None, runs: list[str] | None = None,
+                  execution: dict | None = None) -> dict:
     """Process the runs of a validated campaign spec; returns {run: {stage: state}}.
 
     Every run is attempted; when some fail, :class:`CampaignFailed` is raised at the end with
     the states of all runs and the failed ones (run, stage, message), so the flow run ends
     ``Failed``, never ``Completed`` over a run that was not processed. A failed calibration
-    raises at once: every run needs it.
+    raises at once: every run needs it. ``execution`` overrides the spec's ``execution:``
+    (``{"workers": N}`` or ``{"dask": "tcp://HOST:PORT"}``; see :func:`resolve_execution`):
+    the runs then go to Dask workers, at once, with the same results, caching and failures.
     """
+    ex = resolve_execution(spec, execution)
     rerun: set[str] = set()
     rig = rig_runner(Store(store_root), spec, sets, force, None, rerun)
     calibration = rig("calibrate")
     out = {"_rig": dict(rig.states)}
-    names = runs or [r["name"] for r in spec["runs"]]
+    names = list(dict.fromkeys(runs or [r["name"] for r in spec["runs"]]))   # each run once
     failures = []
-    for name in names:
-        try:
-            out[name] = run_flow(store_root, spec, name, sets=sets, force=force,
-                                 calibration=calibration, rerun=sorted(rerun))
-        except Exception as exc:   # noqa: BLE001 - the other runs go on; every failure is listed at the end
-            failures.append(_failure(name, exc))
-            out[name] = dict(getattr(exc, "dicvd_states", None) or {}) or {failures[-1]["stage"] or "run": "Failed"}
+    if distributed(ex):
+        for name, (states, failure) in _runs_on_dask(ex, store_root, spec, names, sets, force,
+                                                     calibration, sorted(rerun)).items():
+            out[name] = states
+            if failure is not None:
+                failures.append(failure)
+    else:
+        for name in names:
+            try:
+                out[name] = run_flow(store_root, spec, name, sets=sets, force=force,
+                                     calibration=calibration, rerun=sorted(rerun))
+            except Exception as exc:   # noqa: BLE001 - the other runs go on; every failure is listed at the end
+                failures.append(_failure(name, exc))
+                out[name] = _failed_states(exc, failures[-1])
     if failures:
         raise CampaignFailed(spec["campaign"], out, failures, len(names))
     return out
+
+
+# --- runs on Dask workers ------------------------------------------------------------------------
+
+class RunFailed(DicvdError):
+    """A run processed on a Dask worker failed: ``failure`` {run, stage, message} and its
+    ``states``. Picklable whatever the original exception was (it crosses to the client)."""
+
+    def __init__(self, failure: dict, states: dict):
+        super().__init__(failure["message"])
+        self.failure, self.states = failure, states
+
+    def __reduce__(self):
+        return (RunFailed, (self.failure, self.states))
+
+
+@task(name="dicvd-run-on-worker", task_run_name="{run}", persist_result=False, retries=0)
+def run_on_worker(store_root: str, spec: dict, run: str, sets: dict | None, force: list[str] | None,
+                  calibration: dict, rerun: list[str], console_topic: str, progress: bool) -> dict:
+    """One run on a Dask worker: the run flow, its console lines sent to the campaign's client.
+
+    Returns {"states", "task_runs"} (the stage task runs, so the command's local Prefect server is
+    stopped only once it has recorded them); a failed run raises :class:`RunFailed`.
+    """
+    from tasks import prefect_env
+    from tasks.stage import worker_console
+    _quiet_worker_console()
+    before = set(prefect_env._task_runs)
+    try:
+        with worker_console(console_topic, progress):
+            try:
+                states = run_flow(store_root, spec, run, sets=sets, force=force,
+                                  calibration=calibration, rerun=rerun)
+            except Exception as exc:   # noqa: BLE001 - reported to the campaign, which lists it
+                failure = _failure(run, exc)
+                raise RunFailed(failure, _failed_states(exc, failure)) from None
+        return {"states": states,
+                "task_runs": {k: v for k, v in prefect_env._task_runs.items() if k not in before}}
+    finally:
+        prefect_env._drain_clients()   # this worker's events reach the server before the run is done
+
+
+def _quiet_worker_console() -> None:
+    """Dask's and Prefect's console on a worker as on the command: warnings only, user errors
+    once (the campaign lists them), not as tracebacks of every worker."""
+    import logging
+    for name in ("distributed", "distributed.worker", "distributed.nanny", "distributed.core"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+    from flows.cli import _quiet_prefect_console
+    _quiet_prefect_console()
+
+
+def dask_task_runner(ex: dict):
+    """prefect-dask's task runner for ``ex``: the scheduler at ``dask``, or a local cluster of
+    ``workers`` processes on 127.0.0.1 with ``threads_per_worker`` threads each."""
+    from prefect_dask import DaskTaskRunner
+    if ex.get("dask"):
+        return DaskTaskRunner(address=ex["dask"])
+    return DaskTaskRunner(cluster_kwargs={
+        "n_workers": ex["workers"], "threads_per_worker": ex["threads_per_worker"], "processes": True,
+        "host": "127.0.0.1", "dashboard_address": None})
+
+
+def _runs_on_dask(ex: dict, store_root: str, spec: dict, names: list[str], sets, force, calibration,
+                  rerun: list[str]) -> dict:
+    """Submit every run to Dask at once; {run: (states, failure or None)} once all have ended."""
+    import logging
+    from tasks import prefect_env
+    from tasks.stage import console, progress_enabled
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")   # local workers inherit it
+    logging.getLogger("distributed").setLevel(logging.WARNING)
+    topic = f"dicvd-console-{uuid.uuid4().hex[:12]}"   # this campaign's lines only
+    where = ex["dask"] or f"a local Dask cluster of {ex['workers']} worker(s)"
+    runner = dask_task_runner(ex)
+    results: dict = {}
+    with runner:
+        try:
+            client = runner.client
+        except Exception as exc:   # noqa: BLE001 - OSError, TimeoutError, ValueError from distributed
+            raise DicvdError(f"execution: could not reach {where}: {type(exc).__name__}: {exc}; "
+                             f"start the scheduler (dask scheduler --host HOST) or check the address") from None
+        client.subscribe_topic(topic, lambda event: console(str(event[1])))
+        console(f"campaign {spec['campaign']}: {len(names)} run(s) on {where}")
+        futures = {name: runner.submit(run_on_worker, parameters=dict(
+            store_root=store_root, spec=spec, run=name, sets=sets, force=force, calibration=calibration,
+            rerun=rerun, console_topic=topic, progress=progress_enabled())) for name in names}
+        for name, fut in futures.items():
+            try:
+                res = fut.result()
+            except RunFailed as exc:
+                results[name] = (exc.states, exc.failure)
+            except Exception as exc:   # noqa: BLE001 - the worker died, the scheduler went away...
+                failure = _lost_run(Store(store_root), spec["campaign"], name, exc)
+                results[name] = ({failure["stage"]: "Failed"}, failure)
+            else:
+                # the worker's stage task runs: the command's local server waits until it recorded them
+                prefect_env._task_runs.update({k: tuple(v) for k, v in res.get("task_runs", {}).items()})
+                results[name] = (res["states"], None)
+            final = getattr(fut, "_final_state", None)
+            if final is not None:
+                note_task_run(final)
+    return results
+
+
+def _lost_run(store: Store, campaign: str, run: str, exc: BaseException) -> dict:
+    """A run whose worker died (or whose scheduler went away): what was being written is left
+    unpublished, as by a killed process; the next run of it removes that and goes on."""
+    import distributed
+    try:
+        stages = sorted({d["stage"] for d in store.sweep_debris(campaign, run, remove=False)})
+    except OSError:
+        stages = []
+    if isinstance(exc, distributed.KilledWorker):
+        why = "the Dask worker processing it died"
+    elif isinstance(exc, (ImportError, AttributeError)):
+        why = "a Dask worker could not load the dicvd code (install the package on every worker)"
+    else:
+        why = "it was lost on Dask"
+    left = (f"{', '.join(stages)} left unpublished, the previous version kept" if stages
+            else "nothing was left half-written")
+    return {"run": run, "stage": stages[0] if stages else "worker", "lost": True,
+            "message": f"{why} ({type(exc).__name__}: {str(exc)[:300]}); {left}; "
+                       f"`dicvd campaign run SPEC.yaml --run {run}` resumes it"}
 
 
 def store_accepted_spec(store: Store, spec: dict, failures: list[dict] = ()) -> bool:
@@ -79,7 +249,8 @@ def store_accepted_spec(store: Store, spec: dict, failures: list[dict] = ()) -> 
     reruns them. Nothing is written when that leaves the stored spec as it is, or when no run
     was accepted and none is stored. Returns whether spec.json was written.
     """
-    refused = {f["run"] for f in failures if f.get("stage") in INPUT_STAGES or f.get("stage") is None}
+    refused = {f["run"] for f in failures if (f.get("stage") in INPUT_STAGES or f.get("stage") is None)
+               and not f.get("lost")}   # a run lost with its Dask worker: its inputs were not refused
     try:
         old = store.load_spec(spec["campaign"])
     except DicvdError:

@@ -209,11 +209,24 @@ def _echo_calibration_warnings(store, campaign: str) -> None:
 @click.option("--set", "sets", multiple=True, metavar="STAGE.PARAM=VALUE",
               help="Override a stage parameter for every run (VALUE is YAML), e.g. ingest.chunk_frames=32 "
                    "or 'estimate.pose={threshold_px: 0.8}'.")
+@click.option("--workers", type=int, default=None, metavar="N",
+              help="Process the runs at once on a local Dask cluster of N worker processes (0: one after "
+                   "the other in this process; default: the spec's execution.workers, else 0).")
+@click.option("--dask", "dask_address", default=None, metavar="tcp://HOST:PORT",
+              help="Process the runs on an existing Dask scheduler's workers (they need the store's path "
+                   "and dicvd installed).")
 @click.pass_obj
-def campaign_run(obj, spec_path, runs, force, sets):
+def campaign_run(obj, spec_path, runs, force, sets, workers=None, dask_address=None):
     """Validate SPEC.yaml, then process its rig and runs."""
     from dicvd.spec import load_spec
     spec = load_spec(spec_path)       # refuses a bad spec before any work
+    if workers is not None and dask_address is not None:
+        raise DicvdError("--workers and --dask: give one (a local cluster of N workers, or an existing scheduler)")
+    from flows.campaign import resolve_execution
+    try:   # the spec's execution section was checked with the spec: only the options can be wrong
+        execution = resolve_execution(spec, {"workers": workers, "dask": dask_address})
+    except DicvdError as e:
+        raise DicvdError(str(e).replace("execution.workers", "--workers").replace("execution.dask", "--dask")) from None
     store = _store(obj, spec)
     from tasks import register_all
     register_all()
@@ -233,7 +246,7 @@ def campaign_run(obj, spec_path, runs, force, sets):
     try:
         states = campaign_flow(str(store.root), spec, sets=parsed,
                                force=sorted(REGISTRY) if "all" in force else list(force),
-                               runs=list(runs) or None)
+                               runs=list(runs) or None, execution=execution)
     except CampaignFailed as exc:
         store_accepted_spec(store, spec, exc.failures)
         _print_states(exc.states)

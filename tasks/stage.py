@@ -21,6 +21,7 @@ dataclass and its upstream stages. :class:`StageRunner` runs stages of one run a
 """
 from __future__ import annotations
 
+import contextvars
 import dataclasses
 import importlib.metadata
 import json
@@ -28,6 +29,7 @@ import os
 import platform
 import sys
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -148,8 +150,40 @@ def damaged_input_message(campaign: str, run: str, stage_name: str, chk, needed_
 
 
 def console(msg: str) -> None:
-    """A line the user must see (damage, debris): on stderr, whatever the progress setting."""
-    print(msg, file=sys.stderr, flush=True)
+    """A line the user must see (damage, debris): on stderr, whatever the progress setting; on a
+    Dask worker, sent to the campaign's client, which prints it (:func:`worker_console`)."""
+    sink = _SINK.get()
+    if sink is not None:
+        sink[0](msg)
+    else:
+        print(msg, file=sys.stderr, flush=True)
+
+
+# On a Dask worker the console is the campaign's client: many runs at once, each on its own process
+# (perhaps its own machine), so lines are sent whole to the client, which prints them as they come,
+# and progress bars (which redraw one terminal line) become a line now and then.
+_SINK: contextvars.ContextVar = contextvars.ContextVar("dicvd_console_sink", default=None)
+PROGRESS_LINE_EVERY_S = 10.0
+
+
+@contextmanager
+def worker_console(topic: str, progress: bool):
+    """Inside a Dask task: console lines (and, with ``progress``, status and progress lines) go to
+    the clients subscribed to ``topic`` (the campaign's) as Dask events."""
+    import distributed
+    worker = distributed.get_worker()
+
+    def send(msg: str) -> None:
+        try:
+            worker.log_event(topic, msg)
+        except Exception:   # noqa: BLE001 - the worker is closing: its own stderr still shows it
+            print(msg, file=sys.stderr, flush=True)
+
+    token = _SINK.set((send, progress))
+    try:
+        yield
+    finally:
+        _SINK.reset(token)
 
 
 def _mb(n: int) -> str:
@@ -157,6 +191,9 @@ def _mb(n: int) -> str:
 
 
 def progress_enabled() -> bool:
+    sink = _SINK.get()
+    if sink is not None:      # on a Dask worker: as the campaign's client decided
+        return sink[1]
     env = os.environ.get("DICVD_PROGRESS")
     return env == "1" or (env is None and sys.stderr.isatty())
 
@@ -172,9 +209,19 @@ class ProgressBars:
         self.prefix = prefix
         self.bars: dict = {}
         self.enabled = progress_enabled()
+        sink = _SINK.get()    # taken here: stages call progress from their own worker threads too
+        self.lines = sink[0] if sink is not None else None
+        self._said: dict = {}
 
     def __call__(self, label: str, done: int, total: int | None = None, unit: str = "frame") -> None:
         if not self.enabled:
+            return
+        if self.lines is not None:   # runs in parallel: a whole line now and then, no redrawn bar
+            now = time.monotonic()
+            if now - self._said.setdefault(label, now) >= PROGRESS_LINE_EVERY_S:
+                self._said[label] = now
+                of = f"/{total}" if total else ""
+                self.lines(f"  {self.prefix} {label}".rstrip() + f": {done}{of} {unit}s")
             return
         from tqdm import tqdm
         bar = self.bars.get(label)
@@ -490,7 +537,12 @@ class StageRunner:
         note_task_run(state)   # the local Prefect server is stopped only once it has recorded it
         if progress_enabled():
             took = "" if state.name == "Cached" else f" in {time.perf_counter() - t0:.1f} s"
-            print(f"  {self.run:<14} {name:<11} {state.name}{took}", file=sys.stderr, flush=True)
+            line = f"  {self.run:<14} {name:<11} {state.name}{took}"
+            sink = _SINK.get()
+            if sink is not None:
+                sink[0](line)
+            else:
+                print(line, file=sys.stderr, flush=True)
         try:
             ref = state.result()  # re-raises a failed stage's exception (DicvdError with its message)
         except Exception as exc:

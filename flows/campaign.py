@@ -156,14 +156,28 @@ def run_on_worker(store_root: str, spec: dict, run: str, sets: dict | None, forc
         prefect_env._drain_clients()   # this worker's events reach the server before the run is done
 
 
+class _QuietRunFailures:
+    """Logging filter on a worker: a failed run is listed by the campaign (run, stage, reason), not
+    also logged by every worker as a failed task; the events still being sent when a run ends
+    are not news either."""
+
+    def filter(self, record) -> bool:
+        msg = str(record.getMessage())
+        return "RunFailed" not in msg and not msg.startswith("Still processing items")
+
+
 def _quiet_worker_console() -> None:
     """Dask's and Prefect's console on a worker as on the command: warnings only, user errors
     once (the campaign lists them), not as tracebacks of every worker."""
     import logging
-    for name in ("distributed", "distributed.worker", "distributed.nanny", "distributed.core"):
-        logging.getLogger(name).setLevel(logging.WARNING)
+    from prefect.logging.handlers import PrefectConsoleHandler
+    logging.getLogger("distributed").setLevel(logging.WARNING)
     from flows.cli import _quiet_prefect_console
     _quiet_prefect_console()
+    for logger in [logging.getLogger()] + [logging.getLogger(n) for n in logging.root.manager.loggerDict]:
+        for h in getattr(logger, "handlers", []):
+            if isinstance(h, PrefectConsoleHandler) and not any(isinstance(f, _QuietRunFailures) for f in h.filters):
+                h.addFilter(_QuietRunFailures())
 
 
 def dask_task_runner(ex: dict):
@@ -189,6 +203,9 @@ def _runs_on_dask(ex: dict, store_root: str, spec: dict, names: list[str], sets,
     where = ex["dask"] or f"a local Dask cluster of {ex['workers']} worker(s)"
     runner = dask_task_runner(ex)
     results: dict = {}
+    # a local worker still ending its Python 4 s after the campaign is done is killed by its nanny:
+    # the runs are complete and their events sent (run_on_worker drains them), so that is no news
+    logging.getLogger("distributed.nanny").setLevel(logging.ERROR)
     with runner:
         try:
             client = runner.client

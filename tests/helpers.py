@@ -16,9 +16,10 @@ def run_cli(*args, store=None, env=None, input=None):
 
 
 def write_sideslip_campaign(out_dir, n_runs: int, overrides: dict | None = None, seed: int = 0,
-                            campaign: str = "multi") -> Path:
+                            campaign: str = "multi", methods: list | None = None) -> Path:
     """A campaign of ``n_runs`` simulated side-slip runs (``sideslip_flat``, seeds ``seed``..) on the
-    first run's rig file; returns its campaign.yaml. Paths are relative to ``out_dir``."""
+    first run's rig file; returns its campaign.yaml. Paths are relative to ``out_dir``.
+    ``methods``: the side-slip methods of every run (default: the scenario's)."""
     import yaml
     from dicvd.sim.demo import _rebase
     from dicvd.sim.scenarios import write_scenario
@@ -31,6 +32,8 @@ def write_sideslip_campaign(out_dir, n_runs: int, overrides: dict | None = None,
         rig = rig or _rebase(spec["rig"], name)
         run = _rebase(spec["runs"][0], name)
         run["name"] = name
+        if methods:
+            run["measurements"]["sideslip"]["methods"] = list(methods)
         runs.append(run)
     path = out_dir / "campaign.yaml"
     path.write_text(yaml.safe_dump({"campaign": campaign, "rig": rig, "runs": runs}, sort_keys=False))

@@ -14,6 +14,10 @@ rig:
     height_mm: 300.0               # optical centre above the ground
     rpy_deg: [180.0, 0.0, -90.0]   # roll, pitch, yaw (x-y-z extrinsic); this one: looking down, top of the image forward, image x to the right
   # stereo_baseline_mm: 120.0      # stereo rig: checked against the calibration (2 %)
+# execution:                       # where the runs are processed (dicvd campaign run --workers / --dask override it)
+#   workers: 2                     # a local Dask cluster of 2 worker processes, runs at once (0: one after the other, the default)
+#   threads_per_worker: 1          # runs at once on each worker (default 1)
+#   # dask: tcp://10.0.0.5:8786    # OR an existing Dask scheduler (its workers need the store's path and dicvd)
 defaults:                          # stage parameters for every run (dicvd run --set overrides them)
   ingest: {compressor: lz4}
 runs:

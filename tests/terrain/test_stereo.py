@@ -7,6 +7,8 @@
 """
 from __future__ import annotations
 
+import dataclasses
+
 import cv2
 import numpy as np
 import pytest
@@ -38,20 +40,37 @@ def aloe():
     return left, right, gt
 
 
+def fraction_shares(d: np.ndarray) -> tuple[float, float]:
+    """Shares of disparities whose fractional part is within [-1/16, 1/16) of a whole and of a
+    half pixel: 1/8 each for values spread evenly over the sub-pixel range (SGBM's 1/16 px steps
+    included); values locked to whole pixels crowd the first."""
+    f = (d[np.isfinite(d)] + 1 / 16) % 1.0
+    return float(np.mean(f < 1 / 8)), float(np.mean((f >= 0.5) & (f < 5 / 8)))
+
+
 def test_aloe_against_plain_sgbm(aloe):
     left, right, gt = aloe
     # ground truth 43..211 px: search 32..223
     p = st.SgbmParams(min_disparity_px=32, num_disparities_px=192)
-    plain = aloe_figures(st.plain_sgbm_px(left, right, p), gt)
-    ours = aloe_figures(st.disparity_px(left, right, p), gt)
-    print(f"\nAloe plain SGBM: {plain}\nAloe dicvd:      {ours}")
+    plain_d = st.plain_sgbm_px(left, right, p)
+    unrefined = st.disparity_px(left, right, dataclasses.replace(p, subpixel_window_px=0))
+    ours_d = st.refine_subpixel(left, right, unrefined, p.subpixel_window_px, p.subpixel_iters, p.subpixel_max_px)
+    plain, ours = aloe_figures(plain_d, gt), aloe_figures(ours_d, gt)
+    print(f"\nAloe plain SGBM: {plain}\nAloe dicvd:      {ours}\nAloe dicvd without the refinement: "
+          f"{aloe_figures(unrefined, gt)}\nshares near a whole / a half pixel (1/8 each if spread evenly): "
+          f"SGBM {fraction_shares(unrefined)}, refined {fraction_shares(ours_d)}")
     # the acceptance: no more wrong pixels (> 2 px) than plain SGBM, at no real loss of density
     assert ours["above_2px"] <= plain["above_2px"]
-    assert ours["above_2px"] <= 0.5 * plain["above_2px"]      # measured 1.5 % against 6.6 %
+    assert ours["above_2px"] <= 0.5 * plain["above_2px"]      # measured 1.5 % against 6.0 %
     assert ours["density"] >= 0.95 * plain["density"]
     # the ground truth is in whole pixels, so exact sub-pixel values are 0.25 px off it in the
-    # median; plain SGBM's values lean towards whole pixels and get closer to it (0.25)
+    # median; SGBM's values lean towards whole pixels and get closer to it (0.25 and 0.19 px) ...
     assert ours["median_px"] <= 0.4
+    # ... which shows on real images too (measured 0.28 / 0.054; refined 0.14 / 0.11)
+    whole, half = fraction_shares(unrefined)
+    assert whole > 2 / 8 and half < 0.6 / 8
+    whole, half = fraction_shares(ours_d)
+    assert 0.8 / 8 < half and whole < 1.25 / 8
 
 
 def render(variant):

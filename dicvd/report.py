@@ -19,13 +19,29 @@ from dataclasses import dataclass, field
 import pandas as pd
 
 
+@dataclass(frozen=True)
+class Link:
+    """A hyperlink as an item value or a table cell (a relative ``href`` resolves beside the page)."""
+
+    text: str
+    href: str
+
+    def __str__(self) -> str:     # wherever links are not rendered (a CSV, a Prefect table): the text
+        return self.text
+
+    def html(self) -> str:
+        return f"<a href='{_html.escape(self.href, quote=True)}'>{_html.escape(self.text)}</a>"
+
+
 @dataclass
 class Section:
     heading: str
     text: str = ""
     items: dict = field(default_factory=dict)          # key -> value, shown as a two-column table
-    tables: list = field(default_factory=list)         # pandas DataFrames
+    tables: list = field(default_factory=list)         # pandas DataFrames (cells may be Links)
     figures: list = field(default_factory=list)        # matplotlib Figures (closed after rendering)
+    links: list = field(default_factory=list)          # Links, shown as one line under the text
+    code: str = ""                                     # preformatted text (a spec, a log)
 
 
 def figure_png(fig) -> bytes:
@@ -38,30 +54,69 @@ def figure_png(fig) -> bytes:
 
 
 def _fmt(v) -> str:
+    if isinstance(v, Link):
+        return v.html()
     if isinstance(v, float):
         return f"{v:.6g}"
     return _html.escape(str(v))
 
 
-def html_report(title: str, sections: list[Section], subtitle: str = "") -> str:
-    """Build one self-contained HTML page."""
+def _label(v):
+    """An index or column label as HTML (tuples of a MultiIndex element-wise)."""
+    return tuple(_label(x) for x in v) if isinstance(v, tuple) else _fmt(v)
+
+
+def _table_html(df) -> str:
+    df = pd.DataFrame(df)
+    if not any(isinstance(v, Link) for v in [*df.to_numpy(dtype=object).ravel(), *df.index]):
+        return df.to_html(float_format=lambda x: f"{x:.6g}", border=0)
+    # links are HTML: every other cell and label is escaped here, and pandas told not to; words
+    # (more than a few) get a span a page's style can align to the left
+    cells = df.astype(object).map(lambda v: f"<span class='t'>{_fmt(v)}</span>"
+                                  if isinstance(v, str) and " " in v.strip() else _fmt(v))
+    cells.index = cells.index.map(_label)
+    cells.columns = cells.columns.map(_label)
+    return cells.to_html(escape=False, border=0)
+
+
+def _anchor(i: int, heading: str) -> str:
+    """The id of a section's heading: stable for a page's sections, valid in a URL fragment."""
+    import re
+    return f"s{i}-" + re.sub(r"[^a-z0-9]+", "-", heading.lower()).strip("-")
+
+
+def html_report(title: str, sections: list[Section], subtitle: str = "", toc: bool = False, css: str = "") -> str:
+    """Build one self-contained HTML page (``toc``: a list of the sections, linked to their headings;
+    ``css``: further style rules)."""
     out = [f"<!doctype html><html><head><meta charset='utf-8'><title>{_html.escape(title)}</title>",
            "<style>body{font-family:sans-serif;max-width:1100px;margin:2em auto;color:#222}"
            "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;"
            "font-size:90%;text-align:right}th{background:#eee}td.k{text-align:left}"
-           "img{max-width:100%}</style></head><body>",
+           "img{max-width:100%}"
+           # (only pages with preformatted text carry its rule: the run pages stay as they were)
+           + ("pre{background:#f6f6f6;padding:.5em;overflow:auto;font-size:85%}" if any(s.code for s in sections)
+              else "") + css + "</style></head><body>",
            f"<h1>{_html.escape(title)}</h1>"]
     if subtitle:
         out.append(f"<p>{_html.escape(subtitle)}</p>")
-    for s in sections:
-        out.append(f"<h2>{_html.escape(s.heading)}</h2>")
+    if toc:
+        out.append("<nav><ul>" + "".join(f"<li><a href='#{_anchor(i, s.heading)}'>{_html.escape(s.heading)}</a></li>"
+                                         for i, s in enumerate(sections)) + "</ul></nav>")
+    for i, s in enumerate(sections):
+        out.append(f"<h2 id='{_anchor(i, s.heading)}'>{_html.escape(s.heading)}</h2>" if toc
+                   else f"<h2>{_html.escape(s.heading)}</h2>")
         if s.text:
             out.append(f"<p>{_html.escape(s.text)}</p>")
+        if s.links:
+            out.append("<p>" + " · ".join(link.html() for link in s.links) + "</p>")
         if s.items:
             out.append("<table>" + "".join(f"<tr><td class='k'>{_html.escape(str(k))}</td><td>{_fmt(v)}</td></tr>"
                                            for k, v in s.items.items()) + "</table>")
         for df in s.tables:
-            out.append(pd.DataFrame(df).to_html(float_format=lambda x: f"{x:.6g}", border=0))
+            out.append(_table_html(df))
+        if s.code:   # folded: a campaign's spec runs to hundreds of lines
+            out.append(f"<details><summary>{s.code.count(chr(10)) + 1} lines</summary>"
+                       f"<pre>{_html.escape(s.code)}</pre></details>")
         for fig in s.figures:
             png = fig if isinstance(fig, bytes) else figure_png(fig)
             out.append(f"<img src='data:image/png;base64,{base64.b64encode(png).decode()}'>")
@@ -70,6 +125,10 @@ def html_report(title: str, sections: list[Section], subtitle: str = "") -> str:
 
 
 def _md_cell(v) -> str:
+    if isinstance(v, Link):
+        return f"[{_md_cell(v.text)}]({v.href})"
+    if isinstance(v, tuple):   # a MultiIndex column: ('planar', 'RMS') -> planar RMS
+        return " ".join(_md_cell(x) for x in v)
     if isinstance(v, float):
         v = f"{v:.6g}"
     # a cell is one line; '|' would end it
@@ -101,6 +160,8 @@ def markdown_report(title: str, sections: list[Section], links: dict | None = No
         out += ["", f"## {s.heading}"]
         if s.text:
             out += ["", s.text]
+        if s.links:
+            out += ["", " · ".join(_md_cell(link) for link in s.links)]
         if s.items:
             out += [""] + _md_table(["key", "value"], [[k, v] for k, v in s.items.items()])
         for df in s.tables:
@@ -111,6 +172,8 @@ def markdown_report(title: str, sections: list[Section], links: dict | None = No
             out += [""] + _md_table(list(df.columns), df.head(max_rows).values.tolist())
             if len(df) > max_rows:
                 out += ["", f"({len(df) - max_rows} more rows in the HTML report)"]
+        if s.code:
+            out += ["", "```", s.code.rstrip("\n"), "```"]
         if s.figures:
             out += ["", f"({len(s.figures)} figure(s) in the HTML report)"]
     return "\n".join(out) + "\n"

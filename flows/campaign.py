@@ -6,6 +6,9 @@
         │
     run_flow(run) for each run ── a run that fails does not stop the others
         │                         in this process one after the other, or on Dask workers at once
+        │
+    campaign_report ── campaigns/<campaign>/report.html: every run's state, table 5.1 across runs, trends
+        │
     spec.json ── stored with the campaign once its inputs were accepted (store_accepted_spec)
 
 Execution (the spec's ``execution:`` section, ``dicvd campaign run --workers N / --dask ADDRESS``):
@@ -30,6 +33,7 @@ from prefect import flow, task
 from dicvd.errors import DicvdError
 from flows.run import rig_runner, run_flow
 from storage.store import Store
+from tasks.campaign_report import write_campaign_page
 from tasks.prefect_env import note_task_run, spec_flow_run_name
 
 #: stages that read the run's recorded inputs: a failure there means the spec's inputs were refused
@@ -111,6 +115,8 @@ def campaign_flow(store_root: str, spec: dict, sets: dict | None = None,
             except Exception as exc:   # noqa: BLE001 - the other runs go on; every failure is listed at the end
                 failures.append(_failure(name, exc))
                 out[name] = _failed_states(exc, failures[-1])
+    # the campaign page, failed runs with their reasons included (tasks/campaign_report.py)
+    write_campaign_page(store_root, spec["campaign"], spec, out, failures)
     if failures:
         raise CampaignFailed(spec["campaign"], out, failures, len(names))
     return out
@@ -254,6 +260,12 @@ def _lost_run(store: Store, campaign: str, run: str, exc: BaseException) -> dict
     return {"run": run, "stage": stages[0] if stages else "worker", "lost": True,
             "message": f"{why} ({type(exc).__name__}: {str(exc)[:300]}); {left}; "
                        f"`dicvd campaign run SPEC.yaml --run {run}` resumes it"}
+
+
+@flow(name="dicvd-campaign-report", log_prints=False, flow_run_name="{campaign}/report")
+def campaign_report_flow(store_root: str, campaign: str) -> dict:
+    """`dicvd report CAMPAIGN`: the campaign page and artifacts from what the store holds now."""
+    return write_campaign_page(store_root, campaign)
 
 
 def store_accepted_spec(store: Store, spec: dict, failures: list[dict] = ()) -> bool:

@@ -181,6 +181,8 @@ def run_cmd(obj, campaign, run, stage_name, force, sets):
     _print_states({run: states})
     _echo_calibration_warnings(store, campaign)
     click.echo(f"done in {time.perf_counter() - t0:.1f} s; artifacts in {store.run_dir(campaign, run)}")
+    if store.campaign_page(campaign).exists():
+        click.echo(f"the campaign page shows the runs as of its last writing; refresh it: dicvd report {campaign}")
 
 
 @main.group("campaign", cls=_Group)
@@ -253,13 +255,35 @@ def campaign_run(obj, spec_path, runs, force, sets, workers=None, dask_address=N
         _echo_calibration_warnings(store, spec["campaign"])
         click.echo(f"campaign {spec['campaign']}: {len(exc.failures)} failed run(s) after "
                    f"{time.perf_counter() - t0:.1f} s; artifacts in {store.campaign_dir(spec['campaign'])}")
+        click.echo(f"campaign page: {store.campaign_page(spec['campaign'])}")
         raise
     store_accepted_spec(store, spec)
     _print_states(states)
     _echo_calibration_warnings(store, spec["campaign"])
     click.echo(f"campaign {spec['campaign']} done in {time.perf_counter() - t0:.1f} s; "
                f"artifacts in {store.campaign_dir(spec['campaign'])}")
+    click.echo(f"campaign page: {store.campaign_page(spec['campaign'])}")
     click.echo(f"browse: dicvd --store {store.root} ls {spec['campaign']}")
+
+
+@main.command("report")
+@click.argument("campaign")
+@click.pass_obj
+def report_cmd(obj, campaign):
+    """Write CAMPAIGN's page (campaigns/CAMPAIGN/report.html in the store) from what the store holds:
+    every run's state, table 5.1 across runs, trends, links to the run pages; and its Prefect artifacts."""
+    from storage.store import check_name
+    check_name("campaign", campaign)
+    store = _store(obj)
+    store.load_spec(campaign)          # an unknown campaign is refused naming the ones there are
+    from tasks import register_all
+    register_all()
+    from flows.campaign import campaign_report_flow
+    _announce_prefect()
+    out = campaign_report_flow(str(store.root), campaign)
+    for run, state in out["states"].items():
+        click.echo(f"  {run:<14} {state}")
+    click.echo(f"campaign page: {out['page']}\nopen it in a browser: {Path(out['page']).as_uri()}")
 
 
 @main.command("ls")

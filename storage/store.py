@@ -359,6 +359,17 @@ class Store:
         _atomic_write_text(d / "spec.json", json.dumps(spec, indent=2))
         return d / "spec.json"
 
+    def campaign_page(self, campaign: str) -> Path:
+        """The campaign's HTML page (links inside it are relative to the campaign's folder)."""
+        return self.campaign_dir(campaign) / "report.html"
+
+    def write_campaign_page(self, campaign: str, html: str) -> Path:
+        """Replace the campaign page atomically: a reader sees the old page or the new one."""
+        path = self.campaign_page(campaign)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _atomic_write_text(path, html)
+        return path
+
     def load_spec(self, campaign: str) -> dict:
         path = self.campaign_dir(campaign) / "spec.json"
         if not path.exists():

@@ -135,3 +135,6 @@ def _prefect_artifact(ctx, sections) -> None:
     md = markdown_report(f"{ctx.campaign} / {ctx.run}", sections, links={f"HTML report: {html}": html.as_uri()})
     key = re.sub(r"[^a-z0-9-]", "-", f"dicvd-{ctx.campaign}-{ctx.run}-report".lower())
     create_markdown_artifact(markdown=md, key=key, description="dicvd run report")
+    from prefect.artifacts import create_link_artifact   # the page itself, one click from the Prefect UI
+    create_link_artifact(link=html.as_uri(), link_text=f"report {ctx.campaign} / {ctx.run}",
+                         key=key.removesuffix("-report") + "-page", description="the run's HTML page")

@@ -147,7 +147,8 @@ def test_cached_campaign_runs_print_no_server_tracebacks(sideslip_spec):
     assert not list((store / ".prefect").glob("server-*.log")), "a server log with errors was kept"
     # and the server recorded every one of those task runs before it was stopped
     assert _task_runs_in_state(store, "Cached") == 3 * n_tasks
-    assert _task_runs_in_state(store, "Completed") == n_tasks
+    # and the campaign page, written by each command (tasks/campaign_report.py: never cached)
+    assert _task_runs_in_state(store, "Completed") == n_tasks + 4
 
 
 # --- what a user sees of a side-slip run: flow run names, the report artifact, progress --------------

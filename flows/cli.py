@@ -24,9 +24,20 @@ def _store(ctx_obj, spec: dict | None = None):
     root = ctx_obj.get("store") or os.environ.get("DICVD_STORE")
     if not root and spec and spec.get("store"):
         root = str(Path(spec["base"]) / spec["store"])
-    store = Store(root or "./dicvd-store")
+    root = Path(root or "./dicvd-store")
+    existed = root.exists()
+    store = Store(root)
+    store.created_here = not existed   # a refusal before any work removes it again (_forget_new_store)
     configure_prefect(store.root)
     return store
+
+
+def _forget_new_store(store) -> None:
+    """Remove a store this command created when it refuses before any work: a refused command
+    leaves the disk as it was (only Prefect's home can be in it by then)."""
+    import shutil
+    if getattr(store, "created_here", False) and {p.name for p in store.root.iterdir()} <= {".prefect"}:
+        shutil.rmtree(store.root, ignore_errors=True)
 
 
 class _QuietUserErrors:
@@ -233,13 +244,17 @@ def campaign_run(obj, spec_path, runs, force, sets, workers=None, dask_address=N
     from tasks import register_all
     register_all()
     from tasks.stage import REGISTRY
-    for r in runs:
-        if r not in [x["name"] for x in spec["runs"]]:
-            raise DicvdError(f"--run {r!r}: not in {spec_path}; runs: {[x['name'] for x in spec['runs']]}")
-    for f in force:
-        if f != "all" and f not in REGISTRY:
-            raise DicvdError(f"--force {f!r}: no such stage; stages are {sorted(REGISTRY)}")
-    parsed = _sets(spec, sets)
+    try:
+        for r in runs:
+            if r not in [x["name"] for x in spec["runs"]]:
+                raise DicvdError(f"--run {r!r}: not in {spec_path}; runs: {[x['name'] for x in spec['runs']]}")
+        for f in force:
+            if f != "all" and f not in REGISTRY:
+                raise DicvdError(f"--force {f!r}: no such stage; stages are {sorted(REGISTRY)}")
+        parsed = _sets(spec, sets)
+    except DicvdError:
+        _forget_new_store(store)
+        raise
     from flows.campaign import CampaignFailed, campaign_flow, store_accepted_spec
     _announce_prefect()
     t0 = time.perf_counter()

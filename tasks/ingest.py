@@ -155,8 +155,6 @@ def ingest(ctx) -> dict:
         if not sync.trustworthy:
             from dicvd.errors import DicvdError
             raise DicvdError(_refuse(ctx.run, daq.file, sync, None if live else infos))
-        for w in sync.warnings:   # said on the console, not only in sync.json
-            print(f"  {ctx.run:<14} ingest      WARNING: {w}", file=sys.stderr, flush=True)
         t_daq = {cam: sync.t_daq_s for cam in n_by_cam}
     # 2. write
     if live:
@@ -193,4 +191,6 @@ def ingest(ctx) -> dict:
             "camera_clock_offset_s": sync_info and sync_info["camera_clock_offset_s"],
             "camera_clock_drift_ppm": sync_info and sync_info["camera_clock_drift_ppm"],
             "sync_warnings": sync_info["warnings"] if sync_info else [],
+            # said on the console by the runner on every run, Cached or not, not only in sync.json
+            "console_warnings": sync_info["warnings"] if sync_info else [],
             **({"recording": recording} if live and recording.get("status") == "partial" else {})}

@@ -555,5 +555,5 @@ class StageRunner:
         # what a stage found the user must know (e.g. planar over rough ground): said on every
         # run of the flow, Cached or not, since the numbers it qualifies are read every time
         for w in (ref.get("summary") or {}).get("console_warnings", []):
-            console(f"  {self.run} {name}: warning: {w}")
+            console(f"  {self.run:<14} {name:<11} WARNING: {w}")
         return ref

@@ -138,6 +138,16 @@ def test_bad_spec_refused_before_any_work(tiny, store_root, mutate, key):
     assert not (store_root / "campaigns").exists()
 
 
+@pytest.mark.parametrize("args", [["--set", "estimate.pose={bogus: 1}"], ["--force", "nostage"], ["--run", "nope"]])
+def test_refused_options_leave_a_new_store_uncreated(tiny, tmp_path, args):
+    """A refusal before any work on a store that did not exist leaves no store behind."""
+    folder, spec = tiny
+    store = tmp_path / "brand-new"
+    r = run_cli("campaign", "run", spec, *args, store=store)
+    assert r.exit_code == 2 and "dicvd: error:" in r.output, r.output
+    assert not store.exists(), sorted(p.name for p in store.rglob("*"))
+
+
 @pytest.mark.parametrize("key, value", [("cols", 8.5), ("rows", 2.5), ("cols", "9")])
 def test_calibration_target_size_that_is_not_an_integer_is_refused(tiny, store_root, key, value):
     """cols/rows were truncated by int(): 2.5 became 2, a different target than the user has."""

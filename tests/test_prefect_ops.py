@@ -142,7 +142,7 @@ def test_cached_campaign_runs_print_no_server_tracebacks(sideslip_spec):
     for r in runs:     # what the user sees instead: when Prefect's server starts and when it is up
         # the stages' own warnings (a Correvit lag these short runs cannot determine) are the
         # stages' business, printed by the run that computes them; nothing else may be there
-        lines = [ln for ln in r.stderr.splitlines() if ln.strip() and " warning: " not in ln]
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip() and not re.search(" warning: | WARNING: ", ln)]
         assert len(lines) == 2 and "starting Prefect's local server" in lines[0] and "is up on" in lines[1], lines
     assert not list((store / ".prefect").glob("server-*.log")), "a server log with errors was kept"
     # and the server recorded every one of those task runs before it was stopped
@@ -175,7 +175,8 @@ def test_flow_runs_are_named_and_the_report_artifact_shows_the_sideslip_tables(p
     # each side-slip section holds its tables: a header row naming the columns and rows of numbers
     sections = {s.split("\n", 1)[0]: s for s in md.split("\n## ")[1:]}
     side = {h: s for h, s in sections.items() if h.startswith("Side-slip")}
-    assert len(side) == 3, list(sections)
+    assert len(side) == 4, list(sections)
+    assert "flat enough for the planar method" in side["Side-slip: ground under the camera"]
     truth = side["Side-slip: error against ground truth"]
     assert "| source | part | n | slip_rms_error_deg |" in truth
     from storage.tables import read_table

@@ -103,7 +103,7 @@ def test_planar_over_rough_ground_is_told_on_every_run(prefect, tmp_path):
         r = run_cli("campaign", "run", spec, store=store)
         assert r.exit_code == 0, r.output
         assert f"estimate     {state}" in r.output, r.output
-        assert "run01 estimate: warning: rough ground under the camera" in r.output, r.output
+        assert "run01          estimate    WARNING: rough ground under the camera" in r.output, r.output
         assert "read pose on this run" in r.output
     st = Store(store)
     camp = st.campaigns()[0]

@@ -3,6 +3,7 @@ exact frame times and motion (issue 11, "Sync and time")."""
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pandas as pd
@@ -124,6 +125,10 @@ def test_camera_clocks_and_pulses_on_the_console(prefect, tmp_path):
     assert sync["missing_pulse_frames"] == [7] and sync["extra_pulse_after_frame"] == [12]
     assert "pulses         ingest      WARNING: 1 frames have no trigger pulse in the DAQ log (frames [7])" in r.output
     assert "pulses         ingest      WARNING: 1 trigger pulses belong to no frame (after frames [12])" in r.output
+    # said again when the run is read from the cache: the frames it qualifies are read every time
+    r = run_cli("run", "clocks", "pulses", store=store)
+    assert r.exit_code == 0 and re.search(r"ingest\s+Cached", r.output), r.output
+    assert "pulses         ingest      WARNING: 1 frames have no trigger pulse in the DAQ log (frames [7])" in r.output
 
 
 def test_sync_not_trustworthy_refuses_the_run(prefect, tmp_path):

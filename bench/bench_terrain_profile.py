@@ -2,8 +2,8 @@
 with the time of each step and the accuracy against the surface the frames were rendered from.
 
 Default: the real Belgian block of the ASAM OpenCRG samples as the terrain (``surface: crg``),
-10 m at 1 m/s, 640x480 stereo at 20 fps, every 2nd frame a stereo sample (~100 samples), the
-grid at 1 mm. Prints:
+9 m at 1 m/s (the CRG is 10 m long), 640x480 stereo at 20 fps, every 2nd frame a stereo sample
+(90 samples), the grid at 1 mm. Prints:
 
 * timings: ingest + calibrate + stereo (the campaign run, Prefect), subsample, detrend, profile,
   the CRG export; "frames to exported grid" = all of them but calibrate;
@@ -16,6 +16,14 @@ grid at 1 mm. Prints:
 
 The registration is the simulator's truth (``subsample.poses=truth``) unless ``--register``,
 which needs the register stage.
+
+Figures (2026-12-18, shared 2-core VM at load 14-17, i.e. ~8x slower than quiet): Belgian block,
+180 frames 640x480 (8.9 m, 90 stereo samples), grid 9287 x 410 at 1 mm, 88 % of it measured:
+height RMS 0.474 mm raw, 0.459 mm after a poly2 along x (bias +0.12 mm); PSD per octave
+0.5-1 / 1-2 / 2-4 / 4-8 / 8-16 / 16-20 cycles/m: 0.993 / 1.002 / 1.004 / 0.994 / 0.996 / 0.961 of
+the CRG's (worst 3.9 %); IRI of the 8.9 m centre line 77.23 m/km vs 77.89 on the CRG's own line;
+time: ingest 13.9 s, calibrate 26.6, stereo 268, subsample 180, detrend 0.4, profile 25.7, CRG 1.3
+(frames to exported grid 464 s under that load).
 
 Run: .venv/bin/python bench/bench_terrain_profile.py [--frames 200] [--surface crg|belgian|iso8608_B|iso8608_C]
 """
@@ -66,7 +74,7 @@ def surface_of(kind: str, seed: int):
 
 def main():
     ap = argparse.ArgumentParser()
-    ap.add_argument("--frames", type=int, default=200)
+    ap.add_argument("--frames", type=int, default=180)
     ap.add_argument("--width", type=int, default=640)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--stride", type=int, default=2)

@@ -10,7 +10,9 @@ Outputs (the contract the terrain branch's later stages read):
 * ``rectification.json``: R1, P1, Q (and R2, P2, focal_px, baseline_mm), size [W, H], the SGBM
   disparity range used, and where the calibration came from.
 
-Which frames become samples: every ``stride``-th frame from ``first_frame``. The default, every
+Which frames become samples: every ``stride``-th frame from ``first_frame``, except frames either
+camera stored with a bad buffer status (a live recording's incomplete or dropped frames: said on
+the console and in the summary). The default, every
 frame, is what the registration chain wants (it tracks features from one sample to the next, so
 consecutive samples must overlap well); a stride thins a run recorded far faster than the ground
 moves (the clouds cost 3.7 MB each at 640x480). Selecting samples by distance travelled needs
@@ -134,11 +136,12 @@ def sgbm_params(p: StereoStageParams, d0: int, n: int):
 
 # v1: rectified SGBM over the full width, left-right check, uniqueness and speckle filters, dense sub-pixel
 #     refinement; organised clouds per sample
-@stage("stereo", version="1", params=StereoStageParams, upstream=("ingest", "calibrate"), spec_keys=("frames",))
+# v2: frames either camera stored with a bad buffer status (incomplete, dropped) give no sample
+@stage("stereo", version="2", params=StereoStageParams, upstream=("ingest", "calibrate"), spec_keys=("frames",))
 def stereo(ctx) -> dict:
     import pandas as pd
     import zarr
-    from dicvd.terrain.stereo import organised_cloud, rectify_maps
+    from dicvd.terrain.stereo import organised_cloud, rectify_maps, select_frames
     from storage.frames import FrameStore, _compressors, frame_times_s
     from storage.tables import write_table
 
@@ -163,9 +166,11 @@ def stereo(ctx) -> dict:
     d0, nd, notes = _disparity_range(p, maps, mount, where)
     sp = sgbm_params(p, d0, nd)
     t_all = frame_times_s(fs.meta("left"), ctx.spec.get("fps"), f"{ctx.run}/frames")
-    frames = np.arange(p.first_frame, n_left, p.stride)
+    frames, left_out = select_frames(n_left, p.first_frame, p.stride, fs.meta("left").get("status"),
+                                     fs.meta("right").get("status"))
     if frames.size == 0:
-        raise DicvdError(f"{where}: stereo.first_frame={p.first_frame} leaves no frame (the run has {n_left})")
+        raise DicvdError(f"{where}: no frame to make a sample of: stereo.first_frame={p.first_frame}, stride "
+                         f"{p.stride}, {n_left} frames, {left_out.size} of them with a bad buffer status")
 
     group = zarr.open_group(str(ctx.out / "clouds.zarr"), mode="w")
     comp = _compressors(p.compressor)
@@ -206,13 +211,17 @@ def stereo(ctx) -> dict:
 
     low = np.flatnonzero(share < LOW_VALID_SHARE)
     warnings = []
+    if left_out.size:
+        warnings.append(f"{left_out.size} frames left out: incomplete or dropped in a camera (frames.zarr status; "
+                        f"frames {', '.join(map(str, left_out[:8]))}{' ...' if left_out.size > 8 else ''})")
     if low.size:
         warnings.append(f"{low.size} of {n} samples have less than {LOW_VALID_SHARE:.0%} valid pixels "
                         f"(frames {', '.join(map(str, frames[low][:8]))}{' ...' if low.size > 8 else ''}): blank, "
                         "blurred or out-of-range frames (stereo.depth_min_mm / depth_max_mm)")
     for msg in warnings:
         console(f"  {ctx.run} stereo: warning: {msg}")
-    return {"samples": n, "frames": int(n_left), "stride": p.stride, "size_px": [int(w), int(h)],
+    return {"samples": n, "frames": int(n_left), "stride": p.stride, "frames_left_out": int(left_out.size),
+            "size_px": [int(w), int(h)],
             "disparity_px": [int(d0), int(d0 + nd - 1)], "valid_share_mean": float(share.mean()),
             "valid_share_min": float(share.min()), "depth_median_mm": float(np.nanmedian(depth_med))
             if np.isfinite(depth_med).any() else None, "notes": notes, "warnings": warnings}

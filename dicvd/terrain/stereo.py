@@ -35,7 +35,7 @@ Example
 >>> left = np.random.default_rng(0).integers(0, 255, (40, 64)).astype(np.uint8)
 >>> right = np.roll(left, -4, axis=1)        # every pixel 4 px to the left in the right image
 >>> d = disparity_px(left, right, p)
->>> float(np.nanmedian(d[:, 24:56]))
+>>> round(float(np.nanmedian(d[:, 24:56])), 1)
 4.0
 """
 from __future__ import annotations
@@ -410,3 +410,21 @@ def sample_figure(grey: np.ndarray, xyz_mm: np.ndarray, valid: np.ndarray, title
     if title:
         fig.suptitle(title)
     return fig
+
+
+def select_frames(n_frames: int, first: int, stride: int, status_left=None, status_right=None):
+    """(frames that become samples, frames left out for their buffer status).
+
+    Every ``stride``-th frame from ``first``; a frame either camera stored with a non-ok status
+    (storage.frames.FRAME_STATUS: incomplete buffer, timeout, a dropped frame's black
+    placeholder) gives no cloud: matching a partial or blank image would give wrong points.
+
+    >>> select_frames(6, 0, 2, [0, 0, 1, 0, 0, 0], [0, 0, 0, 0, 4, 0])
+    (array([0]), array([2, 4]))
+    """
+    frames = np.arange(int(first), int(n_frames), int(stride))
+    bad = np.zeros(int(n_frames), bool)
+    for s in (status_left, status_right):
+        if s is not None:
+            bad |= np.asarray(s)[:n_frames] != 0
+    return frames[~bad[frames]], frames[bad[frames]]

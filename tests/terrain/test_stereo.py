@@ -184,3 +184,14 @@ def test_sixteen_bit_frames_and_ply(tmp_path, pairs):
     assert n_pts == int(valid.sum()) == len(back.points)
     np.testing.assert_allclose(np.asarray(back.points), xyz[valid], atol=1e-3)
     np.testing.assert_allclose(np.asarray(back.colors)[:, 0], grey[valid] / 255.0, atol=1 / 255)
+
+
+def test_frames_with_a_bad_buffer_status_give_no_sample():
+    ok = np.zeros(10, np.uint8)
+    frames, out = st.select_frames(10, 1, 3, ok, ok)
+    assert frames.tolist() == [1, 4, 7] and out.size == 0
+    left, right = ok.copy(), ok.copy()
+    left[4], right[7], right[8] = 1, 4, 2       # incomplete, a dropped frame's placeholder, a timeout
+    frames, out = st.select_frames(10, 1, 3, left, right)
+    assert frames.tolist() == [1] and out.tolist() == [4, 7]
+    assert st.select_frames(10, 0, 1, left, right)[0].tolist() == [0, 1, 2, 3, 5, 6, 9]

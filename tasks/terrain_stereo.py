@@ -28,7 +28,7 @@ import numpy as np
 
 from dicvd.errors import DicvdError
 from dicvd.params import coerce_fields, param
-from tasks.stage import console, stage
+from tasks.stage import stage
 
 #: a sample with less than this share of valid pixels is said so on the console (blank, blurred
 #: or over-exposed frames; the registration falls back to other paths on them)
@@ -218,13 +218,12 @@ def stereo(ctx) -> dict:
         warnings.append(f"{low.size} of {n} samples have less than {LOW_VALID_SHARE:.0%} valid pixels "
                         f"(frames {', '.join(map(str, frames[low][:8]))}{' ...' if low.size > 8 else ''}): blank, "
                         "blurred or out-of-range frames (stereo.depth_min_mm / depth_max_mm)")
-    for msg in warnings:
-        console(f"  {ctx.run} stereo: warning: {msg}")
     return {"samples": n, "frames": int(n_left), "stride": p.stride, "frames_left_out": int(left_out.size),
             "size_px": [int(w), int(h)],
             "disparity_px": [int(d0), int(d0 + nd - 1)], "valid_share_mean": float(share.mean()),
             "valid_share_min": float(share.min()), "depth_median_mm": float(np.nanmedian(depth_med))
-            if np.isfinite(depth_med).any() else None, "notes": notes, "warnings": warnings}
+            if np.isfinite(depth_med).any() else None, "notes": notes,
+            "console_warnings": warnings}   # said by the runner on every run, Cached or not
 
 
 def export_ply(store, campaign: str, run: str, sample: int, path) -> dict:

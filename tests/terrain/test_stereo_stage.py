@@ -146,3 +146,17 @@ def test_report_sections(processed):
     assert n >= 2 and len(sections[0].figures) == min(3, n)
     html = html_report("t", sections)
     assert html.count("<img") == min(3, n) and "valid_share" in html
+
+
+def test_a_wrong_depth_range_is_said_on_every_run(processed):
+    """Depths searched that miss the ground (100-200 mm for ground at 600 mm): the samples come out
+    nearly empty and the console says so, also when the stage is Cached."""
+    store, st, camp = processed
+    sets = ["--set", "stereo.depth_min_mm=100", "--set", "stereo.depth_max_mm=200"]
+    for state in ("Completed", "Cached"):
+        r = run_cli("run", camp, "run01", *sets, store=store)
+        assert r.exit_code == 0, r.output
+        assert f"stereo       {state}" in r.output
+        assert "WARNING" in r.output and "valid pixels" in r.output and "depth_min_mm" in r.output, r.output
+    samples = read_table(st.stage_dir(camp, "run01", "stereo") / "samples.parquet")
+    assert (samples["valid_share"] < 0.2).all()

@@ -330,8 +330,10 @@ def campaign_sections(campaign: str, runs: list[RunSummary], spec: dict, version
     if len(plots):
         out.append(Section("Plots of each run", text="the plot files in the store (each run's page shows "
                                                      "them with its tables)", tables=[plots]))
-    if calibration:
-        out.append(Section("Rig calibration", items=calibration))
+    if calibration:   # its plots as links, its warnings as text (paragraphs do not fit a table cell)
+        cal = {k: v for k, v in calibration.items() if not isinstance(v, Link) and k != "warnings"}
+        out.append(Section("Rig calibration", text=f"warnings: {calibration.get('warnings') or 'none'}",
+                           items=cal, links=[v for v in calibration.values() if isinstance(v, Link)]))
     rec = recorded_versions or {}
     libs = list(dict.fromkeys(list(versions) + list(rec)))
     if libs:

@@ -521,6 +521,8 @@ def demo_cmd(ctx, data_dir, seed):
     store = _store(ctx.obj)
     from dicvd.spec import load_spec
     spec = load_spec(spec_path)
+    click.echo(f"\ncampaign page (every run, table 5.1 across runs, links to the reports):\n"
+               f"  {store.campaign_page(spec['campaign'])}")
     click.echo("\nreports:")
     for r in spec["runs"]:
         rep = store.stage_dir(spec["campaign"], r["name"], "report") / "report.html"

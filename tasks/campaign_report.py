@@ -155,7 +155,7 @@ def _calibration(store: Store, campaign: str) -> dict | None:
     items = {k: s[k] for k in keys if k in s}
     items["warnings"] = "; ".join(s.get("warnings") or []) or "none"
     for png in sorted(d.glob("*.png")):
-        items[f"plot {png.stem}"] = Link(png.name, f"runs/{RIG_RUN}/stages/calibrate/{png.name}")
+        items[f"plot {png.stem}"] = Link(f"plot {png.stem}", f"runs/{RIG_RUN}/stages/calibrate/{png.name}")
     return items
 
 

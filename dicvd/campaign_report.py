@@ -350,8 +350,7 @@ def campaign_sections(campaign: str, runs: list[RunSummary], spec: dict, version
     return out
 
 
-#: a campaign's tables grow with its runs and methods: they scroll inside the page instead of widening it
-PAGE_CSS = ("table{display:block;overflow-x:auto;max-width:100%}summary{cursor:pointer;color:#555}"
+PAGE_CSS = ("summary{cursor:pointer;color:#555}"
             "td:has(> span.t){text-align:left}")   # words (a failure's reason) read from the left
 
 

@@ -93,6 +93,8 @@ def html_report(title: str, sections: list[Section], subtitle: str = "", toc: bo
            "table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ccc;padding:2px 8px;"
            "font-size:90%;text-align:right}th{background:#eee}td.k{text-align:left}"
            "img{max-width:100%}"
+           # a table wider than the page (many columns) scrolls inside it instead of widening the page
+           "table{display:block;overflow-x:auto;max-width:100%}"
            # (only pages with preformatted text carry its rule: the run pages stay as they were)
            + ("pre{background:#f6f6f6;padding:.5em;overflow:auto;font-size:85%}" if any(s.code for s in sections)
               else "") + css + "</style></head><body>",

@@ -49,7 +49,8 @@ def report_sections(stage_name: str):
     return register
 
 
-@stage("report", version="5", params=ReportParams, upstream=("ingest", "calibrate"), optional=BRANCH_ENDS)
+# v6: wide tables scroll inside the page (a slip-ratio truth table made the page 1550 px wide)
+@stage("report", version="6", params=ReportParams, upstream=("ingest", "calibrate"), optional=BRANCH_ENDS)
 def report(ctx) -> dict:
     def step(done):   # the figures and their rendering take the time: progress in five steps
         if ctx.progress:

@@ -88,7 +88,7 @@ def screens(tmp_path_factory) -> Path:
 
 def check_page(browser, path: Path, screenshot: Path) -> dict:
     """Load ``path`` in Chromium; assert every image decoded, every link resolving, a quiet
-    console; save a full-page screenshot. Returns {images, links, page} (the page left open)."""
+    console, no horizontal overflow; save a full-page screenshot. Returns {images, links, page} (the page left open)."""
     page = browser.new_page(viewport={"width": 1200, "height": 900})
     errors = []
     page.on("console", lambda m: errors.append(f"console {m.type}: {m.text}") if m.type == "error" else None)
@@ -109,6 +109,9 @@ def check_page(browser, path: Path, screenshot: Path) -> dict:
             assert target.resolve() == path.resolve(), link
             assert page.evaluate("id => !!document.getElementById(id)", unquote(url.fragment)), \
                 f"{path}: anchor #{url.fragment} has no element"
+    # nothing wider than the window: a wide table scrolls inside the page
+    width = page.evaluate("document.documentElement.scrollWidth")
+    assert width <= 1200, f"{path}: the page is {width} px wide in a 1200 px window"
     page.screenshot(path=str(screenshot), full_page=True)
     assert not errors, f"{path}: {errors}"
     return {"images": images, "links": links, "page": page}
@@ -284,3 +287,36 @@ def test_key_figures_and_failed_runs_stay_out_of_the_numbers():
     assert "Not current (left out of the tables and trends below): b (Stale)" in html
     assert html.count("<a href='runs/a/stages/report/report.html'>a</a>") >= 2   # runs + key figures tables
     assert ">b</th>" in html and "compare was computed from another estimate" in html
+
+
+@pytest.fixture(scope="module")
+def slip_campaign(prefect, tmp_path_factory):
+    """A slip-ratio campaign (the contact-patch camera's own rig): 12 frames of 320x240."""
+    from dicvd.sim.scenarios import write_scenario
+    out = tmp_path_factory.mktemp("slip-pages")
+    spec = write_scenario("slip_ratio_brake", out / "sim", seed=0,
+                          overrides={"n_frames": 12, "width_px": 320, "height_px": 240})
+    r = run_cli("campaign", "run", spec, store=out / "store")
+    assert r.exit_code == 0, r.output
+    st = Store(out / "store")
+    return st, st.campaigns()[0]
+
+
+def test_slip_ratio_pages_in_a_browser(slip_campaign, browser, screens):
+    """The slip-ratio branch's run page (its sections come through @report_sections) and the
+    campaign page of a campaign without side-slip."""
+    st, camp = slip_campaign
+    run_page = st.stage_dir(camp, "run01", "report") / "report.html"
+    got = check_page(browser, run_page, screens / "run-slip-ratio.png")
+    assert got["page"].locator("h2", has_text="Slip ratio").count() >= 1
+    assert len(got["images"]) >= 3
+    got["page"].close()
+    got = check_page(browser, st.campaign_page(camp), screens / "campaign-slip-ratio.png")
+    cells = got["page"].evaluate("""(() => { const t = Array.from(document.querySelectorAll('h2'))
+        .find(h => h.textContent === 'Runs').nextElementSibling.nextElementSibling;
+        return Array.from(t.querySelectorAll('tbody tr')).map(tr =>
+            Array.from(tr.children).map(c => c.textContent)); })()""")
+    assert [c[:2] for c in cells] == [["run01", "Completed"]] and "slip_ratio" in cells[0]
+    assert got["page"].locator("h2", has_text="Side-slip").count() == 0     # no side-slip run: no table 5.1
+    assert any(x["raw"] == "runs/run01/stages/report/report.html" for x in got["links"])
+    got["page"].close()

@@ -23,7 +23,10 @@ height RMS 0.474 mm raw, 0.459 mm after a poly2 along x (bias +0.12 mm); PSD per
 0.5-1 / 1-2 / 2-4 / 4-8 / 8-16 / 16-20 cycles/m: 0.993 / 1.002 / 1.004 / 0.994 / 0.996 / 0.961 of
 the CRG's (worst 3.9 %); IRI of the 8.9 m centre line 77.23 m/km vs 77.89 on the CRG's own line;
 time: ingest 13.9 s, calibrate 26.6, stereo 268, subsample 180, detrend 0.4, profile 25.7, CRG 1.3
-(frames to exported grid 464 s under that load).
+(frames to exported grid 464 s under that load). ``--surface belgian --width 320 --height 240``
+(dicvd's paving, 8.9 m): PSD peaks 7.3217 / 14.6453 cycles/m against 7.3206 / 14.6413 (+0.014 % /
++0.028 %); height RMS 1.59 mm after the poly2 (the setts' 10 mm joints at 320 px), ISO 8608 C
+(its base is a class B undulation: the setts add the rest).
 
 Run: .venv/bin/python bench/bench_terrain_profile.py [--frames 200] [--surface crg|belgian|iso8608_B|iso8608_C]
 """

@@ -166,7 +166,7 @@ def profile(ctx) -> dict:
     figs = {"height_map": pp.plot_height_map(np.asarray(h[::k, ::k], float), x0, y0, step * k, lines, title),
             "profiles": pp.plot_profiles(profiles, title),
             "psd": pp.plot_psd(psds, {y: v["iso8608_class"] for y, v in zip(lines, per_line.values())}, title),
-            "iri": pp.plot_iri({y: d for y, d in zip(lines, (i for i in iris))}, title)}
+            "iri": pp.plot_iri(dict(zip(lines, iris)), title)}
     for name, fig in figs.items():
         fig.savefig(ctx.out / f"{name}.png", dpi=90, bbox_inches="tight")
         plt.close(fig)

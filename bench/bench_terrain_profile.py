@@ -25,8 +25,8 @@ the CRG's (worst 3.9 %); IRI of the 8.9 m centre line 77.23 m/km vs 77.89 on the
 time: ingest 13.9 s, calibrate 26.6, stereo 268, subsample 180, detrend 0.4, profile 25.7, CRG 1.3
 (frames to exported grid 464 s under that load). ``--surface belgian --width 320 --height 240``
 (dicvd's paving, 8.9 m): PSD peaks 7.3217 / 14.6453 cycles/m against 7.3206 / 14.6413 (+0.014 % /
-+0.028 %); height RMS 1.59 mm after the poly2 (the setts' 10 mm joints at 320 px), ISO 8608 C
-(its base is a class B undulation: the setts add the rest).
++0.028 %); height RMS 1.59 mm after the poly2 (the setts' 10 mm joints at 320 px); ISO 8608 C, as the
+paving's own truth profile is classed (its B base plus the setts' relief in the band).
 
 Run: .venv/bin/python bench/bench_terrain_profile.py [--frames 200] [--surface crg|belgian|iso8608_B|iso8608_C]
 """

@@ -28,7 +28,7 @@ time: ingest 13.9 s, calibrate 26.6, stereo 268, subsample 180, detrend 0.4, pro
 +0.028 %); height RMS 1.59 mm after the poly2 (the setts' 10 mm joints at 320 px); ISO 8608 C, as the
 paving's own truth profile is classed (its B base plus the setts' relief in the band).
 
-Run: .venv/bin/python bench/bench_terrain_profile.py [--frames 200] [--surface crg|belgian|iso8608_B|iso8608_C]
+Run: .venv/bin/python bench/bench_terrain_profile.py [--frames 180] [--surface crg|belgian|iso8608_B|iso8608_C]
 """
 from __future__ import annotations
 

@@ -16,7 +16,15 @@ times the subsample and detrend stages (on the same clouds written as a stereo s
 poses: truth) chunk by chunk, for the 10 m figure of issue 15 (frames to grid <= 60 s: add the
 stereo and register stages' own benchmarks for that).
 
-Run: .venv/bin/python bench/bench_terrain_grid.py [--metres 2] [--stages]
+``--e2e METRES`` runs the pipeline from frames: ``dicvd sim terrain_profile`` (640 x 480, 6 mm
+lenses, 600 mm up, the thesis sinusoid, 1 m/s at 20 fps, a calibrated stereo rig), ``dicvd campaign
+run`` (ingest, calibrate, stereo with ``stereo.stride=2``: one sample per 100 mm), then subsample
+(``poses: truth`` while register is not in the flow) and detrend; it prints each stage's time
+(from the manifests), frames-to-grid (stereo + subsample + detrend; target <= 60 s for 10 m) and
+the grid against truth_height.npz: RMS after a 2nd-degree polynomial of the error is taken out
+(target <= 1 mm) and the sinusoid's amplitude on the centre line after detrending (60 mm, within 5 %).
+
+Run: .venv/bin/python bench/bench_terrain_grid.py [--metres 2] [--stages] [--e2e 10]
 """
 from __future__ import annotations
 
@@ -124,11 +132,96 @@ def bench_stages(metres: float) -> None:
               f"({1000 * t_sub / s['length_m']:.0f} ms/m; grid {s['nx']} x {s['ny']}); detrend {t_det:.1f} s")
 
 
+def bench_e2e(metres: float) -> None:
+    import json
+    import subprocess
+    import tempfile
+
+    import pandas as pd
+    from scipy.interpolate import RegularGridInterpolator
+
+    from storage.grid_store import GridReader
+    from storage.store import Store
+    from tasks import register_all
+    from tasks import terrain_grid as tgr
+    from tasks.stage import StageContext
+    register_all()
+    dicvd = [sys.executable, "-m", "flows.cli"]
+    n_frames = int(round(metres * 20)) + 1          # 1 m/s at 20 fps
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        env = dict(os.environ, DICVD_STORE=str(tmp / "store"), PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+        t = time.perf_counter()
+        subprocess.run(dicvd + ["sim", "terrain_profile", "--out", str(tmp / "sim"), "--seed", "1", "--set",
+                                f"n_frames={n_frames}", "--set", "calib_views=12"], check=True, env=env,
+                       stdout=subprocess.DEVNULL)
+        t_sim = time.perf_counter() - t
+        t = time.perf_counter()
+        subprocess.run(dicvd + ["campaign", "run", str(tmp / "sim" / "campaign.yaml"), "--set", "stereo.stride=2"],
+                       check=True, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        t_campaign = time.perf_counter() - t
+        st = Store(tmp / "store")
+        camp = st.campaigns()[0]
+        spec = json.loads((st.campaign_dir(camp) / "spec.json").read_text())["runs"][0]
+        t_stereo = st.manifest(camp, "run01", "stereo")["timings"]["duration_s"]
+        root = st.root.resolve()
+
+        def ref(p):
+            return {"path": str(Path(p).resolve().relative_to(root)), "run": "run01", "fingerprint": "bench"}
+        sub, det = tmp / "store" / "sub", tmp / "store" / "det"
+        sub.mkdir()
+        det.mkdir()
+        ctx = StageContext(st, camp, "run01", "subsample", tgr.SubsampleStageParams(poses="truth"), sub,
+                           {"stereo": ref(st.stage_dir(camp, "run01", "stereo")),
+                            "calibrate": ref(st.stage_dir(camp, "_rig", "calibrate"))}, spec)
+        t = time.perf_counter()
+        s = tgr.subsample(ctx)
+        t_sub = time.perf_counter() - t
+        ctx2 = StageContext(st, camp, "run01", "detrend", tgr.DetrendStageParams(), det, {"subsample": ref(sub)}, spec)
+        t = time.perf_counter()
+        tgr.detrend(ctx2)
+        t_det = time.perf_counter() - t
+        n_samples = len(pd.read_parquet(st.stage_dir(camp, "run01", "stereo") / "samples.parquet"))
+        print(f"{metres:g} m, {n_frames} frames -> {n_samples} stereo samples (640x480): sim {t_sim:.0f} s, "
+              f"campaign (ingest, calibrate, stereo, report) {t_campaign:.0f} s")
+        print(f"stereo {t_stereo:.1f} s + subsample {t_sub:.1f} s + detrend {t_det:.1f} s = frames to grid "
+              f"{t_stereo + t_sub + t_det:.1f} s (target <= 60 s for 10 m; register not included); "
+              f"grid {s['nx']} x {s['ny']}, {100 * s['extrapolated_share']:.0f} % extrapolated")
+        truth = pd.read_parquet(spec["truth"]).set_index("frame")
+        first = int(pd.read_parquet(st.stage_dir(camp, "run01", "stereo") / "samples.parquet")["frame"].iloc[0])
+        x0, y0 = truth.loc[first, ["x_mm", "y_mm"]]
+        th = np.load(Path(spec["truth"]).with_name("truth_height.npz"))
+        f = RegularGridInterpolator((th["y_mm"], th["x_mm"]), th["height_mm"].astype(float), bounds_error=False)
+        for name, d in (("subsample", sub), ("detrend", det)):
+            r = GridReader(d / "grid.zarr")
+            h = r["height_mm"][:]
+            gx, gy = np.meshgrid(r.x_mm() + x0, r.y_mm() + y0, indexing="ij")
+            tz = f(np.stack([gy, gx], -1))
+            meas = np.isfinite(h) & ~r["extrapolated"][:] & np.isfinite(tz)
+            e = (h - tz)[meas]
+            xx = np.broadcast_to(r.x_mm()[:, None], h.shape)[meas] / 1000
+            res = e - np.polyval(np.polyfit(xx, e, 2), xx)
+            line = f"{name}: error mean {np.mean(e):+.2f} mm, RMS {np.sqrt(np.mean(e ** 2)):.2f} mm; " \
+                   f"after a 2nd-degree polynomial of the error: RMS {np.sqrt(np.mean(res ** 2)):.2f} mm"
+            if name == "detrend":
+                j = int(np.argmin(np.abs(r.y_mm())))
+                ok = meas[:, j]
+                xs = r.x_mm()[ok] + x0
+                A = np.column_stack([np.sin(2 * np.pi * xs / 1800), np.cos(2 * np.pi * xs / 1800), np.ones(xs.size)])
+                c, *_ = np.linalg.lstsq(A, h[ok, j], rcond=None)
+                line += f"; sinusoid amplitude {np.hypot(c[0], c[1]):.1f} mm (60 mm true)"
+            print(line)
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser()
     ap.add_argument("--metres", type=float, default=2.0)
     ap.add_argument("--stages", action="store_true")
+    ap.add_argument("--e2e", type=float, default=0.0, metavar="METRES")
     a = ap.parse_args()
+    if a.e2e:
+        bench_e2e(a.e2e)
+        sys.exit(0)
     bench_methods(a.metres)
     if a.stages:
         bench_stages(a.metres)

@@ -438,6 +438,13 @@ def _measurement(c: _Checker, key, name, value) -> dict:
     value = {} if value is None else value
     if name == "slip_ratio":
         return _slip_ratio(c, key, value)
+    if name == "terrain":
+        # no keys yet: the terrain branch's settings are its stages' parameters
+        if isinstance(value, dict) and value:
+            c.fail(f"{key}.{next(iter(value))}", "unknown key; measurements.terrain takes no keys: its settings are "
+                   "the parameters of the stages stereo, register, subsample, detrend and profile (params: or "
+                   "--set, e.g. --set subsample.step_mm=2)")
+        return dict(c.mapping(key, value, set()))
     if name != "sideslip":
         return dict(c.mapping(key, value, set(value) if isinstance(value, dict) else set()))
     m = c.mapping(key, value, {"methods", "segments"})

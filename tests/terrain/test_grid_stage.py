@@ -203,3 +203,36 @@ def test_grid_stages_registered_with_their_parameters():
         parse_params(REGISTRY["subsample"], {"poses": "gps"})
     with pytest.raises(DicvdError, match="detrend.method"):
         parse_params(REGISTRY["detrend"], {"method": "poly3"})
+
+
+def test_terrain_measurement_keys_are_refused(tmp_path):
+    """measurements.terrain has no keys: a typo there is refused naming it, not ignored."""
+    from dicvd.spec import validate_spec
+    for d in ("l", "r"):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "000000.png").write_bytes(b"")
+    spec = {"campaign": "c", "rig": {"stereo_baseline_mm": 120.0},
+            "runs": [{"name": "run01", "frames": {"left": {"images": "l"}, "right": {"images": "r"}},
+                      "measurements": {"terrain": {}}}]}
+    validate_spec(spec, tmp_path)
+    spec["runs"][0]["measurements"]["terrain"] = {"step_mm": 2}
+    with pytest.raises(DicvdError, match=r"runs\[0\]\.measurements\.terrain\.step_mm: unknown key.*--set subsample"):
+        validate_spec(spec, tmp_path)
+
+
+def test_a_sample_without_points_is_left_out_and_said(tmp_path, capsys):
+    from tasks import terrain_grid as tgr
+    scene = truth_scene(n_samples=3, spacing_mm=100.0)
+    scene.clouds_cam[1][:] = np.nan                       # stereo found nothing in this sample
+    _write_stereo(tmp_path / "stereo", scene)
+    (tmp_path / "calibrate").mkdir()
+    (tmp_path / "calibrate" / "rig.json").write_text(json.dumps({"mount": MOUNT}))
+    _write_truth(tmp_path / "truth.parquet", scene, *(np.zeros(3),) * 3)
+    ctx = _ctx(tmp_path, "subsample", {"poses": "truth", "step_mm": 2.0, "radius_mm": 5.0},
+               {"stereo": tmp_path / "stereo", "calibrate": tmp_path / "calibrate"},
+               {"name": "run01", "truth": str(tmp_path / "truth.parquet")})
+    s = tgr.subsample(ctx)
+    assert s["clouds"] == 2 and s["clouds_left_out"] == 1
+    assert "left out sample 1: no valid point" in capsys.readouterr().err
+    track = pd.read_parquet(ctx.out / "track.parquet")
+    assert track["used"].tolist() == [True, False, True]

@@ -137,35 +137,125 @@ class GridBlock:
     extrapolated: np.ndarray
 
 
-def _boundary(valid: np.ndarray) -> np.ndarray:
-    """Valid points with an invalid or outside 4-neighbour (OpenCV's erosion: ~10x scipy's here)."""
-    import cv2
-    v8 = np.zeros((valid.shape[0] + 2, valid.shape[1] + 2), np.uint8)   # outside the image: invalid
-    v8[1:-1, 1:-1] = valid
-    inner = cv2.erode(v8, cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3)))[1:-1, 1:-1].astype(bool)
-    return valid & ~inner
-
-
-def _to_world(xyz: np.ndarray, T: np.ndarray) -> np.ndarray:
-    # per component: ~5x faster than a batched (H, W, 3) @ (3, 3) matmul
-    out = np.empty(xyz.shape, dtype=np.float64)
-    x, y, z = xyz[..., 0], xyz[..., 1], xyz[..., 2]
-    for r in range(3):
-        out[..., r] = T[r, 0] * x + T[r, 1] * y + T[r, 2] * z + T[r, 3]
-    return out
-
-
 def cloud_bounds(xyz_mm: np.ndarray, T_world_cloud: np.ndarray) -> tuple | None:
     """(x_min, y_min, x_max, y_max) of the cloud's valid points in the world; None without any."""
     T = np.asarray(T_world_cloud, dtype=np.float64)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         return None
-    w = _to_world(np.asarray(xyz_mm), T)
-    ok = np.isfinite(w[..., 0]) & np.isfinite(w[..., 1]) & np.isfinite(w[..., 2])
-    if not ok.any():
-        return None
-    x, y = w[..., 0][ok], w[..., 1][ok]
-    return float(x.min()), float(y.min()), float(x.max()), float(y.max())
+    xyz = np.ascontiguousarray(xyz_mm, dtype=np.float64)    # one compiled specialisation
+    *_, bounds, n = _world_and_sums(xyz, T, xyz.shape[0] * xyz.shape[1] + 1)
+    return tuple(float(v) for v in bounds) if n else None
+
+
+# Hand-written (numba): the per-cloud model in two passes over the pixels instead of ~20 numpy
+# passes and a 2D distance transform (~10x faster on a 640 x 480 cloud, which is done per sample).
+@njit(cache=True)
+def _world_and_sums(xyz, T, k):  # pragma: no cover - compiled
+    H, W = xyz.shape[0], xyz.shape[1]
+    out = np.empty((H, W, 3))
+    valid = np.zeros((H, W), np.bool_)
+    S = np.zeros((3, 3))        # normal equations of [1, i, j] over the valid points of the k-grid
+    bx = np.zeros(3)
+    by = np.zeros(3)
+    bounds = np.array([np.inf, np.inf, -np.inf, -np.inf])
+    n = 0
+    for i in range(H):
+        for j in range(W):
+            x0, y0, z0 = float(xyz[i, j, 0]), float(xyz[i, j, 1]), float(xyz[i, j, 2])
+            x = T[0, 0] * x0 + T[0, 1] * y0 + T[0, 2] * z0 + T[0, 3]
+            y = T[1, 0] * x0 + T[1, 1] * y0 + T[1, 2] * z0 + T[1, 3]
+            z = T[2, 0] * x0 + T[2, 1] * y0 + T[2, 2] * z0 + T[2, 3]
+            if not (np.isfinite(x) and np.isfinite(y) and np.isfinite(z)):
+                out[i, j, 0] = np.nan
+                out[i, j, 1] = np.nan
+                out[i, j, 2] = np.nan
+                continue
+            out[i, j, 0] = x
+            out[i, j, 1] = y
+            out[i, j, 2] = z
+            valid[i, j] = True
+            n += 1
+            bounds[0] = min(bounds[0], x)
+            bounds[1] = min(bounds[1], y)
+            bounds[2] = max(bounds[2], x)
+            bounds[3] = max(bounds[3], y)
+            if i % k == 0 and j % k == 0:
+                a = (1.0, float(i), float(j))
+                for r in range(3):
+                    bx[r] += a[r] * x
+                    by[r] += a[r] * y
+                    for c in range(3):
+                        S[r, c] += a[r] * a[c]
+    return out, valid, S, bx, by, bounds, n
+
+
+@njit(cache=True)
+def _lookup_window_boundary(xyz, valid, ox, oy, sxi, sxj, syi, syj):  # pragma: no cover - compiled
+    H, W = valid.shape
+    lookup = np.empty((H, W, 2))
+    # residual (point - plane) of the valid points; invalid ones take the residual of the nearest
+    # valid point along their row (the residual is smooth: perspective and relief)
+    nxt = np.empty(W, np.int64)
+    for i in range(H):
+        for j in range(W):
+            lookup[i, j, 0] = ox + sxi * i + sxj * j
+            lookup[i, j, 1] = oy + syi * i + syj * j
+        n_next = W                      # next valid column at or after j (W: none)
+        for j in range(W - 1, -1, -1):
+            if valid[i, j]:
+                n_next = j
+            nxt[j] = n_next
+        prev = -1
+        for j in range(W):
+            if valid[i, j]:
+                prev = j
+                lookup[i, j, 0] = xyz[i, j, 0]
+                lookup[i, j, 1] = xyz[i, j, 1]
+                continue
+            src = prev
+            if src < 0 or (nxt[j] < W and nxt[j] - j < j - prev):
+                src = nxt[j]
+            if src < 0 or src >= W:
+                continue                # no valid point in the row: the plane
+            lookup[i, j, 0] += xyz[i, src, 0] - (ox + sxi * i + sxj * src)
+            lookup[i, j, 1] += xyz[i, src, 1] - (oy + syi * i + syj * src)
+    # the largest local inverse step (forward differences where three neighbours are valid)
+    wi = 0.0
+    wj = 0.0
+    for i in range(H - 1):
+        for j in range(W - 1):
+            if not (valid[i, j] and valid[i + 1, j] and valid[i, j + 1]):
+                continue
+            dxi = xyz[i + 1, j, 0] - xyz[i, j, 0]
+            dyi = xyz[i + 1, j, 1] - xyz[i, j, 1]
+            dxj = xyz[i, j + 1, 0] - xyz[i, j, 0]
+            dyj = xyz[i, j + 1, 1] - xyz[i, j, 1]
+            det = abs(dxi * dyj - dxj * dyi)
+            if det > 0:
+                wi = max(wi, np.sqrt(dyj * dyj + dxj * dxj) / det)
+                wj = max(wj, np.sqrt(dyi * dyi + dxi * dxi) / det)
+    # boundary: valid points with an invalid or outside 4-neighbour
+    nb = 0
+    edge = np.zeros((H, W), np.bool_)
+    for i in range(H):
+        for j in range(W):
+            if valid[i, j] and (i == 0 or j == 0 or i == H - 1 or j == W - 1 or not valid[i - 1, j]
+                                or not valid[i + 1, j] or not valid[i, j - 1] or not valid[i, j + 1]):
+                edge[i, j] = True
+                nb += 1
+    pts = np.empty((nb, 3))
+    m = 0
+    for i in range(H):
+        for j in range(W):
+            if edge[i, j]:
+                pts[m, 0] = xyz[i, j, 0]
+                pts[m, 1] = xyz[i, j, 1]
+                pts[m, 2] = xyz[i, j, 2]
+                m += 1
+    return lookup, wi, wj, pts
+
+
+_IDENTITY = np.eye(4)
 
 
 def organised_cloud(xyz_mm: np.ndarray, T_world_cloud: np.ndarray | None = None, sample: int = -1) -> Cloud:
@@ -177,73 +267,45 @@ def organised_cloud(xyz_mm: np.ndarray, T_world_cloud: np.ndarray | None = None,
     xyz = np.asarray(xyz_mm)
     if xyz.ndim != 3 or xyz.shape[2] != 3:
         raise DicvdError(f"organised_cloud: expected an (H, W, 3) array, got shape {xyz.shape}")
+    T = _IDENTITY
     if T_world_cloud is not None:
         T = np.asarray(T_world_cloud, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DicvdError(f"organised_cloud: sample {sample}: T_world_cloud must be a finite 4 x 4 matrix")
-        xyz = _to_world(xyz, T)
-    else:
-        xyz = np.array(xyz, dtype=np.float64)
-    valid = np.isfinite(xyz[..., 0]) & np.isfinite(xyz[..., 1]) & np.isfinite(xyz[..., 2])
-    H, W = valid.shape
-    n_valid = int(valid.sum())
+    H, W = xyz.shape[:2]
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64)         # one compiled specialisation
+    # eqs 7.8-7.9: x, y as planes in (i, j), least squares over the valid points of a sub-grid
+    # of every k-th row and column (~20k points: the plane's 6 numbers do not need more)
+    k = max(1, int(np.sqrt(H * W / 20000)))
+    world, valid, S, bx, by, bounds, n_valid = _world_and_sums(xyz, T, k)
     rows, cols = valid.any(axis=1), valid.any(axis=0)
     if n_valid < 3 or rows.sum() < 2 or cols.sum() < 2:
         raise DicvdError(f"organised_cloud: sample {sample}: {n_valid} valid points, too few for the "
                          "row/column model of eqs 7.8-7.9")
-    xyz[~valid] = np.nan
-    # eqs 7.8-7.9: x, y as planes in (i, j), least squares over the valid points of a sub-grid
-    # (~20k points: the plane's 6 numbers do not need more)
-    k = max(1, int(np.sqrt(n_valid / 20000)))
-    sv = valid[::k, ::k]
-    if sv.sum() < 3 or not (sv.any(axis=1).sum() >= 2 and sv.any(axis=0).sum() >= 2):
-        k, sv = 1, valid
-    ii, jj = np.nonzero(sv)
-    ii, jj = ii * k, jj * k
-    A = np.column_stack([np.ones(ii.size), ii, jj]).astype(np.float64)
-    coef, *_ = np.linalg.lstsq(A, xyz[ii, jj, :2], rcond=None)
-    origin = coef[0]
-    steps = coef[1:].T                      # [[x_i, x_j], [y_i, y_j]]
-    det = float(np.linalg.det(steps))
-    scale = float(np.abs(steps).max())
-    if not (scale > 0 and abs(det) > 1e-9 * scale ** 2):
+    if S[0, 0] < 3 or abs(np.linalg.det(S)) < 1e-9 * max(float(np.abs(S).max()), 1.0) ** 3:
+        # the k-grid missed the valid points (a sparse cloud): every valid point
+        world, valid, S, bx, by, bounds, n_valid = _world_and_sums(xyz, T, 1)
+    try:
+        cx, cy = np.linalg.solve(S, bx), np.linalg.solve(S, by)
+    except np.linalg.LinAlgError:
+        cx = cy = np.full(3, np.nan)
+    origin = np.array([cx[0], cy[0]])
+    steps = np.array([[cx[1], cx[2]], [cy[1], cy[2]]])      # [[x_i, x_j], [y_i, y_j]]
+    scale = float(np.abs(steps).max()) if np.all(np.isfinite(steps)) else 0.0
+    if not (scale > 0 and abs(float(np.linalg.det(steps))) > 1e-9 * scale ** 2):
         raise DicvdError(f"organised_cloud: sample {sample}: the cloud's rows and columns do not span the "
                          "ground plane (degenerate index steps)")
     inv = np.linalg.inv(steps)
-    ia, ja = np.arange(H, dtype=np.float64)[:, None], np.arange(W, dtype=np.float64)[None, :]
-    lookup = np.empty((H, W, 2))
-    lookup[..., 0] = origin[0] + steps[0, 0] * ia + steps[0, 1] * ja
-    lookup[..., 1] = origin[1] + steps[1, 0] * ia + steps[1, 1] * ja
-    # invalid points: the plane plus the residual (point - plane) of the nearest valid point, which
-    # follows the perspective and relief the plane leaves out (a hole then costs no index error)
-    resid = np.where(valid[..., None], xyz[..., :2] - lookup, 0.0)
-    if n_valid < H * W:
-        from scipy import ndimage
-        ni, nj = ndimage.distance_transform_edt(~valid, return_distances=False, return_indices=True)
-        resid = resid[ni, nj]
-    lookup += resid
     # The window (eqs 7.12-7.13 with the offset set to R): index extent of a circle of radius R is
     # R * |row of the inverse step matrix|. Local steps (perspective, relief) differ from the fitted
-    # ones, so the largest local inverse over the cloud is used (forward differences; NaN next to
-    # invalid points: left out).
-    with np.errstate(invalid="ignore", divide="ignore"):
-        x, y = xyz[..., 0], xyz[..., 1]
-        dxi, dxj = x[1:, :-1] - x[:-1, :-1], x[:-1, 1:] - x[:-1, :-1]
-        dyi, dyj = y[1:, :-1] - y[:-1, :-1], y[:-1, 1:] - y[:-1, :-1]
-        detl = np.abs(dxi * dyj - dxj * dyi)
-        ri = np.hypot(dyj, dxj) / detl       # rows of the local inverse [[dyj, -dxj], [-dyi, dxi]] / det
-        rj = np.hypot(dyi, dxi) / detl
-    boundary = _boundary(valid)
+    # ones, so the largest local inverse over the cloud is used, but at most 4x the fitted one (a
+    # few wild stereo points must not blow the window up).
+    lookup, wi, wj, boundary = _lookup_window_boundary(world, valid, origin[0], origin[1], steps[0, 0], steps[0, 1],
+                                                       steps[1, 0], steps[1, 1])
     g_ri, g_rj = float(np.hypot(*inv[0])), float(np.hypot(*inv[1]))
-    ok = np.isfinite(ri) & np.isfinite(rj)
-    # a few wild points (stereo outliers) must not blow the window up: at most 4x the fitted one
-    w_ri = min(float(np.max(ri[ok])) if ok.any() else g_ri, 4 * g_ri)
-    w_rj = min(float(np.max(rj[ok])) if ok.any() else g_rj, 4 * g_rj)
-    w_ri, w_rj = max(w_ri, g_ri), max(w_rj, g_rj)
-    vx, vy = xyz[..., 0][valid], xyz[..., 1][valid]
-    return Cloud(xyz, origin, steps, inv, lookup,
-                 (float(vx.min()), float(vy.min()), float(vx.max()), float(vy.max())),
-                 (w_ri, w_rj), xyz[boundary], n_valid, int(sample))
+    w_ri, w_rj = min(max(wi, g_ri), 4 * g_ri), min(max(wj, g_rj), 4 * g_rj)
+    return Cloud(world, origin, steps, inv, lookup, tuple(float(v) for v in bounds), (w_ri, w_rj), boundary,
+                 int(n_valid), int(sample))
 
 
 def grid_covering(clouds: Sequence[Cloud] | Sequence[tuple], step_mm: float) -> GridSpec:
@@ -299,7 +361,7 @@ def _accumulate_cloud(xyz, lookup, ox, oy, inv, ri, rj, iters, gx0, gy0, step, i
                     if d2 < min_d2:
                         d2 = min_d2
                     z = xyz[i, j, 2]
-                    w = d2 ** (-half_p)
+                    w = 1.0 / d2 if half_p == 1.0 else d2 ** (-half_p)
                     sw[b, iy] += w
                     swz[b, iy] += w * z
                     cnt[b, iy] += 1

@@ -5,10 +5,13 @@ Clouds: full-size stereo-like organised clouds (640 x 480, the terrain scenario'
 thesis sinusoid, with rig motion (roll, pitch, heave) and 10 % holes, one every 100 mm (about the
 thesis' 50 % overlap). Both grids at 1 mm, R = 1 mm, P = 2, over the same nodes:
 
-* structured: :func:`dicvd.terrain.grid.idw_block` (the index-structured neighbour search, with
-  the extrapolation of the nodes no point reaches), one core, numba compiled beforehand;
-* kdtree: :func:`dicvd.terrain.grid.kdtree_idw` (scipy cKDTree over all points of the clouds
-  reaching the rows, built in the timing: it is part of that method), one core.
+* structured: :func:`dicvd.terrain.grid.organised_cloud` per cloud (world points, index model,
+  window, boundary) and :func:`dicvd.terrain.grid.idw_block` per 1 m chunk (the index-structured
+  neighbour search, with the extrapolation of the nodes no point reaches), numba compiled
+  beforehand;
+* kdtree: the clouds' world points (numpy) and :func:`dicvd.terrain.grid.kdtree_idw` per chunk
+  (scipy cKDTree over all points of the clouds reaching the rows, built in the timing: it is part
+  of that method; no extrapolation).
 
 Printed: ms per metre of track for each, the ratio (target: structured >= 3x faster), and the
 largest difference between them where both are defined (the test's 1e-6 m). ``--stages`` also
@@ -53,6 +56,18 @@ def clouds_for(metres: float, spacing_mm: float = 100.0):
     return sc, [tg.organised_cloud(c, T, k) for k, (c, T) in enumerate(zip(sc.clouds_cam, sc.T_world_cam))]
 
 
+def _world_points(sc):
+    """What the KD-tree method needs of each cloud: its points in the world and their bounds (numpy)."""
+    from types import SimpleNamespace
+    out = []
+    for c, T in zip(sc.clouds_cam, sc.T_world_cam):
+        w = c.astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+        ok = np.isfinite(w[..., 0])
+        out.append(SimpleNamespace(xyz_mm=w, bounds_mm=(w[ok, 0].min(), w[ok, 1].min(), w[ok, 0].max(),
+                                                        w[ok, 1].max())))
+    return out
+
+
 def bench_methods(metres: float) -> None:
     t0 = time.perf_counter()
     sc, clouds = clouds_for(metres)
@@ -62,8 +77,14 @@ def bench_methods(metres: float) -> None:
     length_m = spec.nx * spec.step_mm / 1000
     print(f"grid {spec.nx} x {spec.ny} nodes ({length_m:.2f} m x {spec.ny * spec.step_mm / 1000:.2f} m at 1 mm)")
     tg.idw_block(clouds, tg.GridSpec(spec.x0_mm, spec.y0_mm, 1.0, 5, 5), p)   # compile (cached on disk)
+    # each method from the clouds as stereo gives them: its own per-cloud preparation is timed
+    t = time.perf_counter()
+    clouds = [tg.organised_cloud(c, T, k) for k, (c, T) in enumerate(zip(sc.clouds_cam, sc.T_world_cam))]
+    ts = t_prep_s = time.perf_counter() - t
+    t = time.perf_counter()
+    world = _world_points(sc)
+    tk = t_prep_k = time.perf_counter() - t
     chunk = 1000
-    ts = tk = 0.0
     worst = 0.0
     n_ext = n_def = 0
     for ix0 in range(0, spec.nx, chunk):
@@ -72,14 +93,16 @@ def bench_methods(metres: float) -> None:
         s = tg.idw_block(clouds, spec, p, ix0, ix1)
         ts += time.perf_counter() - t
         t = time.perf_counter()
-        k = tg.kdtree_idw(clouds, spec, p, ix0, ix1)
+        k = tg.kdtree_idw(world, spec, p, ix0, ix1)
         tk += time.perf_counter() - t
         both = np.isfinite(k.height_mm) & ~s.extrapolated
         worst = max(worst, float(np.max(np.abs(s.height_mm[both] - k.height_mm[both]), initial=0.0)))
         n_ext += int(s.extrapolated.sum())
         n_def += int(both.sum())
-    print(f"structured IDW (+ extrapolation): {ts:6.2f} s = {1000 * ts / length_m:7.0f} ms/m")
-    print(f"KD-tree IDW (reference):          {tk:6.2f} s = {1000 * tk / length_m:7.0f} ms/m")
+    print(f"structured IDW (cloud models {t_prep_s:.2f} s, + extrapolation): {ts:6.2f} s = "
+          f"{1000 * ts / length_m:7.0f} ms/m")
+    print(f"KD-tree IDW (reference; world points {t_prep_k:.2f} s):          {tk:6.2f} s = "
+          f"{1000 * tk / length_m:7.0f} ms/m")
     print(f"structured is {tk / ts:.1f}x faster (target >= 3x); largest difference where both are defined "
           f"{worst * 1e-3:.1e} m over {n_def} nodes; {n_ext} nodes extrapolated")
 

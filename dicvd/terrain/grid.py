@@ -107,10 +107,12 @@ class Cloud:
     xyz_mm : (H, W, 3) world points, NaN where invalid.
     origin_mm : (x_0,0, y_0,0) of the fitted plane; steps : [[x_step_i, x_step_j], [y_step_i, y_step_j]].
     inv_steps : its inverse (eqs 7.10-7.13 are this 2 x 2 system solved for the indices).
-    lookup_xy_mm : (H, W, 2) the cloud's x, y with invalid points replaced by the plane, so the
-        refinement always has a point to step from.
+    lookup_xy_mm : (H, W, 2) the cloud's x, y; an invalid point takes the plane plus the residual
+        (point - plane) of the nearest valid point in its row, so the refinement always has a point
+        to step from and holes cost no index error.
     bounds_mm : (x_min, y_min, x_max, y_max) of the valid points.
-    window : (Ri, Rj) half-sizes of the index window for a radius of 1 mm (scaled by R).
+    window_per_mm : index half-widths (rows, columns) of the window per mm of radius: the largest
+        local inverse step over the cloud (at most 4x the fitted one).
     boundary_xyz_mm : (B, 3) valid points with an invalid (or outside) 4-neighbour.
     """
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from dicvd.errors import DicvdError
 from dicvd.params import coerce_fields, param
-from tasks.stage import console, stage
+from tasks.stage import stage
 
 #: a grid wider than this across the track is not a road profile: the poses are wrong
 MAX_WIDTH_MM = 20_000.0
@@ -161,8 +161,6 @@ def subsample(ctx) -> dict:
             ctx.progress("bounds", k + 1, len(samples), "cloud")
     if not bounds:
         raise DicvdError(f"{ctx.campaign}/{ctx.run}: no stereo sample has a usable cloud ({'; '.join(skipped[:3])})")
-    for s in skipped:
-        console(f"  {ctx.run} subsample: warning: left out {s}")
     spec = tg.grid_covering(list(bounds.values()), idw.step_mm)
     if spec.ny * spec.step_mm > MAX_WIDTH_MM:
         raise DicvdError(f"{ctx.campaign}/{ctx.run}: the clouds span {spec.ny * spec.step_mm / 1000:.1f} m across "
@@ -189,9 +187,8 @@ def subsample(ctx) -> dict:
             if k not in cache:
                 try:
                     cache[k] = tg.organised_cloud(xyz[k], T[k], sample=int(samples["sample"].iloc[k]))
-                except DicvdError as e:      # too few points for the index model: left out, said once
-                    skipped.append(str(e))
-                    console(f"  {ctx.run} subsample: warning: left out {e}")
+                except DicvdError as e:      # too few points for the index model: left out
+                    skipped.append(str(e).removeprefix("organised_cloud: "))
                     del bounds[k]
                     cache[k] = None
         need = [k for k in need if cache.get(k) is not None]
@@ -215,14 +212,16 @@ def subsample(ctx) -> dict:
     write_table(track, ctx.out / "track.parquet", {c: "mm" for c in track.columns if c.endswith("_mm")} | {"t_s": "s"})
     n = spec.nx * spec.ny
     share_extra = n_extra / n
+    # said by the runner on every run, Cached or not: the numbers they qualify are read every time
+    warnings = [f"left out {w}" for w in skipped]
     if share_extra > 0.2:
-        console(f"  {ctx.run} subsample: warning: {100 * share_extra:.0f} % of the grid is extrapolated (nearest "
-                "neighbour, outside every cloud): the clouds do not cover the track; see the 'extrapolated' array")
+        warnings.append(f"{100 * share_extra:.0f} % of the grid is extrapolated (nearest neighbour, outside every "
+                        "cloud): the clouds do not cover the track; see the 'extrapolated' array")
     return {"nx": spec.nx, "ny": spec.ny, "step_mm": spec.step_mm, "x0_mm": spec.x0_mm, "y0_mm": spec.y0_mm,
             "length_m": spec.nx * spec.step_mm / 1000, "width_m": spec.ny * spec.step_mm / 1000,
             "clouds": len(bounds), "clouds_left_out": len(skipped), "poses": source,
             "measured_share": n_meas / n, "extrapolated_share": share_extra, "empty_share": n_nan / n,
-            "grid_s": took}
+            "grid_s": took, "console_warnings": warnings}
 
 
 # ---------------------------------------------------------------------------------------------

@@ -220,7 +220,7 @@ def test_terrain_measurement_keys_are_refused(tmp_path):
         validate_spec(spec, tmp_path)
 
 
-def test_a_sample_without_points_is_left_out_and_said(tmp_path, capsys):
+def test_a_sample_without_points_is_left_out_and_said(tmp_path):
     from tasks import terrain_grid as tgr
     scene = truth_scene(n_samples=3, spacing_mm=100.0)
     scene.clouds_cam[1][:] = np.nan                       # stereo found nothing in this sample
@@ -233,6 +233,6 @@ def test_a_sample_without_points_is_left_out_and_said(tmp_path, capsys):
                {"name": "run01", "truth": str(tmp_path / "truth.parquet")})
     s = tgr.subsample(ctx)
     assert s["clouds"] == 2 and s["clouds_left_out"] == 1
-    assert "left out sample 1: no valid point" in capsys.readouterr().err
+    assert s["console_warnings"] == ["left out sample 1: no valid point"]
     track = pd.read_parquet(ctx.out / "track.parquet")
     assert track["used"].tolist() == [True, False, True]

@@ -27,6 +27,13 @@ run`` (ingest, calibrate, stereo with ``stereo.stride=2``: one sample per 100 mm
 the grid against truth_height.npz: RMS after a 2nd-degree polynomial of the error is taken out
 (target <= 1 mm) and the sinusoid's amplitude on the centre line after detrending (60 mm, within 5 %).
 
+Figures (shared 2-core VM at load 12-22, so ~6-11x slower than quiet; 2026-12-18): 1 m, 11 clouds:
+structured 5.9 s/m vs KD-tree 46 s/m, 7.8x faster (7.2x before the per-cloud model was compiled,
+when it was left out of the timing), equal to 1.6e-16 m; subsample stage 8.4 s/m, detrend 1 s.
+--e2e 10: 201 frames -> 101 samples, stereo 335 s, subsample 108 s, detrend 2.2 s; grid 10416 x 417
+(11 % extrapolated); error -0.05 mm mean, 0.28 mm RMS, 0.28 mm after the polynomial; amplitude
+59.5 mm of 60. --e2e 3: 0.28 mm, amplitude 56.7 mm (poly2 over 1.7 wavelengths takes part of it).
+
 Run: .venv/bin/python bench/bench_terrain_grid.py [--metres 2] [--stages] [--e2e 10]
 """
 from __future__ import annotations

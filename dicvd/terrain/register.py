@@ -109,25 +109,34 @@ class IcpParams:
 
     Parameters
     ----------
-    voxel_mm : voxel down-sampling of both clouds before ICP (0: every point).
+    source_stride, target_stride : every n-th row and column of the organised clouds (not a voxel
+        grid: voxel centroids sit at different places on the two clouds, a bias of ~0.1 mm per
+        ICP on exact clouds; point-to-plane ICP onto raw target points has none).
     normal_radius_mm, normal_max_nn : normals of the target (hybrid radius / k search).
     max_distance_mm, levels : coarse-to-fine correspondence distances ``max_distance_mm / 2**i``,
-        ``i = 0 .. levels-1`` (the chain's seed is within ~1 mm, so 4 -> 2 -> 1 mm by default).
+        ``i = 0 .. levels-1``. The chain's seed is within ~0.1-0.5 mm, so 2 -> 1 mm: a wider
+        start lets ICP slide along weakly curved ground into more overlap (measured: 32 mm along
+        a sinusoid's crest from a 4 mm start, on exact clouds).
+    max_correction_mm, max_correction_deg : an ICP that moves the chain's pose by more is refused
+        (the chain's pose is kept and the row says why): the chain is good to a fraction of that.
     max_iterations : per level.
     robust : Tukey loss with the level's distance as scale (False: plain least squares).
-    condition : directions whose point-to-plane normal-matrix eigenvalue is below this share of
-        the largest keep the seed (see :func:`constrained_correction`; 0: take ICP's whole answer).
+    max_sigma_mm : directions ICP determines worse than this (1 sigma) keep the seed (see
+        :func:`constrained_correction`; 0: take ICP's whole answer).
     min_fitness : an ICP with a smaller inlier share is refused (the seed is kept, flagged).
     """
 
-    voxel_mm: float = param(1.5, ge=0)
+    source_stride: int = param(2, ge=1, le=64)
+    target_stride: int = param(1, ge=1, le=64)
     normal_radius_mm: float = param(6.0, gt=0)
     normal_max_nn: int = param(30, ge=3)
-    max_distance_mm: float = param(4.0, gt=0)
-    levels: int = param(3, ge=1, le=10)
+    max_distance_mm: float = param(2.0, gt=0)
+    levels: int = param(2, ge=1, le=10)
+    max_correction_mm: float = param(3.0, gt=0)
+    max_correction_deg: float = param(0.3, gt=0)
     max_iterations: int = param(30, ge=1, le=1000)
     robust: bool = param(True)
-    condition: float = param(1e-3, ge=0, lt=1)
+    max_sigma_mm: float = param(0.02, ge=0)
     min_fitness: float = param(0.2, ge=0, le=1)
 
     def __post_init__(self) -> None:
@@ -156,23 +165,29 @@ class FpfhParams:
     attempts : independent RANSAC runs (seeds ``seed .. seed+attempts-1``); the one whose ICP
         refinement has the highest fitness (then lowest RMSE) is kept.
     seed : Open3D's random seed for the first attempt.
+    max_jump_mm, max_jump_deg : in a run, an answer further than this from the constant-velocity
+        prediction (the last posed samples' motion) is refused (0: no check). Paving is a
+        regular pattern: on exact clouds of Belgian paving FPFH + RANSAC + ICP returned a
+        half-turn with fitness 0.63, which no vehicle makes between two samples.
     """
 
-    voxel_mm: float = param(1.0, ge=0)
-    normal_radius_mm: float = param(4.0, gt=0)
-    salient_radius_mm: float = param(6.0, gt=0)
-    non_max_radius_mm: float = param(6.0, gt=0)
+    voxel_mm: float = param(2.0, ge=0)
+    normal_radius_mm: float = param(5.0, gt=0)
+    salient_radius_mm: float = param(8.0, gt=0)
+    non_max_radius_mm: float = param(8.0, gt=0)
     gamma_21: float = param(0.975, gt=0, le=1)
     gamma_32: float = param(0.975, gt=0, le=1)
     min_neighbors: int = param(5, ge=3)
-    feature_radius_mm: float = param(10.0, gt=0)
+    feature_radius_mm: float = param(15.0, gt=0)
     feature_max_nn: int = param(100, ge=5)
-    ransac_distance_mm: float = param(2.0, gt=0)
+    ransac_distance_mm: float = param(3.0, gt=0)
     edge_length: float = param(0.9, gt=0, lt=1)
     max_iterations: int = param(100000, ge=100)
     confidence: float = param(0.999, gt=0, lt=1)
     attempts: int = param(3, ge=1, le=50)
     seed: int = param(0, ge=0)
+    max_jump_mm: float = param(50.0, ge=0)
+    max_jump_deg: float = param(5.0, ge=0)
 
     def __post_init__(self) -> None:
         coerce_fields(self)
@@ -291,9 +306,12 @@ class ChainStep:
     reason: str = ""
 
 
-def track_pair(grey0: np.ndarray, grey1: np.ndarray, p: ChainParams, mask: np.ndarray | None = None):
+def track_pair(grey0: np.ndarray, grey1: np.ndarray, p: ChainParams, mask: np.ndarray | None = None,
+               predict=None):
     """Corners of ``grey0`` tracked into ``grey1`` by pyramidal LK with a forward-backward check;
-    ``(pts0, pts1)`` (N, 2) float32."""
+    ``(pts0, pts1)`` (N, 2) float32. ``predict(pts0) -> pts1`` (NaN where it cannot) starts LK
+    where a motion prediction puts each corner; otherwise the whole image's shift by phase
+    correlation does."""
     g0, g1 = np.asarray(grey0, np.uint8), np.asarray(grey1, np.uint8)
     m = None if mask is None else np.asarray(mask, np.uint8)
     p0 = cv2.goodFeaturesToTrack(g0, p.max_corners, p.quality_level, p.min_distance_px, mask=m, blockSize=7)
@@ -301,16 +319,34 @@ def track_pair(grey0: np.ndarray, grey1: np.ndarray, p: ChainParams, mask: np.nd
         return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
     lk = dict(winSize=(p.win_px, p.win_px), maxLevel=p.levels,
               criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 40, 0.003))
-    p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, None, **lk)
-    pb, st2, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, None, **lk)
+    # the whole image's shift by phase correlation starts LK: at 50 % overlap the ground moves a
+    # quarter of the image or more between samples, beyond the pyramid's reach from zero
+    guess = None
+    if predict is not None:
+        guess = np.asarray(predict(p0.reshape(-1, 2)), np.float32).reshape(-1, 1, 2)
+        keep = np.isfinite(guess).all(axis=(1, 2))
+        p0, guess = p0[keep], guess[keep]
+        if not len(p0):
+            return np.zeros((0, 2), np.float32), np.zeros((0, 2), np.float32)
+    else:
+        win = cv2.createHanningWindow(g0.shape[::-1], cv2.CV_32F)
+        (dx, dy), _ = cv2.phaseCorrelate(g0.astype(np.float32), g1.astype(np.float32), win)
+        guess = (p0 + np.float32([dx, dy])).astype(np.float32)
+    p1, st1, _ = cv2.calcOpticalFlowPyrLK(g0, g1, p0, guess, flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
+    pb, st2, _ = cv2.calcOpticalFlowPyrLK(g1, g0, p1, p0.copy(), flags=cv2.OPTFLOW_USE_INITIAL_FLOW, **lk)
     fb = np.linalg.norm((pb - p0).reshape(-1, 2), axis=1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb < p.fb_max_px)
     return p0.reshape(-1, 2)[ok], p1.reshape(-1, 2)[ok]
 
 
 def chain_step(prev_xyz, prev_grey, cur_xyz, cur_grey, p: ChainParams, rng: np.random.Generator,
-               prev_sharpness: float | None = None) -> ChainStep:
-    """``T_local`` of the current sample in the previous sample's camera frame (eqs 7.1-7.3)."""
+               prev_sharpness: float | None = None, K: np.ndarray | None = None,
+               T_pred: np.ndarray | None = None) -> ChainStep:
+    """``T_local`` of the current sample in the previous sample's camera frame (eqs 7.1-7.3).
+
+    ``K`` (the rectified left camera matrix) and ``T_pred`` (a predicted ``T_local``) start each
+    track where the prediction projects its 3D point (bridges gaps and periodic textures, where a
+    whole-image shift is ambiguous)."""
     for name, g in (("previous", prev_grey), ("current", cur_grey)):
         if float(np.std(g)) < p.min_contrast:
             return ChainStep(None, 0, 0, np.nan, f"blank {name} image (grey std {float(np.std(g)):.1f} "
@@ -321,7 +357,15 @@ def chain_step(prev_xyz, prev_grey, cur_xyz, cur_grey, p: ChainParams, rng: np.r
             return ChainStep(None, 0, 0, np.nan, f"blurred image (sharpness {s:.3g} < "
                                                  f"{p.min_sharpness_ratio:g} x the previous {prev_sharpness:.3g})")
     valid0 = np.isfinite(np.asarray(prev_xyz)[..., 2])
-    pts0, pts1 = track_pair(prev_grey, cur_grey, p, mask=valid0)
+    predict = None
+    if K is not None and T_pred is not None:
+        Ti = invert(T_pred)
+
+        def predict(px):
+            X = sample_cloud(prev_xyz, px) @ Ti[:3, :3].T + Ti[:3, 3]   # in the current camera frame
+            uv = X @ np.asarray(K, float).T
+            return uv[:, :2] / uv[:, 2:3]
+    pts0, pts1 = track_pair(prev_grey, cur_grey, p, mask=valid0, predict=predict)
     P0 = sample_cloud(prev_xyz, pts0)
     P1 = sample_cloud(cur_xyz, pts1)
     ok = np.isfinite(P0).all(axis=1) & np.isfinite(P1).all(axis=1)
@@ -383,27 +427,30 @@ class PairResult:
 
 
 def constrained_correction(T_seed: np.ndarray, T_icp: np.ndarray, src_pts: np.ndarray, tgt_pts: np.ndarray,
-                           tgt_normals: np.ndarray, condition: float, radius_mm: float | None = None) -> np.ndarray:
-    """ICP's answer with the directions the clouds do not constrain reset to the seed's.
+                           tgt_normals: np.ndarray, max_sigma_mm: float) -> np.ndarray:
+    """ICP's answer with the directions the clouds do not determine reset to the seed's.
 
-    Point-to-plane ICP on a near-flat surface cannot see the in-plane translations nor the
-    rotation about the plane's normal (the normal matrix ``sum J^T J``, ``J = [(p x n)^T / r,
-    n^T]``, is singular there), and Open3D's solver gives arbitrary values in them. The
-    correction ``T_icp T_seed^-1`` (target frame) is taken as a twist, projected onto the
-    eigenvectors whose eigenvalue is at least ``condition`` x the largest, and applied to the
-    seed. Rotations are scaled by the target's radius ``r`` (mm per rad), so both kinds of
-    direction are compared in mm. ``src_pts``/``tgt_pts``/``tgt_normals``: the correspondences.
+    Point-to-plane ICP on near-flat ground cannot see the in-plane translations nor the rotation
+    about the plane's normal (the normal matrix ``H = sum J^T J``, ``J = [(q x n)^T / r, n^T]``,
+    is singular there), and Open3D's solver gives arbitrary values in them; weakly curved ground
+    (a sinusoid's crest, a paving's grid along its joints) determines some only to tenths of a
+    mm. The correction ``T_icp T_seed^-1`` (target frame) is taken as a twist (rotations times
+    the target's radius ``r``, so every component is in mm) and projected onto the eigenvectors
+    of ``H`` whose 1-sigma, ``rms residual / sqrt(eigenvalue)``, is at most ``max_sigma_mm``;
+    the others keep the seed (the chain, good to a few hundredths of a mm between samples).
+    ``src_pts`` (already moved by ``T_icp``) / ``tgt_pts`` / ``tgt_normals``: the correspondences.
     """
-    if condition <= 0 or len(tgt_pts) < 6:
+    if max_sigma_mm <= 0 or len(tgt_pts) < 6:
         return T_icp
     D = T_icp @ invert(T_seed)
     rvec = cv2.Rodrigues(D[:3, :3])[0].ravel()
     q = tgt_pts - tgt_pts.mean(axis=0)
-    r = float(radius_mm or np.sqrt(np.mean(np.sum(q ** 2, axis=1))) or 1.0)
+    r = float(np.sqrt(np.mean(np.sum(q ** 2, axis=1)))) or 1.0
     J = np.hstack([np.cross(tgt_pts, tgt_normals) / r, tgt_normals])
-    H = J.T @ J
-    w, V = np.linalg.eigh(H)
-    keep = w >= condition * w[-1]
+    res = np.sum((src_pts - tgt_pts) * tgt_normals, axis=1)
+    sigma_res = float(np.sqrt(np.mean(res ** 2)))
+    w, V = np.linalg.eigh(J.T @ J)
+    keep = sigma_res <= max_sigma_mm * np.sqrt(np.maximum(w, 0.0))
     x = np.concatenate([rvec * r, D[:3, 3]])
     x = V[:, keep] @ (V[:, keep].T @ x)
     D2 = _rt(cv2.Rodrigues(x[:3] / r)[0], x[3:])
@@ -415,7 +462,7 @@ def icp_refine(src_pts: np.ndarray, tgt, T_init: np.ndarray, p: IcpParams) -> Pa
     see :func:`prepare_target`), coarse to fine from ``T_init``."""
     o3d = _o3d()
     reg = o3d.pipelines.registration
-    src = _cloud(src_pts, p.voxel_mm)
+    src = _cloud(src_pts, 0.0)
     T = np.asarray(T_init, np.float64)
     res = None
     for d in p.distances_mm():
@@ -430,13 +477,19 @@ def icp_refine(src_pts: np.ndarray, tgt, T_init: np.ndarray, p: IcpParams) -> Pa
         T = np.asarray(res.transformation)
     c = np.asarray(res.correspondence_set)
     tp, tn = np.asarray(tgt.points)[c[:, 1]], np.asarray(tgt.normals)[c[:, 1]]
-    T = constrained_correction(np.asarray(T_init, float), T, np.asarray(src.points)[c[:, 0]], tp, tn, p.condition)
+    sp = np.asarray(src.points)[c[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    T = constrained_correction(np.asarray(T_init, float), T, sp, tp, tn, p.max_sigma_mm)
     return PairResult(T, float(res.fitness), float(res.inlier_rmse))
 
 
 def prepare_target(pts: np.ndarray, p: IcpParams):
-    """The ICP target: down-sampled, with normals (reused while a key sample stays the key)."""
-    return _with_normals(_cloud(pts, p.voxel_mm), p.normal_radius_mm, p.normal_max_nn)
+    """The ICP target with normals (reused while a key sample stays the key)."""
+    return _with_normals(_cloud(pts, 0.0), p.normal_radius_mm, p.normal_max_nn)
+
+
+def strided(xyz: np.ndarray, stride: int) -> np.ndarray:
+    """The valid points (N, 3) of every ``stride``-th row and column of an organised cloud."""
+    return _points(np.asarray(xyz)[::stride, ::stride])
 
 
 def _iss_fpfh(pts: np.ndarray, p: FpfhParams):
@@ -457,11 +510,13 @@ def _iss_fpfh(pts: np.ndarray, p: FpfhParams):
 
 
 def register_fpfh(src_pts: np.ndarray, tgt_pts: np.ndarray, p: FpfhParams, icp: IcpParams,
-                  tgt=None) -> PairResult:
+                  tgt=None, prior: np.ndarray | None = None) -> PairResult:
     """``src`` onto ``tgt`` with no prior: ISS key points of both, FPFH features at them, mutual
     nearest features as correspondences, Open3D's correspondence RANSAC scored on the whole
     clouds, then ICP (:func:`icp_refine`). ``attempts`` RANSAC runs; the best ICP fitness wins.
-    ``tgt``: the ICP target prepared by :func:`prepare_target` (built here when None)."""
+    ``tgt``: the ICP target prepared by :func:`prepare_target` (built here when None);
+    ``prior``: a predicted transform; answers beyond ``max_jump_mm``/``max_jump_deg`` from it
+    are refused."""
     from scipy.spatial import cKDTree
 
     o3d = _o3d()
@@ -489,16 +544,23 @@ def register_fpfh(src_pts: np.ndarray, tgt_pts: np.ndarray, p: FpfhParams, icp: 
              reg.CorrespondenceCheckerBasedOnDistance(p.ransac_distance_mm)],
             reg.RANSACConvergenceCriteria(p.max_iterations, p.confidence))
         res = icp_refine(src_pts, tgt, np.asarray(r.transformation), replace_condition(icp))
+        if prior is not None and (p.max_jump_mm > 0 or p.max_jump_deg > 0) and not res.reason:
+            mm, deg = _moved(prior, res.T)
+            if (p.max_jump_mm > 0 and mm > p.max_jump_mm) or (p.max_jump_deg > 0 and deg > p.max_jump_deg):
+                res = PairResult(res.T, 0.0, np.nan, f"{mm:.0f} mm, {deg:.1f} deg from the constant-velocity "
+                                                      f"prediction (> {p.max_jump_mm:g} mm or {p.max_jump_deg:g} deg)")
         if best is None or (res.fitness, -np.nan_to_num(res.rmse_mm, nan=np.inf)) > \
                 (best.fitness, -np.nan_to_num(best.rmse_mm, nan=np.inf)):
             best = res
+    if best.reason:
+        return best
     return best
 
 
 def replace_condition(icp: IcpParams) -> IcpParams:
     """``icp`` without the degeneracy projection: a RANSAC seed is no better in any direction."""
     from dataclasses import replace
-    return replace(icp, condition=0.0)
+    return replace(icp, max_sigma_mm=0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -536,6 +598,29 @@ def ground_attitude(xyz: np.ndarray, T_world_cam: np.ndarray, mount: Mount, radi
 # ---------------------------------------------------------------------------------------------
 # The run
 # ---------------------------------------------------------------------------------------------
+def _usable(grey: np.ndarray, last, p: ChainParams) -> bool:
+    """Whether an image can start the next chain step (not blank, not blurred against the last)."""
+    if float(np.std(grey)) < p.min_contrast:
+        return False
+    return not (last is not None and p.min_sharpness_ratio > 0 and
+                image_sharpness(grey) < p.min_sharpness_ratio * last[3])
+
+
+def _root(D: np.ndarray, n: int) -> np.ndarray:
+    """The per-sample motion of a motion over ``n`` samples (rotation vector and translation / n)."""
+    rv = cv2.Rodrigues(D[:3, :3])[0].ravel() / n
+    return _rt(cv2.Rodrigues(rv)[0], D[:3, 3] / n)
+
+
+def _moved(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
+    """(mm, deg) between two poses of a cloud: the largest displacement of its centre region
+    (the camera's optical axis at 600 mm, a stand-in for the points) and the rotation angle."""
+    D = T_b @ invert(T_a)
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(D[:3, :3]) - 1) / 2, -1.0, 1.0))))
+    centre = T_a[:3, :3] @ np.array([0.0, 0.0, 600.0]) + T_a[:3, 3]
+    return float(np.linalg.norm(D[:3, :3] @ centre + D[:3, 3] - centre)), ang
+
+
 def _extent_along(pts: np.ndarray, direction: np.ndarray) -> float:
     """Length (mm) of a cloud along a unit direction (1st to 99th percentile)."""
     if len(pts) < 10:
@@ -545,7 +630,8 @@ def _extent_along(pts: np.ndarray, direction: np.ndarray) -> float:
     return float(hi - lo)
 
 
-def register_run(samples, mount, params: RegisterParams = RegisterParams(), progress=None):
+def register_run(samples, mount, params: RegisterParams = RegisterParams(), K: np.ndarray | None = None,
+                 progress=None):
     """Poses of every sample of a run.
 
     Parameters
@@ -555,6 +641,9 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), prog
         where invalid; ``grey`` the rectified left image aligned with them.
     mount : the left camera's mount (:class:`dicvd.mount.Mount` or a dict)
     params : RegisterParams
+    K : (3, 3) camera matrix of the rectified left image, or None. With it, the chain starts its
+        tracks where the constant-velocity prediction projects them (else at the whole image's
+        phase-correlation shift).
     progress : callable(done) or None
 
     Returns
@@ -569,7 +658,9 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), prog
     T_cv = invert(T_vc)
     rng = np.random.default_rng(p.seed)
     rows, Ts = [], []
-    prev = None         # (xyz, grey, T_total, sharpness) of the last posed sample
+    prev = None         # (xyz, grey, T_total, sharpness, i) of the last posed sample
+    prev_img = None     # the same of the last posed sample whose image was usable (the chain's start)
+    velocity = None     # (T per sample, i): the last chain motion, for the fallback's prediction
     key = None          # (pts, prepared target, T_total) of the key sample
     for n_done, (sample, frame, t_s, xyz, grey) in enumerate(samples):
         xyz = np.asarray(xyz, np.float32)
@@ -585,10 +676,13 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), prog
                 T_total, row["method"] = np.eye(4), "chain"
                 row["overlap"] = 1.0
         else:
-            step = chain_step(prev[0], prev[1], xyz, grey, p.chain, rng, prev[3])
+            # a blank or blurred image leaves a gap the chain bridges from the last usable one
+            start = prev_img if prev_img is not None else prev
+            T_pred = None if velocity is None else np.linalg.matrix_power(velocity, max(1, n_done - start[4]))
+            step = chain_step(start[0], start[1], xyz, grey, p.chain, rng, start[3], K, T_pred)
             row["n_tracks"], row["n_inliers"] = step.n_tracks, step.n_inliers
             if step.T_local is not None:
-                T_total = prev[2] @ step.T_local                       # eq. 7.4
+                T_total = start[2] @ step.T_local                       # eq. 7.4
                 row["method"], row["rmse_mm"] = "chain", step.rms_mm
                 if p.use_icp and key is not None:
                     T_rel = invert(key[2]) @ T_total                    # current -> key camera frame
@@ -598,7 +692,12 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), prog
                     ov = 1.0 - dist / length if np.isfinite(length) and length > 0 else np.nan
                     row["overlap"] = ov
                     if np.isfinite(ov) and ov <= p.overlap:
-                        r = icp_refine(pts, key[1], T_rel, p.icp)
+                        r = icp_refine(strided(xyz, p.icp.source_stride), key[1], T_rel, p.icp)
+                        moved_mm, turned_deg = _moved(T_rel, r.T)
+                        if not r.reason and (moved_mm > p.icp.max_correction_mm
+                                             or turned_deg > p.icp.max_correction_deg):
+                            r = PairResult(r.T, r.fitness, r.rmse_mm, f"it moved the chain's pose by {moved_mm:.2f} mm, "
+                                                                      f"{turned_deg:.3f} deg")
                         if r.fitness >= p.icp.min_fitness and not r.reason:
                             T_total = key[2] @ r.T                      # eq. 7.5
                             row.update(method="chain+icp", fitness=r.fitness, rmse_mm=r.rmse_mm)
@@ -607,8 +706,11 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), prog
                                              "chain pose kept")
             elif len(pts) >= 100:
                 # the fallback: ISS + FPFH + RANSAC onto the last posed sample, then ICP
-                tgt_pts = _points(prev[0])
-                r = register_fpfh(pts, tgt_pts, p.fpfh, p.icp)
+                prior = None
+                if velocity is not None:
+                    prior = np.linalg.matrix_power(velocity, max(1, n_done - prev[4]))
+                r = register_fpfh(strided(xyz, p.icp.source_stride), strided(prev[0], p.icp.target_stride),
+                                  p.fpfh, p.icp, prior=prior)
                 if r.fitness >= p.icp.min_fitness and not r.reason:
                     T_total = prev[2] @ r.T
                     row.update(method="fpfh+icp", fitness=r.fitness, rmse_mm=r.rmse_mm,
@@ -630,9 +732,16 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), prog
             row.update(x_m=T_wv[0, 3] / 1000.0, y_m=T_wv[1, 3] / 1000.0, z_m=T_wv[2, 3] / 1000.0, roll_deg=r_,
                        pitch_deg=p_, yaw_deg=y_, height_mm=h, ground_roll_deg=gr, ground_pitch_deg=gp)
             Ts.append(T_wc)
-            prev = (xyz, grey, T_total, image_sharpness(grey))
+            if prev is not None and row["method"] != "fpfh+icp":
+                gap = n_done - prev[4]
+                D = invert(prev[2]) @ T_total
+                velocity = D if gap == 1 else _root(D, gap)
+            prev = (xyz, grey, T_total, image_sharpness(grey), n_done)
+            if _usable(grey, prev_img, p.chain):
+                prev_img = prev
             if key is None or row["method"] in ("chain+icp", "fpfh+icp"):
-                key = (pts, prepare_target(pts, p.icp), T_total) if p.use_icp else (pts, None, T_total)
+                key = (pts, prepare_target(strided(xyz, p.icp.target_stride), p.icp) if p.use_icp else None,
+                       T_total)
         rows.append(row)
         if progress:
             progress(n_done + 1)

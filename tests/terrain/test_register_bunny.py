@@ -16,10 +16,9 @@ import numpy as np
 import pytest
 
 from dicvd.terrain.register import FpfhParams, IcpParams, register_fpfh
+from tests.helpers import SHARED_DATA
 
-DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "pcl-registration"
-if not DATA.exists():
-    DATA = Path("/work/shared/data/pcl-registration")
+DATA = SHARED_DATA / "pcl-registration"
 
 #: PCL's bun0 -> bun4 ground truth (metres)
 GT = np.array([[0.825336, 0, -0.564642, 0.037267], [0, 1, 0, 0], [0.564642, 0, 0.825336, 0.038325], [0, 0, 0, 1]])
@@ -27,7 +26,7 @@ GT = np.array([[0.825336, 0, -0.564642, 0.037267], [0, 1, 0, 0], [0.564642, 0, 0
 #: the bunny's scale: ~5 mm between points (the terrain defaults assume ~0.75 mm)
 BUNNY_FPFH = FpfhParams(voxel_mm=0.0, normal_radius_mm=15.0, salient_radius_mm=10.0, non_max_radius_mm=10.0,
                         feature_radius_mm=30.0, ransac_distance_mm=10.0, attempts=3)
-BUNNY_ICP = IcpParams(voxel_mm=0.0, normal_radius_mm=15.0, max_distance_mm=20.0, levels=3, condition=0.0)
+BUNNY_ICP = IcpParams(normal_radius_mm=15.0, max_distance_mm=20.0, levels=3, max_sigma_mm=0.0)
 
 
 def read_pcd_xyz(path: Path) -> np.ndarray:

@@ -58,8 +58,8 @@ __all__ = ["ChainParams", "IcpParams", "FpfhParams", "RegisterParams", "ChainSte
 METHODS = ("chain", "chain+icp", "fpfh+icp", "none")
 
 POSE_COLUMNS = ["sample", "frame", "t_s", "x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg", "method",
-                "fitness", "rmse_mm", "n_tracks", "n_inliers", "overlap", "height_mm", "ground_roll_deg",
-                "ground_pitch_deg", "reason"]
+                "fitness", "rmse_mm", "n_tracks", "n_inliers", "overlap", "height_mm", "ground_distance_mm",
+                "ground_roll_deg", "ground_pitch_deg", "reason"]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -567,32 +567,36 @@ def replace_condition(icp: IcpParams) -> IcpParams:
 # Ground under the camera
 # ---------------------------------------------------------------------------------------------
 def ground_attitude(xyz: np.ndarray, T_world_cam: np.ndarray, mount: Mount, radius_mm: float):
-    """(height_mm, roll_deg, pitch_deg) of the rig over the ground below it.
+    """(height_mm, distance_mm, roll_deg, pitch_deg) of the rig over the ground below it.
 
-    ``height_mm``: the optical centre's height above the ground point directly below it (world
-    vertical), from a plane through the cloud's points within ``radius_mm`` of that point;
-    roll/pitch: the vehicle's attitude relative to that plane (as the side-slip stereo method).
-    NaN when fewer than 50 points are there.
+    A plane is fitted (least squares, z on x, y of the world) to the cloud's points within
+    ``radius_mm`` (horizontally) of the optical centre's nadir. ``height_mm``: the optical
+    centre's height above that plane directly below it, along the world's vertical (the truth's
+    ``ride_height_mm``); ``distance_mm``: its perpendicular distance to the plane (needs no
+    vertical); roll/pitch: the vehicle's attitude relative to the plane (as the side-slip stereo
+    method). NaN when fewer than 50 points are there.
     """
+    nan = (np.nan,) * 4
     pts = _points(xyz)
     if len(pts) < 50:
-        return np.nan, np.nan, np.nan
+        return nan
     R, c = T_world_cam[:3, :3], T_world_cam[:3, 3]
     w = pts @ R.T + c
     near = np.hypot(w[:, 0] - c[0], w[:, 1] - c[1]) <= radius_mm
     if near.sum() < 50:
-        return np.nan, np.nan, np.nan
+        return nan
     q = w[near]
     A = np.column_stack([q[:, 0] - c[0], q[:, 1] - c[1], np.ones(len(q))])
     coef, *_ = np.linalg.lstsq(A, q[:, 2], rcond=None)
     height = float(c[2] - coef[2])
     n_world = np.array([-coef[0], -coef[1], 1.0])
     n_world /= np.linalg.norm(n_world)
+    distance = float(height * n_world[2])
     R_world_veh = R @ as_mount(mount).R_body_cam.T
     u = R_world_veh.T @ n_world          # the ground's up-normal in the vehicle frame
     pitch = float(np.degrees(np.arcsin(np.clip(-u[0], -1.0, 1.0))))
     roll = float(np.degrees(np.arctan2(u[1], u[2])))
-    return height, roll, pitch
+    return height, distance, roll, pitch
 
 
 # ---------------------------------------------------------------------------------------------
@@ -723,14 +727,16 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), K: n
         if T_total is None:
             Ts.append(np.full((4, 4), np.nan))
             row.update(x_m=np.nan, y_m=np.nan, z_m=np.nan, roll_deg=np.nan, pitch_deg=np.nan, yaw_deg=np.nan,
-                       height_mm=np.nan, ground_roll_deg=np.nan, ground_pitch_deg=np.nan)
+                       height_mm=np.nan, ground_distance_mm=np.nan, ground_roll_deg=np.nan,
+                       ground_pitch_deg=np.nan)
         else:
             T_wc = T_vc @ T_total
             T_wv = T_wc @ T_cv
             r_, p_, y_ = euler_deg(T_wv[:3, :3])
-            h, gr, gp = ground_attitude(xyz, T_wc, mount, p.ground_radius_mm)
+            h, dist_mm, gr, gp = ground_attitude(xyz, T_wc, mount, p.ground_radius_mm)
             row.update(x_m=T_wv[0, 3] / 1000.0, y_m=T_wv[1, 3] / 1000.0, z_m=T_wv[2, 3] / 1000.0, roll_deg=r_,
-                       pitch_deg=p_, yaw_deg=y_, height_mm=h, ground_roll_deg=gr, ground_pitch_deg=gp)
+                       pitch_deg=p_, yaw_deg=y_, height_mm=h, ground_distance_mm=dist_mm, ground_roll_deg=gr,
+                       ground_pitch_deg=gp)
             Ts.append(T_wc)
             if prev is not None and row["method"] != "fpfh+icp":
                 gap = n_done - prev[4]
@@ -749,3 +755,105 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), K: n
         raise DicvdError("register: no samples to register (the stereo stage wrote none)")
     df = pd.DataFrame(rows)[POSE_COLUMNS]
     return df, np.array(Ts)
+
+
+# ---------------------------------------------------------------------------------------------
+# Comparison with a reference (INS) and with a simulated run's truth
+# ---------------------------------------------------------------------------------------------
+def relative_vehicle_poses(R_world_veh: np.ndarray, p_world_mm: np.ndarray) -> np.ndarray:
+    """Vehicle poses (n, 4, 4) relative to the first: ``T_0^-1 T_k`` (what the registration measures)."""
+    T = np.tile(np.eye(4), (len(p_world_mm), 1, 1))
+    T[:, :3, :3] = R_world_veh
+    T[:, :3, 3] = p_world_mm
+    return np.einsum("ij,njk->nik", invert(T[0]), T)
+
+
+def reference_poses(ref: pd.DataFrame, t_s, lag_s: float = 0.0) -> pd.DataFrame:
+    """A reference's vehicle poses at the samples' times, relative to its pose at the first of them.
+
+    ``ref``: ``t_s`` (DAQ clock), ``roll_deg``, ``pitch_deg``, ``yaw_deg``, and ``x_m, y_m, z_m``
+    or ``x_mm, y_mm, z_mm`` (INS reference file on the DAQ clock, or a simulated run's truth),
+    linearly interpolated at ``t_s + lag_s``. Returns ``x_m .. yaw_deg`` in the reference's vehicle
+    frame at the first time (the registration's world), NaN outside the reference's time span.
+    """
+    t_ref = ref["t_s"].to_numpy(float)
+    tq = np.asarray(t_s, float) + lag_s
+    if "x_m" in ref:
+        pos = np.column_stack([ref[f"{a}_m"].to_numpy(float) * 1000.0 for a in "xyz"])
+    elif "x_mm" in ref:
+        pos = np.column_stack([ref[f"{a}_mm"].to_numpy(float) for a in "xyz"])
+    else:
+        raise DicvdError(f"reference poses: need x_m, y_m, z_m (or _mm) columns; have {list(ref.columns)}")
+    missing = [c for c in ("roll_deg", "pitch_deg", "yaw_deg") if c not in ref]
+    if missing:
+        raise DicvdError(f"reference poses: no {missing} columns; have {list(ref.columns)}")
+    ang = np.column_stack([np.unwrap(np.radians(ref[c].to_numpy(float))) for c in ("roll_deg", "pitch_deg", "yaw_deg")])
+    inside = (tq >= t_ref[0]) & (tq <= t_ref[-1])
+    out = pd.DataFrame({"t_s": np.asarray(t_s, float)})
+    for c in ("x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg"):
+        out[c] = np.nan
+    first = np.nonzero(inside)[0]
+    if not len(first):
+        return out
+    P = np.column_stack([np.interp(tq, t_ref, pos[:, k]) for k in range(3)])
+    A = np.degrees(np.column_stack([np.interp(tq, t_ref, ang[:, k]) for k in range(3)]))
+    Rs = np.array([rotation_rpy_deg(*a) for a in A])
+    rel = relative_vehicle_poses(Rs[first[0]:], P[first[0]:])
+    rows = np.zeros((len(rel), 6))
+    for k, T in enumerate(rel):
+        rows[k, :3] = T[:3, 3] / 1000.0
+        rows[k, 3:] = euler_deg(T[:3, :3])
+    sel = np.arange(first[0], len(tq))
+    vals = np.where(inside[sel, None], rows, np.nan)
+    out.loc[sel, ["x_m", "y_m", "z_m", "roll_deg", "pitch_deg", "yaw_deg"]] = vals
+    return out
+
+
+def pose_errors(poses: pd.DataFrame, ref: pd.DataFrame, reference: str) -> tuple[pd.DataFrame, pd.DataFrame]:
+    """Per-sample errors of the registered poses against a reference's (:func:`reference_poses`,
+    same rows), and the summary table (one row per quantity: n, bias, RMS, max |error|).
+
+    Positions are compared as travelled since the first posed sample (both in the first sample's
+    vehicle frame); ``drift_pct`` is the position error at the last posed sample per distance
+    travelled along the reference's path.
+    """
+    ok = poses["method"].ne("none").to_numpy() & np.isfinite(ref["x_m"].to_numpy(float))
+    err = pd.DataFrame({"sample": poses["sample"], "t_s": poses["t_s"]})
+    for c in ("x_m", "y_m", "z_m"):
+        err[c.replace("_m", "_error_mm")] = (poses[c] - ref[c]) * 1000.0
+    for c in ("roll_deg", "pitch_deg", "yaw_deg"):
+        d = poses[c] - ref[c]
+        err[c.replace("_deg", "_error_deg")] = (d + 180.0) % 360.0 - 180.0
+    err.loc[~ok, err.columns[2:]] = np.nan
+    P = ref[["x_m", "y_m", "z_m"]].to_numpy(float) * 1000.0
+    path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(np.where(np.isfinite(P), P, np.nan), axis=0),
+                                                           axis=1))])
+    err["distance_m"] = path / 1000.0
+    rows = []
+    for c in err.columns[2:-1]:
+        e = err.loc[ok, c].to_numpy(float)
+        e = e[np.isfinite(e)]
+        unit = "mm" if c.endswith("_mm") else "deg"
+        rows.append({"reference": reference, "quantity": c.replace("_error_mm", "").replace("_error_deg", ""),
+                     "unit": unit, "n": int(len(e)), "bias": float(e.mean()) if len(e) else np.nan,
+                     "rms": float(np.sqrt(np.mean(e ** 2))) if len(e) else np.nan,
+                     "max_abs": float(np.abs(e).max()) if len(e) else np.nan})
+    last = np.nonzero(ok)[0]
+    if len(last) > 1:
+        k = last[-1]
+        e = err.loc[k, ["x_error_mm", "y_error_mm", "z_error_mm"]].to_numpy(float)
+        dist = float(path[k] - path[last[0]])
+        rows.append({"reference": reference, "quantity": "position drift", "unit": "% of distance",
+                     "n": int(len(last)), "bias": np.nan,
+                     "rms": np.nan, "max_abs": float(np.linalg.norm(e) / dist * 100.0) if dist > 0 else np.nan,
+                     "distance_m": dist / 1000.0})
+    return err, pd.DataFrame(rows)
+
+
+def height_errors(heights_mm: np.ndarray, truth_mm: np.ndarray, reference: str) -> dict:
+    """The summary row of ride-height errors (mm)."""
+    e = np.asarray(heights_mm, float) - np.asarray(truth_mm, float)
+    e = e[np.isfinite(e)]
+    return {"reference": reference, "quantity": "height", "unit": "mm", "n": int(len(e)),
+            "bias": float(e.mean()) if len(e) else np.nan, "rms": float(np.sqrt(np.mean(e ** 2))) if len(e) else np.nan,
+            "max_abs": float(np.abs(e).max()) if len(e) else np.nan}

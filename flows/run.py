@@ -76,6 +76,8 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
         measured.append(runner("compare_slip", slip, ingest))
     if "terrain" in run_spec.get("measurements", {}):
         clouds = runner("stereo", ingest, calibration)
+        poses = runner("register", clouds, ingest, calibration)
+        measured.append(poses)
     runner("report", ingest, calibration, *measured)
 
     return {**states, **runner.states}

@@ -11,3 +11,4 @@ def register_all() -> None:
     from tasks import terrain_stereo  # noqa: F401
     from tasks import terrain_grid  # noqa: F401
     from tasks import terrain_profile  # noqa: F401
+    from tasks import terrain_register  # noqa: F401

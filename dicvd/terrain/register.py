@@ -165,6 +165,9 @@ class FpfhParams:
     attempts : independent RANSAC runs (seeds ``seed .. seed+attempts-1``); the one whose ICP
         refinement has the highest fitness (then lowest RMSE) is kept.
     seed : Open3D's random seed for the first attempt.
+    max_sigma_mm : an answer whose worst-determined direction is known worse than this (1 sigma,
+        :func:`direction_sigmas`) is refused: on flat or smooth ground the shape fixes neither the
+        in-plane position nor the heading, and a high ICP fitness means nothing there.
     max_jump_mm, max_jump_deg : in a run, an answer further than this from the constant-velocity
         prediction (the last posed samples' motion) is refused (0: no check). Paving is a
         regular pattern: on exact clouds of Belgian paving FPFH + RANSAC + ICP returned a
@@ -186,7 +189,8 @@ class FpfhParams:
     confidence: float = param(0.999, gt=0, lt=1)
     attempts: int = param(3, ge=1, le=50)
     seed: int = param(0, ge=0)
-    max_jump_mm: float = param(50.0, ge=0)
+    max_sigma_mm: float = param(0.5, gt=0)
+    max_jump_mm: float = param(20.0, ge=0)
     max_jump_deg: float = param(5.0, ge=0)
 
     def __post_init__(self) -> None:
@@ -252,10 +256,14 @@ def euler_deg(R: np.ndarray) -> tuple[float, float, float]:
     return float(roll), float(pitch), float(yaw)
 
 
-def mount_transform(mount) -> np.ndarray:
-    """``T_vehicle_cam`` (mm) of the mount: camera frame -> vehicle frame."""
+def mount_transform(mount, R_rect: np.ndarray | None = None) -> np.ndarray:
+    """``T_vehicle_cloud`` (mm): the clouds' frame -> vehicle frame. ``R_rect``: the stereo
+    rectification's rotation of the left camera (OpenCV's ``R1``, ``X_rect = R1 X_cam``) when
+    the clouds are in the rectified frame, as the stereo stage's are; the mount is the raw
+    camera's."""
     m = as_mount(mount)
-    return _rt(m.R_body_cam, m.t_body_cam_mm)
+    R = m.R_body_cam if R_rect is None else m.R_body_cam @ np.asarray(R_rect, float).T
+    return _rt(R, m.t_body_cam_mm)
 
 
 def image_sharpness(grey: np.ndarray) -> float:
@@ -424,6 +432,25 @@ class PairResult:
     fitness: float
     rmse_mm: float
     reason: str = ""
+    sigma_mm: float = np.nan       # 1-sigma of the worst-determined direction (:func:`direction_sigmas`)
+
+
+def direction_sigmas(src_pts: np.ndarray, tgt_pts: np.ndarray, tgt_normals: np.ndarray):
+    """``(sigmas_mm (6,), V (6, 6), r_mm)``: how well point-to-plane correspondences fix each
+    eigen-direction of the pose (rotations scaled by the target's radius ``r``): ``rms residual /
+    sqrt(eigenvalue)`` of ``H = sum J^T J``, ``J = [(q x n)^T / r, n^T]``; inf where H is singular."""
+    q = tgt_pts - tgt_pts.mean(axis=0)
+    r = float(np.sqrt(np.mean(np.sum(q ** 2, axis=1)))) or 1.0
+    J = np.hstack([np.cross(tgt_pts, tgt_normals) / r, tgt_normals])
+    res = np.sum((src_pts - tgt_pts) * tgt_normals, axis=1)
+    sigma_res = max(float(np.sqrt(np.mean(res ** 2))), 1e-6)
+    w, V = np.linalg.eigh(J.T @ J)
+    # below 1e-4 of the largest, an eigenvalue is the normals' noise, not the shape: a plane with
+    # 0.02 mm of noise gives 1e-5 in its in-plane directions (and a "sigma" of 0.07 mm), Belgian
+    # paving's weakest direction 2e-4
+    with np.errstate(divide="ignore"):
+        sig = np.where(w >= 1e-4 * max(w[-1], 1e-300), sigma_res / np.sqrt(np.maximum(w, 1e-300)), np.inf)
+    return sig, V, r
 
 
 def constrained_correction(T_seed: np.ndarray, T_icp: np.ndarray, src_pts: np.ndarray, tgt_pts: np.ndarray,
@@ -444,13 +471,8 @@ def constrained_correction(T_seed: np.ndarray, T_icp: np.ndarray, src_pts: np.nd
         return T_icp
     D = T_icp @ invert(T_seed)
     rvec = cv2.Rodrigues(D[:3, :3])[0].ravel()
-    q = tgt_pts - tgt_pts.mean(axis=0)
-    r = float(np.sqrt(np.mean(np.sum(q ** 2, axis=1)))) or 1.0
-    J = np.hstack([np.cross(tgt_pts, tgt_normals) / r, tgt_normals])
-    res = np.sum((src_pts - tgt_pts) * tgt_normals, axis=1)
-    sigma_res = float(np.sqrt(np.mean(res ** 2)))
-    w, V = np.linalg.eigh(J.T @ J)
-    keep = sigma_res <= max_sigma_mm * np.sqrt(np.maximum(w, 0.0))
+    sig, V, r = direction_sigmas(src_pts, tgt_pts, tgt_normals)
+    keep = sig <= max_sigma_mm
     x = np.concatenate([rvec * r, D[:3, 3]])
     x = V[:, keep] @ (V[:, keep].T @ x)
     D2 = _rt(cv2.Rodrigues(x[:3] / r)[0], x[3:])
@@ -478,8 +500,9 @@ def icp_refine(src_pts: np.ndarray, tgt, T_init: np.ndarray, p: IcpParams) -> Pa
     c = np.asarray(res.correspondence_set)
     tp, tn = np.asarray(tgt.points)[c[:, 1]], np.asarray(tgt.normals)[c[:, 1]]
     sp = np.asarray(src.points)[c[:, 0]] @ T[:3, :3].T + T[:3, 3]
+    sigma = float(direction_sigmas(sp, tp, tn)[0].max())
     T = constrained_correction(np.asarray(T_init, float), T, sp, tp, tn, p.max_sigma_mm)
-    return PairResult(T, float(res.fitness), float(res.inlier_rmse))
+    return PairResult(T, float(res.fitness), float(res.inlier_rmse), sigma_mm=sigma)
 
 
 def prepare_target(pts: np.ndarray, p: IcpParams):
@@ -544,6 +567,10 @@ def register_fpfh(src_pts: np.ndarray, tgt_pts: np.ndarray, p: FpfhParams, icp: 
              reg.CorrespondenceCheckerBasedOnDistance(p.ransac_distance_mm)],
             reg.RANSACConvergenceCriteria(p.max_iterations, p.confidence))
         res = icp_refine(src_pts, tgt, np.asarray(r.transformation), replace_condition(icp))
+        if not res.reason and not res.sigma_mm <= p.max_sigma_mm:
+            res = PairResult(res.T, 0.0, np.nan, f"the clouds' shape does not fix the pose (a direction known to "
+                                                 f"{res.sigma_mm:.3g} mm, > {p.max_sigma_mm:g}: flat or "
+                                                 "featureless ground)", res.sigma_mm)
         if prior is not None and (p.max_jump_mm > 0 or p.max_jump_deg > 0) and not res.reason:
             mm, deg = _moved(prior, res.T)
             if (p.max_jump_mm > 0 and mm > p.max_jump_mm) or (p.max_jump_deg > 0 and deg > p.max_jump_deg):
@@ -566,15 +593,15 @@ def replace_condition(icp: IcpParams) -> IcpParams:
 # ---------------------------------------------------------------------------------------------
 # Ground under the camera
 # ---------------------------------------------------------------------------------------------
-def ground_attitude(xyz: np.ndarray, T_world_cam: np.ndarray, mount: Mount, radius_mm: float):
+def ground_attitude(xyz: np.ndarray, T_world_cam: np.ndarray, R_vehicle_cam: np.ndarray, radius_mm: float):
     """(height_mm, distance_mm, roll_deg, pitch_deg) of the rig over the ground below it.
 
-    A plane is fitted (least squares, z on x, y of the world) to the cloud's points within
-    ``radius_mm`` (horizontally) of the optical centre's nadir. ``height_mm``: the optical
-    centre's height above that plane directly below it, along the world's vertical (the truth's
-    ``ride_height_mm``); ``distance_mm``: its perpendicular distance to the plane (needs no
-    vertical); roll/pitch: the vehicle's attitude relative to the plane (as the side-slip stereo
-    method). NaN when fewer than 50 points are there.
+    A quadratic surface (least squares, z on x, y of the world) is fitted to the cloud's points
+    within ``radius_mm`` (horizontally) of the optical centre's nadir. ``height_mm``: the optical
+    centre's height above it at the nadir, along the world's vertical (the truth's
+    ``ride_height_mm``); ``distance_mm``: its distance to the surface's tangent plane there
+    (needs no vertical); roll/pitch: the vehicle's attitude relative to that tangent plane (as the
+    side-slip stereo method's ground plane). NaN when fewer than 50 points are there.
     """
     nan = (np.nan,) * 4
     pts = _points(xyz)
@@ -586,13 +613,16 @@ def ground_attitude(xyz: np.ndarray, T_world_cam: np.ndarray, mount: Mount, radi
     if near.sum() < 50:
         return nan
     q = w[near]
-    A = np.column_stack([q[:, 0] - c[0], q[:, 1] - c[1], np.ones(len(q))])
+    dx, dy = q[:, 0] - c[0], q[:, 1] - c[1]
+    # a quadratic surface: a plane's offset at the centre of a curved patch is ~curvature x r^2 / 4
+    # (0.3 mm on the 60 mm x 1.8 m sinusoid at 40 mm radius)
+    A = np.column_stack([np.ones(len(q)), dx, dy, dx * dx, dx * dy, dy * dy])
     coef, *_ = np.linalg.lstsq(A, q[:, 2], rcond=None)
-    height = float(c[2] - coef[2])
-    n_world = np.array([-coef[0], -coef[1], 1.0])
+    height = float(c[2] - coef[0])
+    n_world = np.array([-coef[1], -coef[2], 1.0])
     n_world /= np.linalg.norm(n_world)
     distance = float(height * n_world[2])
-    R_world_veh = R @ as_mount(mount).R_body_cam.T
+    R_world_veh = R @ np.asarray(R_vehicle_cam, float).T
     u = R_world_veh.T @ n_world          # the ground's up-normal in the vehicle frame
     pitch = float(np.degrees(np.arcsin(np.clip(-u[0], -1.0, 1.0))))
     roll = float(np.degrees(np.arctan2(u[1], u[2])))
@@ -635,7 +665,7 @@ def _extent_along(pts: np.ndarray, direction: np.ndarray) -> float:
 
 
 def register_run(samples, mount, params: RegisterParams = RegisterParams(), K: np.ndarray | None = None,
-                 progress=None):
+                 R_rect: np.ndarray | None = None, R_level: np.ndarray | None = None, progress=None):
     """Poses of every sample of a run.
 
     Parameters
@@ -645,9 +675,14 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), K: n
         where invalid; ``grey`` the rectified left image aligned with them.
     mount : the left camera's mount (:class:`dicvd.mount.Mount` or a dict)
     params : RegisterParams
-    K : (3, 3) camera matrix of the rectified left image, or None. With it, the chain starts its
+    R_rect : (3, 3) the rectification's rotation of the left camera (``R1``) when the clouds are
+        in the rectified frame (the stereo stage's are), else None.
+    K : (3, 3) camera matrix of the clouds' (rectified left) image, or None. With it, the chain starts its
         tracks where the constant-velocity prediction projects them (else at the whole image's
         phase-correlation shift).
+    R_level : (3, 3) rotation from the world (the first sample's vehicle frame) to a levelled
+        frame (z along gravity: the INS attitude at the first sample), for ``height_mm`` only;
+        None: the first sample's vertical.
     progress : callable(done) or None
 
     Returns
@@ -658,7 +693,7 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), K: n
         NaN with a ``reason`` (their transform is NaN).
     """
     p = params
-    T_vc = mount_transform(mount)
+    T_vc = mount_transform(mount, R_rect)
     T_cv = invert(T_vc)
     rng = np.random.default_rng(p.seed)
     rows, Ts = [], []
@@ -733,7 +768,10 @@ def register_run(samples, mount, params: RegisterParams = RegisterParams(), K: n
             T_wc = T_vc @ T_total
             T_wv = T_wc @ T_cv
             r_, p_, y_ = euler_deg(T_wv[:3, :3])
-            h, dist_mm, gr, gp = ground_attitude(xyz, T_wc, mount, p.ground_radius_mm)
+            h, dist_mm, gr, gp = ground_attitude(xyz, T_wc, T_vc[:3, :3], p.ground_radius_mm)
+            if R_level is not None:
+                h = ground_attitude(xyz, _rt(np.asarray(R_level, float), np.zeros(3)) @ T_wc, T_vc[:3, :3],
+                                    p.ground_radius_mm)[0]
             row.update(x_m=T_wv[0, 3] / 1000.0, y_m=T_wv[1, 3] / 1000.0, z_m=T_wv[2, 3] / 1000.0, roll_deg=r_,
                        pitch_deg=p_, yaw_deg=y_, height_mm=h, ground_distance_mm=dist_mm, ground_roll_deg=gr,
                        ground_pitch_deg=gp)
@@ -857,3 +895,39 @@ def height_errors(heights_mm: np.ndarray, truth_mm: np.ndarray, reference: str) 
     return {"reference": reference, "quantity": "height", "unit": "mm", "n": int(len(e)),
             "bias": float(e.mean()) if len(e) else np.nan, "rms": float(np.sqrt(np.mean(e ** 2))) if len(e) else np.nan,
             "max_abs": float(np.abs(e).max()) if len(e) else np.nan}
+
+
+def plot_trajectory(poses: pd.DataFrame, refs: dict, title: str):
+    """Trajectory (x-y and x-z), attitude and height of the registered poses, with the
+    references' (``refs``: name -> :func:`reference_poses` frame); a matplotlib figure."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(2, 2, figsize=(11, 7))
+    styles = {"truth": dict(color="k", lw=1, ls="--"), "ins": dict(color="tab:orange", lw=1)}
+    for name, ref in refs.items():
+        st = styles.get(name, {})
+        ax[0, 0].plot(ref["x_m"], ref["y_m"] * 1000, label=name, **st)
+        ax[0, 1].plot(ref["x_m"], ref["z_m"] * 1000, label=name, **st)
+        ax[1, 0].plot(ref["t_s"], ref["roll_deg"], **st)
+        ax[1, 0].plot(ref["t_s"], ref["pitch_deg"], **st)
+    ok = poses["method"].ne("none")
+    for m, mk in (("chain", "."), ("chain+icp", "o"), ("fpfh+icp", "s")):
+        sel = poses["method"].eq(m)
+        if sel.any():
+            ax[0, 0].plot(poses.loc[sel, "x_m"], poses.loc[sel, "y_m"] * 1000, mk, ms=4, label=m)
+    ax[0, 1].plot(poses.loc[ok, "x_m"], poses.loc[ok, "z_m"] * 1000, ".-", ms=3, label="registered")
+    ax[1, 0].plot(poses["t_s"], poses["roll_deg"], ".-", ms=3, label="roll")
+    ax[1, 0].plot(poses["t_s"], poses["pitch_deg"], ".-", ms=3, label="pitch")
+    ax[1, 1].plot(poses["t_s"], poses["height_mm"], ".-", ms=3, label="height over ground")
+    ax[0, 0].set(xlabel="x (m)", ylabel="y (mm)", title="trajectory (first sample's vehicle frame)")
+    ax[0, 1].set(xlabel="x (m)", ylabel="z (mm)")
+    ax[1, 0].set(xlabel="t (s, DAQ clock)", ylabel="deg", title="attitude since the first sample")
+    ax[1, 1].set(xlabel="t (s, DAQ clock)", ylabel="mm")
+    for a in ax.ravel():
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    return fig

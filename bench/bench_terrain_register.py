@@ -110,13 +110,14 @@ def throughput(n: int) -> None:
     print(f"  ratio: {(n / t_chain) / ((n - 1) / t_icp):.2f}x")
 
 
-def accuracy(variants, metres: float, dist: bool) -> pd.DataFrame:
+def accuracy(variants, metres: float, dist: bool, size=(640, 480)) -> pd.DataFrame:
     rows = []
     for v in variants:
         with tempfile.TemporaryDirectory() as tmp:
-            fps = 10.0
+            fps = 10.0 if size[1] >= 480 else 20.0            # ~70 % overlap between samples
             n = int(round(metres * fps)) + 1                   # 1 m/s
-            sets = ["--set", f"variant={v}", "--set", f"n_frames={n}", "--set", f"fps={fps}", "--set", "calib_views=12"]
+            sets = ["--set", f"variant={v}", "--set", f"n_frames={n}", "--set", f"fps={fps}", "--set", "calib_views=12",
+                    "--set", f"width_px={size[0]}", "--set", f"height_px={size[1]}"]
             if not dist:
                 sets += ["--set", "dist=[0, 0, 0, 0, 0]"]
             env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -133,7 +134,7 @@ def accuracy(variants, metres: float, dist: bool) -> pd.DataFrame:
             d = next(Path(f"{tmp}/store/campaigns").glob("*/runs/run01/stages/register"))
             t = pd.read_parquet(d / "truth_errors.parquet").set_index("quantity")
             poses = pd.read_parquet(d / "poses.parquet")
-            rows.append({"variant": v, "distortion": dist, "samples": len(poses),
+            rows.append({"variant": v, "distortion": dist, "size": f"{size[0]}x{size[1]}", "samples": len(poses),
                          "distance_m": float(t.loc["position drift", "distance_m"]),
                          "drift_pct": float(t.loc["position drift", "max_abs"]),
                          "roll_max_deg": float(t.loc["roll", "max_abs"]),
@@ -151,15 +152,18 @@ if __name__ == "__main__":
     ap.add_argument("--variants", default="flat,sinusoid,belgian,iso8608_B,iso8608_C")
     ap.add_argument("--metres", type=float, default=5.0)
     ap.add_argument("--no-dist", action="store_true", help="also without lens distortion")
+    ap.add_argument("--no-dist-only", action="store_true", help="only without lens distortion")
+    ap.add_argument("--size", default="640x480", help="accuracy runs' image size (WxH)")
     ap.add_argument("--skip-throughput", action="store_true")
     a = ap.parse_args()
     if not a.skip_throughput:
         throughput(6 if a.quick else 12)
     variants = ["flat"] if a.quick else a.variants.split(",")
     metres = 1.0 if a.quick else a.metres
-    res = [accuracy(variants, metres, True)]
-    if a.no_dist:
-        res.append(accuracy(variants, metres, False))
+    size = tuple(int(v) for v in a.size.split("x"))
+    res = [] if a.no_dist_only else [accuracy(variants, metres, True, size)]
+    if a.no_dist or a.no_dist_only:
+        res.append(accuracy(variants, metres, False, size))
     table = pd.concat(res, ignore_index=True)
     pd.set_option("display.width", 200)
     print("\nregister accuracy against the simulator's truth (acceptance: drift <= 0.5 %, roll/pitch <= 0.1 deg, "

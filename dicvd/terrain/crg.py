@@ -33,6 +33,7 @@ Examples
 from __future__ import annotations
 
 import os
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -137,7 +138,9 @@ def write_crg(path, z_m, u0_m: float, du_m: float, v_m, *, phi_rad=None, x0_m: f
         if np.ptp(phi[1:] if phi.size == z.shape[0] else phi) <= 1e-12:   # straight: the compact form
             phi = float(phi[-1])
     ct = comment.splitlines() if isinstance(comment, str) else list(comment)
-    ct = [line for line in ct if line] or ["road surface written by dicvd"]
+    # OpenCRG header records are at most 72 characters: long lines (campaign names) are wrapped
+    ct = [w for line in ct if line for w in textwrap.wrap(line, 70, break_long_words=True)]
+    ct = [("." + w[1:]) if w.startswith("$") else w for w in ct] or ["road surface written by dicvd"]
     try:
         pycrg.write(os.fspath(path), z, float(du_m), np.asarray(v_m, float), phi, u0=float(u0_m),
                     x0=float(u0_m if x0_m is None else x0_m), y0=float(y0_m), fmt="KRBI", comment=ct, mods={})

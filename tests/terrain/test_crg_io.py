@@ -87,8 +87,12 @@ def test_dicvd_grid_reads_back_through_the_reference_reader(tmp_path):
     h[:, :2] = np.nan                              # a strip narrower at one side: NaN at the border
     h[100, 20] = np.nan                            # a hole inside a cross section: filled across
     out = tmp_path / "grid.crg"
-    info = crg.write_grid_crg(out, h, x0_mm=x0, y0_mm=y0, step_mm=step, comment="test grid")
+    info = crg.write_grid_crg(out, h, x0_mm=x0, y0_mm=y0, step_mm=step,
+                              comment="dicvd terrain: a-campaign-with-a-long-name-of-forty-characters / run01, "
+                                      "detrended grid (stage detrend), step 5 mm\n$not a header")
     assert info["filled"] == 1 and info["nu"] == nx
+    ct = " ".join(str(pycrg.read_header(str(out)).comment).split())   # records <= 72 characters: wrapped
+    assert "a-campaign-with-a-long-name-of-forty-characters" in ct and "step 5 mm" in ct
     uu, vv = np.meshgrid((x0 + step * np.arange(nx)) / 1000, (y0 + step * np.arange(ny)) / 1000, indexing="ij")
     sel = np.isfinite(h)
     z, x, y = _evaluate(out, np.column_stack([uu[sel], vv[sel]]))

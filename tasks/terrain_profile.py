@@ -124,18 +124,26 @@ def profile(ctx) -> dict:
     p = ctx.params
     _, h, ext, x0, y0, step = open_grid(ctx.input_dir("detrend") / "grid.zarr")
     nx, ny = h.shape
-    if nx < 16:
-        raise DicvdError(f"{ctx.campaign}/{ctx.run}: the grid is {nx} nodes long; road metrics need a longer run")
     y_lo, y_hi, _ = _strip(h, ext, y0, step, p.min_measured_share)
     lines, note = pr.choose_lines(y_lo, y_hi, p.wheel_tracks_y_mm, p.lines_y_mm)
     x_m = (x0 + step * np.arange(nx)) / 1000.0
-    profiles, psds, octs, iris, per_line = {}, {}, [], [], {}
+    profiles, psds, octs, iris, per_line, warnings = {}, {}, [], [], {}, []
     for k, y in enumerate(lines):
         if ctx.progress:
             ctx.progress("lines", k, len(lines), "line")
         heights, flags = _line(h, ext, y0, step, y)
-        m = pr.line_metrics(x_m, heights, extrapolated=flags, max_gap_mm=p.max_gap_mm,
-                            iri_segment_m=p.iri_segment_m, psd_segment_m=p.psd_segment_m)
+        try:
+            m = pr.line_metrics(x_m, heights, extrapolated=flags, max_gap_mm=p.max_gap_mm,
+                                iri_segment_m=p.iri_segment_m, psd_segment_m=p.psd_segment_m)
+        except DicvdError as e:   # a run too short (or too holed) for metrics: the profile, and why none
+            why = f"no road metrics along y = {y:g} mm: {str(e).split(': ', 1)[-1]}"
+            warnings.append(why)
+            profiles[y] = pd.DataFrame({"x_m": x_m, "height_mm": np.where(flags, np.nan, heights),
+                                        "filled": False, "extrapolated": flags})
+            per_line[f"{y:g}"] = {"y_mm": y, "iso8608_class": "", "gd0_m3": float("nan"), "iso8608_note": why,
+                                  "iri_mean_m_km": float("nan"), "iri_complete_segments": 0,
+                                  "length_m": float(nx * step / 1000.0), "notes": [why]}
+            continue
         profiles[y] = m.profile
         psds[y] = m.psd
         octs.append(m.octaves.assign(line=k, y_mm=y))
@@ -146,17 +154,21 @@ def profile(ctx) -> dict:
             "iri_mean_m_km": float((full if len(full) else m.iri)["iri_m_km"].mean()),
             "iri_complete_segments": int(len(full)), "length_m": float(nx * step / 1000.0),
             "notes": list(m.notes)}
-    prof_df = pd.concat([d.assign(line=k, y_mm=y) for k, (y, d) in enumerate(profiles.items())], ignore_index=True)
-    write_table(prof_df[["line", "y_mm", "x_m", "height_mm", "filled", "extrapolated"]], ctx.out / "profiles.parquet",
+
+    def table(parts, cols):
+        return pd.concat(parts, ignore_index=True)[cols] if parts else pd.DataFrame(columns=cols)
+    line_of = {y: k for k, y in enumerate(lines)}
+    write_table(table([d.assign(line=line_of[y], y_mm=y) for y, d in profiles.items()],
+                      ["line", "y_mm", "x_m", "height_mm", "filled", "extrapolated"]), ctx.out / "profiles.parquet",
                 {"y_mm": "mm", "x_m": "m", "height_mm": "mm"})
-    psd_df = pd.concat([d.assign(line=k, y_mm=y) for k, (y, d) in enumerate(psds.items())], ignore_index=True)
-    write_table(psd_df[["line", "y_mm", "n_cyc_m", "gd_m3"]], ctx.out / "psd.parquet",
+    write_table(table([d.assign(line=line_of[y], y_mm=y) for y, d in psds.items()],
+                      ["line", "y_mm", "n_cyc_m", "gd_m3"]), ctx.out / "psd.parquet",
                 {"y_mm": "mm", "n_cyc_m": "cycles/m", "gd_m3": "m^3"})
-    write_table(pd.concat(octs, ignore_index=True), ctx.out / "octaves.parquet",
+    write_table(table(octs, ["line", "y_mm", "n_lo_cyc_m", "n_hi_cyc_m", "n_centre_cyc_m", "points", "power_mm2",
+                             "gd_mean_m3"]), ctx.out / "octaves.parquet",
                 {"y_mm": "mm", "n_lo_cyc_m": "cycles/m", "n_hi_cyc_m": "cycles/m", "n_centre_cyc_m": "cycles/m",
                  "power_mm2": "mm^2", "gd_mean_m3": "m^3"})
-    iri_df = pd.concat(iris, ignore_index=True)
-    iri_df = iri_df[["line", "y_mm", "piece", "start_m", "end_m", "iri_m_km", "complete", "flag"]]
+    iri_df = table(iris, ["line", "y_mm", "piece", "start_m", "end_m", "iri_m_km", "complete", "flag"])
     write_table(iri_df, ctx.out / "iri.parquet", {"y_mm": "mm", "start_m": "m", "end_m": "m", "iri_m_km": "m/km"})
     metrics = {"lines_y_mm": lines, "lines_note": note, "strip_y_mm": [y_lo, y_hi], "lines": per_line}
     (ctx.out / "metrics.json").write_text(json.dumps(metrics, indent=1, default=float))
@@ -166,7 +178,7 @@ def profile(ctx) -> dict:
     figs = {"height_map": pp.plot_height_map(np.asarray(h[::k, ::k], float), x0, y0, step * k, lines, title),
             "profiles": pp.plot_profiles(profiles, title),
             "psd": pp.plot_psd(psds, {y: v["iso8608_class"] for y, v in zip(lines, per_line.values())}, title),
-            "iri": pp.plot_iri(dict(zip(lines, iris)), title)}
+            "iri": pp.plot_iri({y: d for y, d in zip([y for y in lines if y in psds], iris)}, title)}
     for name, fig in figs.items():
         fig.savefig(ctx.out / f"{name}.png", dpi=90, bbox_inches="tight")
         plt.close(fig)
@@ -174,7 +186,8 @@ def profile(ctx) -> dict:
         ctx.progress("lines", len(lines), len(lines), "line")
     return {"lines_y_mm": lines, "lines_note": note,
             "iso8608": {k: v["iso8608_class"] for k, v in per_line.items()},
-            "iri_mean_m_km": {k: round(v["iri_mean_m_km"], 4) for k, v in per_line.items()}}
+            "iri_mean_m_km": {k: round(v["iri_mean_m_km"], 4) for k, v in per_line.items()},
+            "console_warnings": warnings}   # said by the runner on every run, Cached or not
 
 
 @report_sections("profile")
@@ -189,6 +202,9 @@ def _profile_sections(ctx) -> list:
     if metrics["lines_note"]:
         items["lines note"] = metrics["lines_note"]
     for key, m in metrics["lines"].items():
+        if not m["iso8608_class"] and not m["iri_complete_segments"] and m["iri_mean_m_km"] != m["iri_mean_m_km"]:
+            items[f"y = {key} mm"] = m["iso8608_note"]      # no metrics on this line, and why
+            continue
         cls = m["iso8608_class"] or "n/a"
         items[f"y = {key} mm: ISO 8608 class"] = f"{cls} (Gd(n0) = {m['gd0_m3']:.3g} m³)" + (
             f"; {m['iso8608_note']}" if m["iso8608_note"] else "")

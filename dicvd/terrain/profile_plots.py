@@ -85,7 +85,10 @@ def plot_psd(psds: dict, classes: dict | None = None, title: str = "") -> Figure
     ax.set_xlabel("spatial frequency n (cycles/m)")
     ax.set_ylabel("Gd(n) (m³)")
     ax.set_title(title or "displacement PSD and ISO 8608 classes")
-    ax.legend(loc="lower left", fontsize=8)
+    if psds:
+        ax.legend(loc="lower left", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no PSD: no stretch long enough (see the notes)", transform=ax.transAxes, ha="center")
     ax.grid(alpha=0.3, which="both")
     return fig
 
@@ -102,7 +105,10 @@ def plot_iri(iris: dict, title: str = "") -> Figure:
     ax.set_xlabel("x along the track (m)")
     ax.set_ylabel("IRI (m/km)")
     ax.set_title(title or "IRI per segment (dotted: shorter than a segment)")
-    ax.legend(loc="upper right", fontsize=8)
+    if iris:
+        ax.legend(loc="upper right", fontsize=8)
+    else:
+        ax.text(0.5, 0.5, "no IRI: no stretch long enough (see the notes)", transform=ax.transAxes, ha="center")
     ax.grid(alpha=0.3)
     ax.set_ylim(bottom=0)
     return fig

@@ -188,3 +188,18 @@ def test_export_crg_ply_parquet(tmp_path):
     res = run_cli("export", "c", "r", "profile", "--crg", tmp_path / "bad.crg", store=store.root)
     assert res.exit_code == 2 and "detrend" in res.output and "damaged" in res.output, res.output
     assert not (tmp_path / "bad.crg").exists() and not list(tmp_path.glob(".bad.crg*"))
+
+
+def test_a_run_too_short_for_metrics_completes_and_says_why(tmp_path):
+    """0.4 m of grid (a 4-frame test run): the profile is kept, no PSD / IRI / class is made up,
+    and the reason goes to the console on every run (console_warnings) and into the report."""
+    h = np.random.default_rng(1).normal(0, 1.0, (400, 21))
+    ctx, summary, out = run_profile(tmp_path, h, 0.0, -10.0, 1.0)
+    (w,) = summary["console_warnings"]
+    assert "no road metrics along y = 0 mm" in w and "1 m" in w
+    assert len(read_table(out / "profiles.parquet")) == 400
+    assert read_table(out / "iri.parquet").empty and read_table(out / "psd.parquet").empty
+    from tasks.report import SECTION_BUILDERS
+    ctx.inputs["profile"] = {"path": "campaigns/c/runs/r/stages/profile"}
+    (sec,) = SECTION_BUILDERS["profile"](ctx)
+    assert "no road metrics" in sec.items["y = 0 mm"]

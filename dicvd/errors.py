@@ -15,3 +15,8 @@ class DicvdError(Exception):
     ...
     dicvd.errors.DicvdError: daq.csv: no channel 'trigger'; channels are ['time_s', 'v']
     """
+
+
+class TransientError(DicvdError):
+    """A condition that passes by itself (another process holds the stage's lock): the stage task
+    is retried (tasks/stage.py). Never raised for a bad input or a bug, which a retry would hide."""

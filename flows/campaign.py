@@ -30,8 +30,9 @@ import uuid
 
 from prefect import flow, task
 
-from dicvd.errors import DicvdError
+from dicvd.errors import DicvdError, TransientError
 from flows.run import rig_runner, run_flow
+from flows.runstate import record_run
 from storage.store import Store
 from tasks.campaign_report import write_campaign_page
 from tasks.prefect_env import note_task_run, spec_flow_run_name
@@ -57,7 +58,8 @@ class CampaignFailed(DicvdError):
 
 def _failure(run: str, exc: BaseException) -> dict:
     msg = str(exc) if isinstance(exc, DicvdError) else f"internal error {type(exc).__name__}: {exc}"
-    return {"run": run, "stage": getattr(exc, "dicvd_stage", None), "message": msg}
+    return {"run": run, "stage": getattr(exc, "dicvd_stage", None), "message": msg,
+            "passing": isinstance(exc, TransientError)}   # a busy lock, a file being copied: the watcher retries
 
 
 def _failed_states(exc: BaseException, failure: dict) -> dict:
@@ -97,9 +99,14 @@ def campaign_flow(store_root: str, spec: dict, sets: dict | None = None,
     ex = resolve_execution(spec, execution)
     rerun: set[str] = set()
     rig = rig_runner(Store(store_root), spec, sets, force, None, rerun)
-    calibration = rig("calibrate")
-    out = {"_rig": dict(rig.states)}
     names = list(dict.fromkeys(runs or [r["name"] for r in spec["runs"]]))   # each run once
+    try:
+        calibration = rig("calibrate")
+    except Exception as exc:   # every run needs it: each run's record says so (dicvd ls, campaign page)
+        for name in names:
+            record_run(store_root, spec["campaign"], name, {}, _failure(name, exc))
+        raise
+    out = {"_rig": dict(rig.states)}
     failures = []
     if distributed(ex):
         for name, (states, failure) in _runs_on_dask(ex, store_root, spec, names, sets, force,
@@ -115,6 +122,9 @@ def campaign_flow(store_root: str, spec: dict, sets: dict | None = None,
             except Exception as exc:   # noqa: BLE001 - the other runs go on; every failure is listed at the end
                 failures.append(_failure(name, exc))
                 out[name] = _failed_states(exc, failures[-1])
+    failed = {f["run"]: f for f in failures}
+    for name in names:     # each run's state.json: dicvd ls, the campaign page
+        record_run(store_root, spec["campaign"], name, out[name], failed.get(name))
     # the campaign page, failed runs with their reasons included (tasks/campaign_report.py)
     write_campaign_page(store_root, spec["campaign"], spec, out, failures)
     if failures:

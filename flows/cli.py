@@ -17,7 +17,10 @@ import click
 from dicvd.errors import DicvdError
 
 
-def _store(ctx_obj, spec: dict | None = None):
+_ADOPTED: dict = {}     # {"api": URL} once a command took this store's running `dicvd server`
+
+
+def _store(ctx_obj, spec: dict | None = None, adopt_server: bool = True):
     from storage.store import Store
     from tasks.prefect_env import configure_prefect
 
@@ -28,6 +31,11 @@ def _store(ctx_obj, spec: dict | None = None):
     existed = root.exists()
     store = Store(root)
     store.created_here = not existed   # a refusal before any work removes it again (_forget_new_store)
+    if adopt_server and not os.environ.get("PREFECT_API_URL"):   # this store's `dicvd server` is up: use it
+        from flows.server import running_api_url
+        api = running_api_url(store.root)
+        if api:
+            os.environ["PREFECT_API_URL"] = _ADOPTED["api"] = api
     configure_prefect(store.root)
     return store
 
@@ -67,6 +75,9 @@ def _announce_prefect() -> None:
     however the command ends (tasks.prefect_env)."""
     _quiet_prefect_console()
     from prefect.settings import PREFECT_API_URL
+    if _ADOPTED.get("api") and PREFECT_API_URL.value() == _ADOPTED["api"]:
+        click.echo(f"using this store's Prefect server {_ADOPTED['api'].removesuffix('/api')} "
+                   "(dicvd server status)", err=True)
     if PREFECT_API_URL.value():
         return
     from tasks.prefect_env import start_local_server
@@ -171,9 +182,13 @@ def run_cmd(obj, campaign, run, stage_name, force, sets):
     from flows.run import run_flow
     _announce_prefect()
     t0 = time.perf_counter()
+    from flows.campaign import _failure
+    from flows.runstate import flow_run_id_hooks, record_run
+    fr_ids, hooks = flow_run_id_hooks()      # the run's state.json (dicvd ls) names this flow run
     try:
-        states = run_flow(str(store.root), spec, run, sets=parsed, force=force_list,
-                          start_at=stage_name)
+        states = run_flow.with_options(**hooks)(str(store.root), spec, run, sets=parsed, force=force_list,
+                                                start_at=stage_name)
+        record_run(store.root, campaign, run, states, flow_run_id=(fr_ids or [None])[0])
     except Exception as exc:
         # the stage runner put the run and stage on the exception (tasks.stage.StageRunner):
         # say them, with the states so far and the calibration's warnings, as `campaign run` does
@@ -181,6 +196,9 @@ def run_cmd(obj, campaign, run, stage_name, force, sets):
         if failed is None:
             raise
         where = getattr(exc, "dicvd_run", run)
+        if where == run:
+            record_run(store.root, campaign, run, getattr(exc, "dicvd_states", None) or {}, _failure(run, exc),
+                       flow_run_id=(fr_ids or [None])[0])
         _print_states({where: {**(getattr(exc, "dicvd_states", None) or {}), failed: "Failed"}})
         _echo_calibration_warnings(store, campaign)
         if not isinstance(exc, DicvdError):   # a bug: keep its traceback, after the named line
@@ -301,6 +319,65 @@ def report_cmd(obj, campaign):
     click.echo(f"campaign page: {out['page']}\nopen it in a browser: {Path(out['page']).as_uri()}")
 
 
+@main.group("server", cls=_Group)
+def server_grp():
+    """A Prefect server and a worker for this machine's deployments (logs and PIDs in <store>/.prefect)."""
+
+
+@server_grp.command("start")
+@click.option("--host", default="127.0.0.1", show_default=True,
+              help="Address the server listens on (0.0.0.0 or this machine's address: other machines' workers).")
+@click.option("--port", type=int, default=lambda: int(os.environ.get("DICVD_PREFECT_PORT", "4200")),
+              show_default="4200 or $DICVD_PREFECT_PORT")
+@click.option("--api", default=None, metavar="URL",
+              help="Start only a worker, polling this server (e.g. http://HOST:4200/api of another machine).")
+@click.option("--limit", type=int, default=None, help="At most this many flow runs at once.")
+@click.pass_obj
+def server_start(obj, host, port, api, limit):
+    """Start the server and a worker polling pool dicvd-local; returns once the worker polls."""
+    from flows.server import start
+    start(_store(obj, adopt_server=False).root, host=host, port=port, api=api, limit=limit, say=click.echo)
+
+
+@server_grp.command("stop")
+@click.pass_obj
+def server_stop(obj):
+    """Stop the worker, then the server (SIGTERM, SIGKILL after $DICVD_STOP_GRACE_S, 20 s); returns when both have ended."""
+    from flows.server import stop
+    if not stop(_store(obj, adopt_server=False).root, say=click.echo):
+        raise DicvdError("a process did not end even after SIGKILL; its pid file is kept")
+
+
+@server_grp.command("status")
+@click.pass_context
+def server_status(ctx):
+    """Server, worker, deployments (schedules on or off) and the last flow runs; exit code 1 when not running."""
+    from flows.server import status
+    if not status(_store(ctx.obj, adopt_server=False).root, say=click.echo):
+        ctx.exit(1)
+
+
+@server_grp.command("env")
+@click.pass_obj
+def server_env(obj):
+    """Shell exports that make `prefect` (deploy, deployment run) use this store's server, offline."""
+    import shlex
+    from flows.server import api_url_of, prefect_env
+    store = _store(obj, adopt_server=False)
+    for k, v in prefect_env(store.root, api_url_of(store.root)).items():
+        click.echo(f"export {k}={shlex.quote(v)}")
+
+
+@server_grp.command("schedule")
+@click.argument("deployment", metavar="DEPLOYMENT")
+@click.argument("switch", type=click.Choice(["on", "off"]))
+@click.pass_obj
+def server_schedule(obj, deployment, switch):
+    """Switch DEPLOYMENT's schedule on or off: campaign (nightly, 02:00 UTC), watch (every 10 min), or FLOW/NAME."""
+    from flows.server import set_schedule
+    set_schedule(_store(obj, adopt_server=False).root, deployment, switch == "on", say=click.echo)
+
+
 @main.command("ls")
 @click.argument("campaign", required=False)
 @click.argument("run", required=False)
@@ -316,7 +393,8 @@ def ls_cmd(obj, campaign, run):
         from storage.store import RIG_RUN
         for c in store.campaigns():
             runs = [r for r in store.runs(c) if r != RIG_RUN]
-            click.echo(f"{c:<24} {len(runs)} runs")
+            failed = [r for r in runs if ((store.run_state(c, r) or {}).get("state")) == "Failed"]
+            click.echo(f"{c:<24} {len(runs)} runs" + (f", {len(failed)} failed: {', '.join(failed)}" if failed else ""))
         return
     runs = [run] if run else store.runs(campaign)
     click.echo(f"{'run':<14} {'stage':<11} {'status':<9} {'cache':<8} {'time_s':>8} {'size':>9}  finished")
@@ -342,10 +420,26 @@ def ls_cmd(obj, campaign, run):
             t = f"{s.duration_s:.2f}" if s.duration_s is not None else "-"
             click.echo(f"{r:<14} {s.stage:<11} {status:<9} {cache:<8} {t:>8} "
                        f"{_fmt_bytes(s.bytes):>9}  {s.finished or '-'}")
+    _print_run_states(store, campaign, runs)
     _print_damage(campaign, damaged)
     if legacy:
         click.echo(f"\nunverified (written before per-file digests; file counts and sizes checked): "
                    f"{', '.join(legacy)} -- dicvd verify {campaign} checks their content")
+
+
+def _print_run_states(store, campaign: str, runs: list[str]) -> None:
+    """The runs whose last processing failed (their state.json), with the stage and the reason."""
+    rows = [(r, st) for r in runs for st in [store.run_state(campaign, r)]
+            if st and st.get("state") not in ("Completed", "Cached")]
+    if not rows:
+        return
+    click.echo("\nfailed in their last processing (the stages above are what the store holds):")
+    for r, st in rows:
+        where = f"  at {st['stage']}" if st.get("stage") else ""
+        click.echo(f"  {r:<14} {st.get('state', '?'):<10} {st.get('finished_utc') or '-'}{where}")
+        if st.get("reason"):
+            for ln in str(st["reason"]).splitlines():
+                click.echo(f"      {ln}")
 
 
 def _print_damage(campaign: str, damaged: list) -> None:

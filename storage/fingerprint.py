@@ -10,11 +10,12 @@ import hashlib
 import json
 import math
 import os
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
-from dicvd.errors import DicvdError
+from dicvd.errors import DicvdError, TransientError
 
 
 def canonical(obj):
@@ -106,6 +107,11 @@ def stat_fingerprint(paths) -> str:
     >>> stat_fingerprint(["run01/cam0", "run01/daq.csv"])            # doctest: +SKIP
     '5f0c...'
     """
+    return hash_json(stat_items(paths))
+
+
+def stat_items(paths) -> list[list]:
+    """``[[name, size_bytes, mtime_ns], ...]`` of every source file (what :func:`stat_fingerprint` hashes)."""
     if isinstance(paths, (str, os.PathLike)):
         paths = [paths]
     items = []
@@ -114,6 +120,44 @@ def stat_fingerprint(paths) -> str:
             raise DicvdError(f"{p}: source not found; fix the path in the campaign spec")
         for rel in tree_files(p):
             f = p if p.is_file() else p / rel
-            st = f.stat()
+            try:
+                st = f.stat()
+            except FileNotFoundError:   # removed while listed (a copy renaming its temporary file)
+                raise SourcesChanged(f"{f}: source file vanished while it was being listed "
+                                     "(still being copied?)") from None
             items.append([rel if p.is_file() else f"{p.name}/{rel}", st.st_size, st.st_mtime_ns])
-    return hash_json(items)
+    return items
+
+
+class SourcesChanged(TransientError):
+    """Source files changed while a stage read them (a camera file still being copied): nothing
+    from that read is kept; the run is processed again once they hold still."""
+
+
+@contextmanager
+def sources_held(paths, fingerprint: str | None, what: str):
+    """Refuse what a stage computed from source files that changed under it.
+
+    The stage was fingerprinted from the files' names, sizes and mtimes (:func:`stat_fingerprint`);
+    they are looked at again before the stage reads them and after, and any difference raises
+    :class:`SourcesChanged` naming the files, inside the stage's write, so nothing is published:
+    a file still being copied never yields a Completed stage over half its frames.
+    """
+    if not fingerprint:
+        yield
+        return
+    before = stat_items(paths)
+    if hash_json(before) != fingerprint:
+        raise SourcesChanged(f"{what}: its source files changed between the cache check and the read "
+                             "(still being copied?); nothing was stored -- it is processed again once "
+                             "they hold still")
+    yield
+    after = stat_items(paths)
+    if after != before:
+        old, new = {i[0]: i[1:] for i in before}, {i[0]: i[1:] for i in after}
+        diff = [f"{n} ({old[n][0]} -> {new[n][0]} bytes)" if n in old and n in new else
+                f"{n} ({'appeared' if n in new else 'vanished'})"
+                for n in sorted(set(old) | set(new)) if old.get(n) != new.get(n)]
+        raise SourcesChanged(f"{what}: source files changed while the stage read them (still being "
+                             f"copied?): {', '.join(diff[:5])}{f' and {len(diff) - 5} more' if len(diff) > 5 else ''}"
+                             "; nothing was stored -- it is processed again once they hold still")

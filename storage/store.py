@@ -37,7 +37,7 @@ from pathlib import Path
 
 import filelock
 
-from dicvd.errors import DicvdError
+from dicvd.errors import DicvdError, TransientError
 from storage import integrity
 
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
@@ -45,9 +45,15 @@ RIG_RUN = "_rig"  # pseudo-run holding campaign-level stages (calibration)
 RUN_LINKS = {"frames.zarr": "ingest/frames.zarr", "daq.parquet": "ingest/daq.parquet",
              "reference": "ingest/reference"}
 MANIFEST = "manifest.json"
+RUN_STATE = "state.json"      # the last processing of a run: runs/<run>/state.json (write_run_state)
+RUN_STATES = ("Completed", "Cached", "Failed")
 STATUSES = ("complete", "failed")
 # errors that mean "the store's filesystem cannot take this write": reported as one line
 DISK_ERRNOS = {errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS}
+
+
+class StoreBusy(TransientError):
+    """A stage's lock was held by another writer for the whole wait (retried by the stage task)."""
 
 
 def check_name(kind: str, name: str) -> str:
@@ -161,7 +167,7 @@ class Store:
             lk.acquire(timeout=timeout_s)
         except filelock.Timeout:
             who = owner.read_text().strip() if owner.exists() else "another process"
-            raise DicvdError(f"{campaign}/{run}: stage {stage!r} is being written by {who}; "
+            raise StoreBusy(f"{campaign}/{run}: stage {stage!r} is being written by {who}; "
                              f"waited {timeout_s:g} s -- wait for it to finish or raise "
                              f"DICVD_LOCK_TIMEOUT_S") from None
         try:
@@ -379,6 +385,36 @@ class Store:
             return json.loads(path.read_text())
         except json.JSONDecodeError as e:
             raise DicvdError(f"{path}: corrupted campaign spec ({e}); rerun dicvd campaign run SPEC.yaml") from None
+
+    # ---- run state (what `dicvd ls` and the campaign page show of a run's last processing) -----
+    def write_run_state(self, campaign: str, run: str, state: str, reason: str | None = None,
+                        stage: str | None = None, flow_run_id: str | None = None,
+                        stages: dict | None = None) -> Path:
+        """Record how the last processing of ``run`` ended, in ``runs/<run>/state.json``.
+
+        ``state`` is Completed (some stage computed), Cached (every stage was current) or Failed
+        (``stage`` and ``reason`` say where and why); ``stages`` is {stage: Prefect state name}.
+        Written atomically: a reader sees the previous record or this one.
+        """
+        if state not in RUN_STATES:
+            raise ValueError(f"run state {state!r}: expected one of {RUN_STATES}")
+        d = self.run_dir(campaign, run)
+        d.mkdir(parents=True, exist_ok=True)
+        record = {"state": state, "reason": reason, "stage": stage,
+                  "finished_utc": _iso(time.time()), "flow_run_id": flow_run_id, "stages": stages or {}}
+        _atomic_write_text(d / RUN_STATE, json.dumps(record, indent=2, default=str))
+        return d / RUN_STATE
+
+    def run_state(self, campaign: str, run: str) -> dict | None:
+        """The run's state.json (see :meth:`write_run_state`); None when it has none, or an
+        unreadable one (reported as ``{"state": "unreadable", "reason": ...}``)."""
+        path = self.run_dir(campaign, run) / RUN_STATE
+        try:
+            return json.loads(path.read_text())
+        except FileNotFoundError:
+            return None
+        except (OSError, json.JSONDecodeError) as e:
+            return {"state": "unreadable", "reason": f"{path}: {e}", "stage": None}
 
     # ---- catalog -----------------------------------------------------------------------------
     def campaigns(self) -> list[str]:

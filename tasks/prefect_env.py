@@ -119,6 +119,11 @@ def local_server_class():
 
     class LocalServer(SubprocessASGIServer):
         log_path: Path | None = None
+        # a command's temporary server: ephemeral (no scheduler, no UI), on loopback, its log kept only
+        # when it has errors. `dicvd server` (flows/server.py) sets these for a lasting one.
+        host = "127.0.0.1"
+        ephemeral = True
+        log_file: Path | None = None      # fixed log path, always kept (else server-<pid>.log)
 
         def _run_uvicorn_command(self):
             import subprocess
@@ -127,16 +132,16 @@ def local_server_class():
             import prefect
             home = Path(os.environ.get("PREFECT_HOME", "."))
             home.mkdir(parents=True, exist_ok=True)
-            self.log_path = home / f"server-{os.getpid()}.log"
+            self.log_path = self.log_file or home / f"server-{os.getpid()}.log"
             log = open(self.log_path, "ab")
+            mode = ({"PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1"} if self.ephemeral else {})
             try:
                 return subprocess.Popen(
                     [sys.executable, "-m", "tasks.prefect_env", "serve", str(os.getpid()),
                      "--app-dir", str(prefect.__module_path__.parent), "--factory",
-                     "prefect.server.api.server:create_app", "--host", "127.0.0.1", "--port", str(self.port),
-                     "--log-level", "error", "--lifespan", "on"],
-                    env={**os.environ, "PREFECT_UI_ENABLED": "0", "PREFECT__SERVER_EPHEMERAL": "1",
-                         "PREFECT__SERVER_FINAL": "1",
+                     "prefect.server.api.server:create_app", "--host", self.host, "--port", str(self.port),
+                     "--log-level", "error" if self.ephemeral else "warning", "--lifespan", "on"],
+                    env={**os.environ, **mode, "PREFECT__SERVER_FINAL": "1",
                          **get_current_settings().to_environment_variables(exclude_unset=True)},
                     stdin=subprocess.DEVNULL, stdout=log, stderr=log,
                     start_new_session=True)   # Ctrl-C reaches the command, which then stops the server in order
@@ -160,7 +165,8 @@ def local_server_class():
             self.server_process = None
             type(self)._instances.pop(getattr(self, "_instance_key", None), None)
             self.running = False
-            _report_log(self.log_path)
+            if self.log_file is None:
+                _report_log(self.log_path)
 
     _server_class = LocalServer
     return LocalServer

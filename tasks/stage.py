@@ -39,8 +39,8 @@ from prefect.context import TaskRunContext
 
 from dicvd.errors import DicvdError
 from dicvd.params import ParamError, check_memory
-from storage.fingerprint import canonical, hash_json, stage_fingerprint, stat_fingerprint
-from storage.store import Store, recompute_command
+from storage.fingerprint import canonical, hash_json, sources_held, stage_fingerprint, stat_fingerprint
+from storage.store import Store, StoreBusy, recompute_command
 from tasks.prefect_env import note_task_run
 
 LIBRARIES = ("dicvd", "numpy", "opencv-python-headless", "open3d", "zarr", "pyarrow", "pandas",
@@ -97,11 +97,29 @@ def stage(name: str, version: str, params: type, upstream=(), sources=None, camp
     """Register a stage function (decorator)."""
     def register(fn):
         t = task(name=name, cache_key_fn=_cache_key, persist_result=True, result_serializer="json",
-                 task_run_name=f"{name}-{{run}}", retries=0)(_execute)
+                 task_run_name=f"{name}-{{run}}", **retry_options())(_execute)
         REGISTRY[name] = StageDef(name, str(version), fn, params, tuple(upstream), sources,
                                   campaign_level, external, tuple(spec_keys), tuple(optional), resolved, sizes, t)
         return fn
     return register
+
+
+def retry_options() -> dict:
+    """Prefect retries of a stage task: only when another writer held the stage's lock for the
+    whole wait (StoreBusy); a bad input or a bug fails at once, where a retry would hide it.
+    DICVD_LOCK_RETRIES (2) and DICVD_LOCK_RETRY_DELAY_S (60 s) set them."""
+    return {"retries": int(os.environ.get("DICVD_LOCK_RETRIES", "2")),
+            "retry_delay_seconds": float(os.environ.get("DICVD_LOCK_RETRY_DELAY_S", "60")),
+            "retry_condition_fn": _retry_when_busy}
+
+
+def _retry_when_busy(task, task_run, state) -> bool:
+    exc = state.data if isinstance(state.data, BaseException) else None
+    if isinstance(exc, StoreBusy):
+        console(f"  {task_run.name}: {exc}; retrying in {task.retry_delay_seconds:g} s "
+                f"(attempt {task_run.run_count + 1} of {task.retries + 1})")
+        return True
+    return False
 
 
 def _cache_key(ctx: TaskRunContext, args: dict) -> str:
@@ -127,7 +145,8 @@ def _execute(stage_name: str, store_root: str, campaign: str, run: str, params: 
     t0 = time.perf_counter()
     bars = ProgressBars(f"{run}/{stage_name}")
     try:
-        with store.write_stage(campaign, run, stage_name, manifest) as out:
+        with store.write_stage(campaign, run, stage_name, manifest) as out, sources_held(   # a file still being
+                sdef.sources(spec) if source_fp else [], source_fp, f"{campaign}/{run}: {stage_name}"):  # copied: refused
             ctx = StageContext(store, campaign, run, stage_name, p, out, inputs, spec, bars)
             summary = sdef.fn(ctx) or {}
             (out / "summary.json").write_text(json.dumps(canonical(summary), indent=2))

@@ -203,7 +203,9 @@ def test_refused_spec_leaves_the_stored_spec_as_it_was(prefect, tiny, store_root
     assert stored.read_bytes() == before, "a refused spec replaced the stored one"
     assert "run01          ingest" in r.output, r.output   # the failed run and stage are named
     r = run_cli("ls", "tiny", store=store_root)
-    assert [ln.split()[3] for ln in r.output.splitlines()[1:]] == ["fresh"] * 3, r.output
+    table, failed = r.output.split("\n\n", 1)
+    assert [ln.split()[3] for ln in table.splitlines()[1:]] == ["fresh"] * 3, r.output
+    assert "run01          Failed" in failed and named in failed, r.output   # the last processing, listed
     r = run_cli("run", "tiny", "run01", store=store_root)     # reads the accepted inputs, all cached
     assert r.exit_code == 0 and "ingest       Cached" in r.output, r.output
 

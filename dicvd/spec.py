@@ -242,6 +242,18 @@ def execution(value, key: str = "execution", fail=None) -> dict:
     return out
 
 
+def resolve_execution(spec: dict, overrides: dict | None = None) -> dict:
+    """Where the runs go: the spec's ``execution:`` section, overridden by ``overrides``
+    ({workers} or {dask}: the command line's --workers / --dask); validated like the spec."""
+    base = dict((spec.get("execution") or {}))
+    given = {k: v for k, v in (overrides or {}).items() if v is not None}
+    if "dask" in given:
+        base.pop("workers", None)
+    if given.get("workers") is not None:
+        base.pop("dask", None)
+    return execution({**base, **given}, "execution")
+
+
 def _rig(c: _Checker, rig) -> dict:
     c.mapping("rig", rig, {"file", "calibration", "mount", "stereo_baseline_mm"})
     out = {}

@@ -31,6 +31,7 @@ import uuid
 from prefect import flow, task
 
 from dicvd.errors import DicvdError, TransientError
+from dicvd.spec import resolve_execution   # pure: the CLI checks the options before Prefect is imported
 from flows.run import rig_runner, run_flow
 from flows.runstate import record_run
 from storage.store import Store
@@ -64,19 +65,6 @@ def _failure(run: str, exc: BaseException) -> dict:
 
 def _failed_states(exc: BaseException, failure: dict) -> dict:
     return dict(getattr(exc, "dicvd_states", None) or {}) or {failure["stage"] or "run": "Failed"}
-
-
-def resolve_execution(spec: dict, execution: dict | None = None) -> dict:
-    """Where the runs go: the spec's ``execution:`` section, overridden by ``execution``
-    ({workers} or {dask}: the command line's --workers / --dask); validated like the spec."""
-    from dicvd.spec import execution as check
-    base = dict((spec.get("execution") or {}))
-    given = {k: v for k, v in (execution or {}).items() if v is not None}
-    if "dask" in given:
-        base.pop("workers", None)
-    if given.get("workers") is not None:
-        base.pop("dask", None)
-    return check({**base, **given}, "execution")
 
 
 def distributed(ex: dict) -> bool:

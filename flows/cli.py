@@ -253,12 +253,12 @@ def campaign_run(obj, spec_path, runs, force, sets, workers=None, dask_address=N
     spec = load_spec(spec_path)       # refuses a bad spec before any work
     if workers is not None and dask_address is not None:
         raise DicvdError("--workers and --dask: give one (a local cluster of N workers, or an existing scheduler)")
-    from flows.campaign import resolve_execution
+    from dicvd.spec import resolve_execution   # (flows.campaign would import Prefect before _store)
     try:   # the spec's execution section was checked with the spec: only the options can be wrong
         execution = resolve_execution(spec, {"workers": workers, "dask": dask_address})
     except DicvdError as e:
         raise DicvdError(str(e).replace("execution.workers", "--workers").replace("execution.dask", "--dask")) from None
-    store = _store(obj, spec)
+    store = _store(obj, spec)         # Prefect's settings for this store, before Prefect is imported
     from tasks import register_all
     register_all()
     from tasks.stage import REGISTRY

@@ -118,7 +118,7 @@ def watch_campaign(spec_path: str, store_root: str | None = None, quiet_s: float
         except CampaignFailed as exc:
             store_accepted_spec(store, spec, exc.failures)
             failed = {f["run"]: f["message"] for f in exc.failures}
-            passing = {f["run"] for f in exc.failures if f.get("passing")}
+            passing = {f["run"] for f in exc.failures if f.get("passing") or f.get("lost")}   # lost: a Dask worker died
     now = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
     for r in changed:   # a run that failed for a lasting reason waits for its inputs to change
         if r not in passing:

@@ -27,6 +27,9 @@ time: ingest 13.9 s, calibrate 26.6, stereo 268, subsample 180, detrend 0.4, pro
 (dicvd's paving, 8.9 m): PSD peaks 7.3217 / 14.6453 cycles/m against 7.3206 / 14.6413 (+0.014 % /
 +0.028 %); height RMS 1.59 mm after the poly2 (the setts' 10 mm joints at 320 px); ISO 8608 C, as the
 paving's own truth profile is classed (its B base plus the setts' relief in the band).
+``--surface iso8608_B`` (320x240, 8.9 m): classed B, Gd(n0) 4.52e-5 m^3 against 4.77e-5 on the true
+line; PSD within 4 % per octave up to 4 cycles/m, above that the stereo noise floor of a smooth road
+(1.2x / 1.5x / 2x at 4-8 / 8-16 / 16-20 cycles/m); height RMS 0.78 mm after the poly2.
 
 Run: .venv/bin/python bench/bench_terrain_profile.py [--frames 180] [--surface crg|belgian|iso8608_B|iso8608_C]
 """

@@ -84,7 +84,7 @@ def run_state(store: Store, campaign: str, run: str, infos: dict, rig_fps: dict,
               flow_states: dict | None = None, failure: dict | None = None) -> dict:
     """{state, reason, stage, finished_utc}: state.json, else this flow run's outcome, else the store's."""
     stored = stored_state(store, campaign, run, infos, rig_fps)
-    s = _read_json(store.run_dir(campaign, run) / "state.json")
+    s = store.run_state(campaign, run)      # the campaign flow's record of the run's last processing
     if isinstance(s, dict) and s.get("state"):
         state = {"state": str(s["state"]), "reason": str(s.get("reason") or ""), "stage": s.get("stage"),
                  "finished_utc": s.get("finished_utc")}

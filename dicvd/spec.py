@@ -494,13 +494,16 @@ def _measurement(c: _Checker, key, name, value) -> dict:
 SLIP_CHANNELS = {"wheel_speed": "angular_rate", "road_speed": "speed", "force": "force", "brake_pressure": None,
                  "rolling_radius": "length"}
 SLIP_WINDOW = {"column_px": False, "contact_row_px": False, "half_width_px": True, "above_px": True,
-               "below_px": True, "road_gap_px": True, "road_rows_px": True, "road_half_width_px": True}
+               "below_px": True, "road_gap_px": True, "road_rows_px": True, "road_half_width_px": True,
+               "tyre_x0_px": False, "tyre_x1_px": False}
 
 
 def _slip_ratio(c: _Checker, key, value) -> dict:
     """measurements.slip_ratio: the contact camera's mount, its window, and the channels eq. 6.1 reads."""
-    m = c.mapping(key, value, {"mount", "window", *SLIP_CHANNELS})
+    m = c.mapping(key, value, {"mount", "window", "tyre_radius_mm", *SLIP_CHANNELS})
     out = {}
+    if "tyre_radius_mm" in m:
+        out["tyre_radius_mm"] = c.number(f"{key}.tyre_radius_mm", m["tyre_radius_mm"], True, False)
     if "mount" in m:
         mt = c.mapping(f"{key}.mount", m["mount"], {"height_mm", "rpy_deg", "xyz_mm"}, required=("height_mm",))
         mount = {"height_mm": c.number(f"{key}.mount.height_mm", mt["height_mm"], True, False)}
@@ -515,7 +518,7 @@ def _slip_ratio(c: _Checker, key, value) -> dict:
         win = {}
         for k, v in w.items():
             x = c.number(f"{key}.window.{k}", v, positive=True, integer=SLIP_WINDOW[k])
-            if SLIP_WINDOW[k] and x < 4:
+            if SLIP_WINDOW[k] and k != "road_gap_px" and x < 4:
                 c.fail(f"{key}.window.{k}", f"must be >= 4 px, got {v!r}")
             if x > 65535:
                 c.fail(f"{key}.window.{k}", f"must be <= 65535 px (an image position), got {v!r}")

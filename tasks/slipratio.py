@@ -65,6 +65,11 @@ def _mount(ctx):
     return Mount.from_dict(m)
 
 
+def _tyre_radius(ctx) -> float:
+    r = _measurement(ctx).get("tyre_radius_mm")
+    return float(r) if r is not None else float("nan")
+
+
 def _window(ctx):
     from dicvd.slipratio.track import Window
     return Window(**_measurement(ctx).get("window", {}))
@@ -101,7 +106,8 @@ def track_contact(ctx) -> dict:
     tp = TrackParams(**dataclasses.asdict(ctx.params))
     n = len(t_s)
     pairs, matches = track_run((c for _, c in fs.iter_chunks("left")), t_s, K, dist, _window(ctx), tp,
-                               progress=(lambda k: ctx.progress("", k, n, "frame")) if ctx.progress else None)
+                               progress=(lambda k: ctx.progress("", k, n, "frame")) if ctx.progress else None,
+                               mount=_mount(ctx), tyre_radius_mm=_tyre_radius(ctx))
     pairs = pairs.assign(h_road=[json.dumps(h) for h in pairs["h_road"]])
     write_table(pairs, ctx.out / "pairs.parquet", _units(pairs))
     write_table(matches, ctx.out / "matches.parquet", _units(matches))
@@ -199,7 +205,10 @@ def slip(ctx) -> dict:
     else:
         console(f"  {ctx.run} slip: no wheel-speed channel (measurements.slip_ratio.wheel_speed): "
                 "no rolling radius")
-    samples = slip_run(cl, labels, K, dist, mount, omega, ctx.params)
+    p = ctx.params
+    if not np.isfinite(p.tyre_radius_mm) and np.isfinite(_tyre_radius(ctx)):
+        p = dataclasses.replace(p, tyre_radius_mm=_tyre_radius(ctx))
+    samples = slip_run(cl, labels, K, dist, mount, omega, p)
     write_table(samples, ctx.out / "samples.parquet", _units(samples))
     good = samples[samples["quality_ok"]]
     return {"samples": len(samples), "good": len(good),

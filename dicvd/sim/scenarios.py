@@ -305,9 +305,15 @@ class SlipRatioParams(RunParams):
     wheel_clock_offset_s: float = 0.0
     gps_clock_offset_s: float = -35.0
     wft_clock_offset_s: float = 0.0
+    camera_side: str = "front"          # front: ahead of the tyre looking back; behind: behind it looking forward
+    camera_azimuth_deg: float = 20.0    # line of sight from the direction of travel towards the outboard side
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.camera_side not in ("front", "behind"):
+            raise _bad("camera_side", f"must be 'front' or 'behind', got {self.camera_side!r}")
+        if not 0.0 <= self.camera_azimuth_deg <= 80.0:
+            raise _bad("camera_azimuth_deg", f"must be in [0, 80] deg, got {self.camera_azimuth_deg!r}")
         if not np.isfinite(self.speed_km_h) or self.speed_km_h <= 0:
             raise _bad("speed_km_h", f"must be > 0 km/h (the slip ratio divides by the road speed), got {self.speed_km_h!r}")
         if not -1.0 < self.slip_max <= 1.0:
@@ -899,6 +905,22 @@ def _crg_surface(p: TerrainParams, ft: np.ndarray):
 # ---------------------------------------------------------------------------------------------
 # Slip ratio
 # ---------------------------------------------------------------------------------------------
+def _tread_columns(cam: Camera, pose, tyre, side: str) -> dict:
+    """The image columns where the tread near the contact line is seen (the spec's window), as a
+    user would read them off the image: whole pixels."""
+    phi = np.linspace(0.05, 0.6, 12) * (1.0 if side == "front" else -1.0)
+    y = np.linspace(-tyre.width_mm / 2, tyre.width_mm / 2, 9)
+    P, Y = np.meshgrid(phi, y)
+    R = tyre.radius_mm
+    pts = np.column_stack([R * np.sin(P.ravel()), Y.ravel(), R * (1 - np.cos(P.ravel()))])
+    uv = cam.project(pose.to_cam(pts))
+    ok = np.isfinite(uv).all(axis=1) & (uv[:, 0] >= 0) & (uv[:, 0] <= cam.width_px - 1) & (uv[:, 1] >= 0) & (
+        uv[:, 1] <= cam.height_px - 1)
+    if not ok.any():
+        return {}
+    return {"tyre_x0_px": float(np.floor(uv[ok, 0].min())), "tyre_x1_px": float(np.ceil(uv[ok, 0].max()))}
+
+
 def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, progress: Progress | None) -> dict:
     from dicvd.sim import contact_patch as cp
     from dicvd.sim.camera import euler_deg_from_rotation
@@ -915,7 +937,8 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
     wheel = mo.braked_wheel(v_road, wparams, p.slip_max, p.brake_start_s, p.brake_ramp_s, p.brake_osc, p.brake_osc_hz)
     # Unloaded tyre radius a little above the rolling radius (the loaded tyre is flattened).
     tyre = cp.Tyre(radius_mm=max(p.rolling_radius_mm + p.load_radius_mm + p.bounce_mm, p.rolling_radius_mm * 1.03))
-    _, pose = cp.default_contact_camera(tyre, focal_mm=p.focal_length_mm)
+    az = p.camera_azimuth_deg if p.camera_side == "front" else 180.0 - p.camera_azimuth_deg
+    _, pose = cp.default_contact_camera(tyre, focal_mm=p.focal_length_mm, azimuth_deg=az)
     cam = _camera(p)
     if p.height_mm != RunParams.height_mm:
         pose = pose.translated([0.0, 0.0, p.height_mm - float(pose.t_world_mm[2])])
@@ -987,7 +1010,9 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
                     "wft": _reference_entry(wft, run, {"fx": "fx", "fz": "fz", "torque": "my"})},
                 "measurements": {"slip_ratio": {
                     # the first frame's contact row as a user reads it off the image (whole pixels)
-                    "window": {"contact_row_px": float(np.round(rows[0])) if np.isfinite(rows[0]) else 240.0},
+                    "window": {"contact_row_px": float(np.round(rows[0])) if np.isfinite(rows[0]) else 240.0,
+                               **_tread_columns(cam, pose, tyre, p.camera_side)},
+                    "tyre_radius_mm": float(tyre.radius_mm),
                     "wheel_speed": "daq.wheel_speed", "road_speed": "gps.speed", "force": "daq.fx",
                     "brake_pressure": "daq.brake_pressure", "rolling_radius": "wheel.rolling_radius"}},
                 "truth": f"{run}/truth.parquet"}

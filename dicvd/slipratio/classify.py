@@ -12,8 +12,9 @@ Per frame pair:
    (eq. 6.3, Euclidean) to either cluster's centroid joins it and that centroid moves, until the
    nearest distance exceeds ``threshold``; what is left are outliers (figure 6.2);
 4. the contact row: the tracker's boundary (road-homography residual, to a fraction of a pixel),
-   or, where it found none, halfway between the two clusters' mean rows (the thesis'), smoothed
-   by eq. 6.8, ``R <- R + c (R_new - R)``.
+   or, where it found none, halfway between the two clusters' mean rows (the thesis'; the pair
+   is flagged, the line not being seen), smoothed by eq. 6.8, ``R <- R + c (R_new - R)``, applied
+   to the ``row_quantile`` of the last ``median_pairs`` boundaries.
 
 Deviation from the thesis, said here: the tyre seed is taken from the homography error in each
 pair rather than carried over from the previous frame's tyre points, because the tracker
@@ -47,7 +48,8 @@ class ClassifyParams:
     min_road: int = param(8, ge=3, le=10000)         # fewer road matches: the pair is flagged
     min_tyre: int = param(6, ge=2, le=10000)         # fewer tyre matches: the pair is flagged
     smoothing: float = param(0.5, gt=0, le=1)        # c of eq. 6.8
-    max_row_step_px: float = param(8.0, gt=0, le=1000)  # a raw contact row this far from the smoothed one is flagged
+    median_pairs: int = param(7, ge=1, le=1000)      # eq. 6.8 smooths a quantile of this many boundaries
+    row_quantile: float = param(0.75, ge=0, le=1)    # ... this one (0.5: their median)
 
     def __post_init__(self):
         coerce_fields(self)
@@ -113,6 +115,7 @@ def classify_run(pairs: pd.DataFrame, matches: pd.DataFrame, params: ClassifyPar
     p = params
     rows, labelled = [], []
     row_s = np.nan
+    recent: list = []
     groups = {j: g for j, g in matches.groupby("pair")} if len(matches) else {}
     for pr in pairs.itertuples(index=False):
         g = groups.get(pr.pair)
@@ -156,15 +159,19 @@ def classify_run(pairs: pd.DataFrame, matches: pd.DataFrame, params: ClassifyPar
             elif not np.isfinite(pr.edge_row_px):
                 reason = "no contact line visible"
         if np.isfinite(raw) and not reason:
-            if np.isfinite(row_s) and abs(raw - row_s) > p.max_row_step_px:
-                reason = (f"contact row jumped {raw - row_s:+.1f} px (more than {p.max_row_step_px:g}): a shadow "
-                          "or a wrong boundary?")
-            else:
-                row_s = raw if not np.isfinite(row_s) else row_s + p.smoothing * (raw - row_s)
+            # eq. 6.8 on an upper quantile of the last few boundaries: at low slip the tread just
+            # above the line moves nearly as the road does, so a pair's boundary fails one way,
+            # a few rows high (lower row numbers), never below the line
+            if not recent:   # the user's reading of the first frame's line starts the series
+                recent = [float(pr.window_row_px)]
+            recent = (recent + [raw])[-p.median_pairs:]
+            med = float(np.quantile(recent, p.row_quantile))
+            row_s = med if not np.isfinite(row_s) else row_s + p.smoothing * (med - row_s)
         rows.append({"pair": pr.pair, "t_s": pr.t_s, "t0_s": pr.t0_s, "t1_s": pr.t1_s, "column_px": pr.column_px,
                      "contact_row_raw_px": raw, "contact_row_px": row_s if not reason else np.nan,
                      "contact_method": method, "n_road": n_road, "n_tyre": n_tyre,
                      "n_outliers": int((lab == OUTLIER).sum()),
+                     "tread_radius_mm": getattr(pr, "tread_radius_mm", np.nan),
                      "h_road": (H.ravel() if H is not None else np.full(9, np.nan)).tolist(),
                      "quality_ok": not reason, "reason": reason})
         if n:

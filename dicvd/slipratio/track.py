@@ -35,7 +35,7 @@ import pandas as pd
 
 from dicvd.errors import DicvdError
 from dicvd.params import coerce_fields, param
-from dicvd.slipratio.geometry import undistort_px
+from dicvd.slipratio.geometry import distort_px, predict_tread, road_points_mm, tread_rotation, undistort_px
 
 __all__ = ["Window", "TrackParams", "track_run", "track_pair", "edge_row"]
 
@@ -47,20 +47,23 @@ class Window:
     """Where the contact line is in the image (the spec's ``measurements.slip_ratio.window``).
 
     ``column_px``: the image column the contact row is measured in (NaN: the principal point's);
-    ``contact_row_px``: the first frame's contact row (NaN: searched over the image's lower half);
+    ``contact_row_px``: the first frame's contact row (required: the tracker follows it from there);
     the tracking window spans ``above_px`` / ``below_px`` rows around the contact row and
-    ``half_width_px`` columns either side; the road-only region (for the road homography) spans
+    ``half_width_px`` columns either side (the tread part, above the contact row, may span other
+    columns: ``tyre_x0_px`` to ``tyre_x1_px``, where the tread is seen); the road-only region (for the road homography) spans
     ``road_rows_px`` from ``road_gap_px`` below the contact row, ``road_half_width_px`` wide.
     """
 
     column_px: float = param(float("nan"), ge=0, le=65535, nan="the principal point's column")
-    contact_row_px: float = param(float("nan"), ge=0, le=65535, nan="searched in the first frame pair")
+    contact_row_px: float = param(float("nan"), ge=0, le=65535, nan="not given: the track stage refuses")
     half_width_px: int = param(60, ge=8, le=4096)
-    above_px: int = param(40, ge=4, le=4096)
+    above_px: int = param(160, ge=4, le=4096)
     below_px: int = param(40, ge=4, le=4096)
     road_gap_px: int = param(30, ge=0, le=4096)
     road_rows_px: int = param(80, ge=8, le=4096)
     road_half_width_px: int = param(150, ge=8, le=4096)
+    tyre_x0_px: float = param(float("nan"), ge=0, le=65535, nan="column_px - half_width_px")
+    tyre_x1_px: float = param(float("nan"), ge=0, le=65535, nan="column_px + half_width_px")
 
     def __post_init__(self):
         coerce_fields(self)
@@ -71,18 +74,19 @@ class TrackParams:
     """Tracker settings (``--set 'track_contact.method=sift'``)."""
 
     method: str = param("lk", choices=METHODS)
-    max_points: int = param(200, ge=8, le=5000)          # corners in the window
-    max_road_points: int = param(120, ge=8, le=5000)     # corners in the road region
+    max_points: int = param(150, ge=8, le=5000)          # corners on the tyre, above the contact row
+    max_road_points: int = param(120, ge=8, le=5000)      # corners in the road region
     min_distance_px: float = param(4.0, gt=0, le=100)
-    lk_win_px: int = param(21, ge=5, le=101, odd=True)
-    lk_levels: int = param(3, ge=0, le=8)
+    lk_win_px: int = param(15, ge=5, le=101, odd=True)
+    lk_levels: int = param(1, ge=0, le=8)                # after the predicted warp only a small motion is left
     lk_max_error: float = param(20.0, gt=0, le=255)      # mean absolute patch difference after LK
     seed_tol_px: float = param(12.0, gt=0, le=500)       # LK may move a point this far from its prediction
     sift_ratio: float = param(0.8, gt=0, lt=1)
     max_motion_px: float = param(200.0, gt=0, le=5000)   # search band of SIFT in the next frame
     max_off_px: float = param(40.0, gt=0, le=5000)       # reject matches this far off the road/tread motion
     homography_px: float = param(1.0, gt=0, le=50)       # road homography RANSAC threshold
-    edge_band_px: int = param(6, ge=0, le=200)           # columns either side of column_px for the edge row
+    edge_band_px: int = param(20, ge=0, le=200)           # columns either side of column_px for the edge row
+    edge_search_px: int = param(20, ge=2, le=1000)       # the edge is searched this far above the window's row
     edge_factor: float = param(3.0, gt=1, le=100)        # residual above road level x this is off the road
     edge_min_level: float = param(6.0, gt=0, le=255)     # ... and at least this (grey levels)
     follow: float = param(0.5, gt=0, le=1)               # window update rate c of eq. 6.8
@@ -103,6 +107,20 @@ def _box(img, r0, r1, c0, c1):
     r0, r1 = int(max(0, np.floor(r0))), int(min(h, np.ceil(r1)))
     c0, c1 = int(max(0, np.floor(c0))), int(min(w, np.ceil(c1)))
     return r0, r1, c0, c1
+
+
+def _corners(img, box, n, min_distance_px):
+    """Shi-Tomasi corners in a box (computed on the box alone: on the whole frame with a mask the
+    detector still scores every pixel)."""
+    r0, r1, c0, c1 = box
+    if r1 - r0 < 8 or c1 - c0 < 8:
+        return np.zeros((0, 2))
+    pts = cv2.goodFeaturesToTrack(np.ascontiguousarray(img[r0:r1, c0:c1]), n, 0.01, min_distance_px, blockSize=5)
+    return np.zeros((0, 2)) if pts is None else pts.reshape(-1, 2).astype(float) + [c0, r0]
+
+
+def _union(a, b):
+    return (min(a[0], b[0]), max(a[1], b[1]), min(a[2], b[2]), max(a[3], b[3]))
 
 
 def _mask(shape, boxes):
@@ -146,23 +164,13 @@ def _sift_matches(a, b, mask_a, mask_b, ratio):
     return np.array(p0, float).reshape(-1, 2), np.array(p1, float).reshape(-1, 2)
 
 
-def _lk(a, b, p0, guess, p: TrackParams):
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 30, 0.01)
-    p1, st, err = cv2.calcOpticalFlowPyrLK(a, b, p0.astype(np.float32).reshape(-1, 1, 2),
-                                           guess.astype(np.float32).reshape(-1, 1, 2).copy(),
-                                           winSize=(p.lk_win_px, p.lk_win_px), maxLevel=p.lk_levels,
-                                           criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
-    p1 = p1.reshape(-1, 2).astype(float)
-    ok = (st.ravel() == 1) & (err.ravel() < p.lk_max_error) & (np.linalg.norm(p1 - guess, axis=1) < p.seed_tol_px)
-    return p1, ok, err.ravel()
-
-
-def edge_row(a, b, H, column_px, r0, r1, band_px, factor, min_level) -> float:
+def edge_row(a, b, H, column_px, r0, r1, band_px, factor, min_level, mapping=None, step_rows=6) -> float:
     """The visible tyre-road boundary row in column ``column_px`` between rows ``r0`` and ``r1``.
 
-    Frame ``b`` warped back by the road homography ``H`` (a -> b) agrees with ``a`` on the road
-    only; scanning up from the window's bottom, the boundary is where the residual first rises
-    above ``factor`` x the road's level (and ``min_level``), interpolated between rows. NaN when
+    Frame ``b`` warped back by the road homography ``H`` (a -> b; or ``mapping``, raw pixels of a
+    -> raw pixels of b, for a homography of undistorted points) agrees with ``a`` on the road
+    only; the boundary is the strongest step of the residual's row profile from the tyre above to
+    the road below, to the pixel boundary between the two rows. NaN when
     the residual never rises (textureless tread, no tyre in the window) or the window's bottom is
     not road.
     """
@@ -172,12 +180,18 @@ def edge_row(a, b, H, column_px, r0, r1, band_px, factor, min_level) -> float:
     if r1 - r0 < 6 or c1 < c0:
         return float("nan")
     vv, uu = np.mgrid[r0:r1 + 1, c0:c1 + 1].astype(np.float32)
-    q = cv2.perspectiveTransform(np.dstack([uu, vv]).reshape(-1, 1, 2).astype(np.float64), H).reshape(uu.shape + (2,))
-    warped = cv2.remap(b, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32), cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_CONSTANT, borderValue=-1)
-    inside = (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
-    res = np.abs(a[r0:r1 + 1, c0:c1 + 1].astype(np.float32) - warped.astype(np.float32))
-    res = np.where(inside, res, np.nan)
+    pts = np.dstack([uu, vv]).reshape(-1, 2).astype(np.float64)
+
+    def residual(f):
+        q = f(pts).reshape(uu.shape + (2,))
+        q = np.where(np.isfinite(q), q, -1.0)
+        warped = cv2.remap(b, q[..., 0].astype(np.float32), q[..., 1].astype(np.float32), cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        inside = (q[..., 0] >= 0) & (q[..., 0] <= w - 1) & (q[..., 1] >= 0) & (q[..., 1] <= h - 1)
+        r = np.abs(a[r0:r1 + 1, c0:c1 + 1].astype(np.float32) - warped.astype(np.float32))
+        return np.where(inside, r, np.nan)
+
+    res = residual(mapping if mapping is not None else (lambda u: _apply_h(H, u)))
     n_road = max(3, (r1 - r0) // 5)
     if not np.isfinite(res[-n_road:]).any():
         return float("nan")
@@ -187,124 +201,220 @@ def edge_row(a, b, H, column_px, r0, r1, band_px, factor, min_level) -> float:
         base = np.nanmedian(prof[-n_road:])
     if not np.isfinite(base):
         return float("nan")
-    thr = max(factor * base, base + min_level)
-    above = np.nonzero(~(prof[:-n_road] <= thr))[0]     # NaN (outside b) counts as not road
-    if len(above) == 0:
+    # the boundary is the strongest step from tyre (residual high over the rows above) to road
+    # (low below): medians over ``step_rows`` rows either side are robust to the tread's
+    # low-contrast rows (grooves) and to a road row's noise; it must exceed the road's level x
+    # ``factor`` (and ``min_level``), else no tyre is seen above the road (textureless tread)
+    L = step_rows
+    n = len(prof) - n_road + 1 - L          # candidate first-road rows L .. len - n_road
+    if n <= 0:
         return float("nan")
-    i = above[-1]                      # lowest off-road row above the road run
-    if i + 1 >= len(prof) or not np.isfinite(prof[i]) or not np.isfinite(prof[i + 1]):
-        return float(r0 + i + 0.5)
-    # the boundary is where the residual crosses the threshold between row i (off) and i+1 (road)
-    lo, hi = prof[i + 1], prof[i]
-    frac = (hi - thr) / (hi - lo) if hi > lo else 0.5
-    return float(r0 + i + np.clip(frac, 0.0, 1.0))
+    win = np.lib.stride_tricks.sliding_window_view(prof, L)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(win, axis=1)      # med[i]: rows i .. i+L-1
+    score = med[:n] - med[L:L + n]            # above rows bb-L..bb-1 minus below bb..bb+L-1, bb = i + L
+    score = np.where(np.isfinite(score), score, -np.inf)
+    i = int(np.argmax(score))
+    best, b_best = float(score[i]), i + L
+    if b_best < 0 or not best > max((factor - 1.0) * base, min_level):
+        return float("nan")
+    return float(r0 + b_best - 0.5)     # between the last tyre row and the first road row
 
 
 @dataclass
 class _State:
     row_px: float                       # smoothed contact row: where the window sits
     H_road: np.ndarray | None = None    # previous pair's road homography (raw pixels)
-    H_tyre: np.ndarray | None = None    # previous pair's tread homography
+    R_mm: float = float("nan")          # tread radius and wheel turn of the previous pair (tread prediction)
+    dtheta_rad: float = float("nan")
 
 
-def _search_row(a, b, col, window: Window, p: TrackParams) -> float:
-    """First pair without a contact row: SIFT over the lower two thirds, road homography from the
-    bottom band, the edge searched over the whole column."""
-    h, w = a.shape
-    c0, c1 = max(0, col - window.road_half_width_px), min(w, col + window.road_half_width_px)
-    road = _mask(a.shape, [(int(h * 0.75), h, int(c0), int(c1))])
-    p0, p1 = _sift_matches(a, b, road, _mask(b.shape, [(h // 3, h, 0, w)]), p.sift_ratio)
-    if len(p0) < 8:
-        return float("nan")
-    H, inl = cv2.findHomography(p0, p1, cv2.RANSAC, p.homography_px)
-    if H is None:
-        return float("nan")
-    return edge_row(a, b, H, col, h // 3, h - 1, p.edge_band_px, p.edge_factor, p.edge_min_level)
+@dataclass(frozen=True)
+class _Geometry:
+    """What the tread prediction needs: the calibration and the contact camera's mount."""
+
+    K: np.ndarray
+    dist: np.ndarray | None
+    mount: object = None
+    tyre_radius_mm: float = float("nan")
 
 
-def track_pair(a, b, state: _State, col: float, window: Window, p: TrackParams):
+def _tread_guess(p0_raw, geo: _Geometry, R_mm, dtheta):
+    g = predict_tread(undistort_px(p0_raw, geo.K, geo.dist), geo.K, geo.mount, R_mm, dtheta)
+    ok = np.isfinite(g).all(axis=1)
+    out = np.full_like(p0_raw, np.nan)
+    if ok.any():
+        out[ok] = distort_px(g[ok], geo.K, geo.dist)
+    return out
+
+
+def _warped_lk(a, b, p0, mapping, box, p: TrackParams, grid_px: int = 8):
+    """LK between frame ``a`` and frame ``b`` warped into ``a``'s geometry by the predicted motion.
+
+    ``mapping`` (raw px of a -> raw px of b) is evaluated on a ``grid_px`` grid over ``box`` and
+    interpolated (it is smooth); ``b`` resampled through it looks like ``a`` up to the
+    prediction's error, scale and foreshortening included, so LK only finds the small residual
+    (translation-only LK fails on the tread's large rotation and change of scale between frames).
+    Returns (p1 = mapping(p0 + residual), ok, err).
+    """
+    r0, r1, c0, c1 = box
+    pad = p.lk_win_px
+    r0, r1, c0, c1 = max(0, r0 - pad), min(a.shape[0], r1 + pad), max(0, c0 - pad), min(a.shape[1], c1 + pad)
+    ys = np.arange(r0, r1 + grid_px, grid_px, dtype=float)
+    xs = np.arange(c0, c1 + grid_px, grid_px, dtype=float)
+    gx, gy = np.meshgrid(xs, ys)
+    m = mapping(np.column_stack([gx.ravel(), gy.ravel()])).reshape(gy.shape + (2,))
+    m = np.where(np.isfinite(m), m, -1e4).astype(np.float32)
+    vv, uu = np.mgrid[r0:r1, c0:c1].astype(np.float32)
+    fx, fy = (uu - c0) / grid_px, (vv - r0) / grid_px
+    mx = cv2.remap(m[..., 0], fx, fy, cv2.INTER_LINEAR)
+    my = cv2.remap(m[..., 1], fx, fy, cv2.INTER_LINEAR)
+    warped = cv2.remap(b, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 20, 0.01)
+    off = np.array([c0, r0], float)    # LK on the box only: its pyramids cost a fraction of the frame's
+    q, st, err = cv2.calcOpticalFlowPyrLK(np.ascontiguousarray(a[r0:r1, c0:c1]), warped,
+                                         (p0 - off).astype(np.float32).reshape(-1, 1, 2), None,
+                                         winSize=(p.lk_win_px, p.lk_win_px), maxLevel=p.lk_levels, criteria=crit)
+    q = q.reshape(-1, 2).astype(float) + off
+    p1 = mapping(q)
+    ok = (st.ravel() == 1) & (err.ravel() < p.lk_max_error) & (np.linalg.norm(q - p0, axis=1) < p.seed_tol_px)
+    ok &= np.isfinite(p1).all(axis=1)
+    return p1, ok, np.where(ok, err.ravel(), np.inf)
+
+
+def _road_map(Hu, geo: _Geometry):
+    """Raw pixels of frame k -> raw pixels of frame k+1 through the road homography ``Hu`` of
+    undistorted points (a homography of raw pixels cannot follow the lens distortion)."""
+    def f(u):
+        q = _apply_h(Hu, undistort_px(u, geo.K, geo.dist))
+        return distort_px(q, geo.K, geo.dist)
+    return f
+
+
+def _road_turn(p0, p1, geo: _Geometry, R_mm: float) -> float:
+    """The wheel turn that rolls the tread as far as the road moved (no slip): the first prediction."""
+    P0 = road_points_mm(undistort_px(p0, geo.K, geo.dist), geo.K, None, geo.mount)
+    P1 = road_points_mm(undistort_px(p1, geo.K, geo.dist), geo.K, None, geo.mount)
+    d = np.nanmedian(P1 - P0, axis=0)
+    return float(-d[0] / R_mm) if np.all(np.isfinite(d)) else float("nan")
+
+
+def track_pair(a, b, state: _State, col: float, window: Window, p: TrackParams, geo: _Geometry):
     """Matches of one frame pair (raw pixels) with their region, the road homography and the edge row."""
-    h, w = a.shape
     rc = state.row_px
     win = _box(a, rc - window.above_px, rc + window.below_px, col - window.half_width_px, col + window.half_width_px)
     road = _box(a, rc + window.road_gap_px, rc + window.road_gap_px + window.road_rows_px,
                 col - window.road_half_width_px, col + window.road_half_width_px)
-    out = {"reason": ""}
-    pw = cv2.goodFeaturesToTrack(a, p.max_points, 0.01, p.min_distance_px, mask=_mask(a.shape, [win]), blockSize=5)
-    pr = cv2.goodFeaturesToTrack(a, p.max_road_points, 0.01, p.min_distance_px, mask=_mask(a.shape, [road]),
-                                 blockSize=5)
-    pw = np.zeros((0, 2)) if pw is None else pw.reshape(-1, 2).astype(float)
-    pr = np.zeros((0, 2)) if pr is None else pr.reshape(-1, 2).astype(float)
-    use_lk = p.method == "lk" and state.H_road is not None
-    if use_lk:
+    out = {"reason": "", "tread_fit": None}
+    # corners above and below the contact row on their own budgets: the road's texture is
+    # stronger than the tread's and would take them all
+    tx0 = window.tyre_x0_px if np.isfinite(window.tyre_x0_px) else col - window.half_width_px
+    tx1 = window.tyre_x1_px if np.isfinite(window.tyre_x1_px) else col + window.half_width_px
+    up = _box(a, rc - window.above_px, rc, tx0, tx1)
+    down = (int(min(win[1], np.ceil(rc))), win[1], win[2], win[3])
+    pw_up = _corners(a, up, p.max_points, p.min_distance_px)
+    pw = np.vstack([pw_up, _corners(a, down, max(8, p.max_points // 4), p.min_distance_px)])
+    n_up = len(pw_up)
+    pr = _corners(a, road, p.max_road_points, p.min_distance_px)
+    lk = p.method == "lk"
+    if lk and state.H_road is not None:
+        # the road's prediction for the contact band and the road region; the tread's (below) for
+        # the corners above the line
         p0 = np.vstack([pw, pr])
         region = np.r_[np.zeros(len(pw), int), np.ones(len(pr), int)]
-        g_road = _apply_h(state.H_road, p0)
-        q_road, ok_road, e_road = _lk(a, b, p0, g_road, p)
-        q, ok, err = q_road, ok_road, np.where(ok_road, e_road, np.inf)
-        if state.H_tyre is not None and len(pw):
-            g_t = _apply_h(state.H_tyre, pw)
-            q_t, ok_t, e_t = _lk(a, b, pw, g_t, p)
-            e_t = np.where(ok_t, e_t, np.inf)
-            better = e_t < err[:len(pw)]
-            q[:len(pw)][better] = q_t[better]
-            err[:len(pw)][better] = e_t[better]
-            ok[:len(pw)] |= ok_t
-        p1, keep = q, ok
-        p0, p1, region = p0[keep], p1[keep], region[keep]
+        p1, ok, err = p0.copy(), np.zeros(len(p0), bool), np.full(len(p0), np.inf)
+        if len(p0) > n_up:
+            p1[n_up:], ok[n_up:], err[n_up:] = _warped_lk(a, b, p0[n_up:], _road_map(state.H_road, geo),
+                                                          _union(down, road), p)
     else:
+        # no road prediction yet (first pair, a lost road), or the thesis' tracker: SIFT
         band = _box(b, rc - window.above_px - p.max_motion_px, rc + window.road_gap_px + window.road_rows_px
                     + p.max_motion_px, col - window.road_half_width_px - p.max_motion_px,
                     col + window.road_half_width_px + p.max_motion_px)
-        p0, p1 = _sift_matches(a, b, _mask(a.shape, [win, road]), _mask(b.shape, [band]), p.sift_ratio)
+        p0, p1 = _sift_matches(a, b, _mask(a.shape, [win, road, up]), _mask(b.shape, [band]), p.sift_ratio)
         r0, r1, c0, c1 = road
         region = ((p0[:, 1] >= r0) & (p0[:, 1] < r1) & (p0[:, 0] >= c0) & (p0[:, 0] < c1)).astype(int)
-        in_win = (p0[:, 1] >= win[0]) & (p0[:, 1] < win[1]) & (p0[:, 0] >= win[2]) & (p0[:, 0] < win[3])
+        in_win = np.zeros(len(p0), bool)
+        for bx in (win, up):
+            in_win |= (p0[:, 1] >= bx[0]) & (p0[:, 1] < bx[1]) & (p0[:, 0] >= bx[2]) & (p0[:, 0] < bx[3])
         keep = in_win | (region == 1)
         p0, p1, region = p0[keep], p1[keep], region[keep]
+        ok = np.ones(len(p0), bool)
+        err = np.zeros(len(p0))
     # road homography from the road-only region
     H = None
-    rm = region == 1
+    rm = (region == 1) & ok
     if rm.sum() >= 8:
-        H, inl = cv2.findHomography(p0[rm], p1[rm], cv2.RANSAC, p.homography_px, maxIters=500)
+        H, inl = cv2.findHomography(undistort_px(p0[rm], geo.K, geo.dist), undistort_px(p1[rm], geo.K, geo.dist),
+                                    cv2.RANSAC, p.homography_px, maxIters=500)
         if H is not None and inl.sum() < 8:
             H = None
     if H is None:
         out["reason"] = f"no road homography ({int(rm.sum())} road matches)"
-        state.H_road = state.H_tyre = None
-        return p0, p1, region, None, float("nan"), out
-    # the thesis' first outlier test, for any camera: a match far off both the road's and the
-    # tread's predicted motion is a mismatch (the thesis' camera saw horizontal motion, so it
+        state.H_road = None
+        state.dtheta_rad = float("nan")
+        return p0[ok], p1[ok], region[ok], None, float("nan"), out
+    # the tread: LK seeded with the wheel's turn predicted on the tread cylinder (the previous
+    # pair's, or the road's motion rolled without slip at the first pair)
+    if lk and geo.mount is not None:
+        R = state.R_mm if np.isfinite(state.R_mm) else geo.tyre_radius_mm
+        dth = state.dtheta_rad
+        if not np.isfinite(dth) and np.isfinite(R):
+            dth = _road_turn(p0[rm], p1[rm], geo, R)
+        if np.isfinite(R) and np.isfinite(dth) and len(pw):
+            if len(p0) and (region == 0).sum() != len(pw):   # the SIFT start: track the window's corners too
+                p0, p1, region = np.vstack([p0, pw]), np.vstack([p1, pw]), np.r_[region, np.zeros(len(pw), int)]
+                ok, err = np.r_[ok, np.zeros(len(pw), bool)], np.r_[err, np.full(len(pw), np.inf)]
+            iw = np.nonzero(region == 0)[0][-len(pw):][:n_up]     # the corners above the line
+            g = _tread_guess(p0[iw], geo, R, dth)
+            fin = np.isfinite(g).all(axis=1)
+            if fin.any():
+                q, okt, et = _warped_lk(a, b, p0[iw][fin], lambda u: _tread_guess(u, geo, R, dth), up, p)
+                j = iw[fin]
+                better = et < err[j]
+                p1[j[better]] = q[better]
+                err[j[better]] = et[better]
+                ok[j[better]] = True
+                tread = j[better]
+                if len(tread) >= 6:
+                    tread = tread[np.linspace(0, len(tread) - 1, min(len(tread), 40)).astype(int)]  # a prediction only
+                    fit = tread_rotation(undistort_px(p0[tread], geo.K, geo.dist),
+                                         undistort_px(p1[tread], geo.K, geo.dist), geo.K, geo.mount, R, dth)
+                    if fit is not None and fit[2].sum() >= 6:
+                        state.R_mm, state.dtheta_rad = fit[0], fit[1]
+                        out["tread_fit"] = fit
+    p0, p1, region = p0[ok], p1[ok], region[ok]
+    # the thesis' first outlier test, for any camera: a match far off the road's motion and the
+    # tread's predicted one is a mismatch (the thesis' camera saw horizontal motion, so it
     # rejected large vertical motion)
-    off_road = np.linalg.norm(_apply_h(H, p0) - p1, axis=1)
-    off = off_road
-    if state.H_tyre is not None:
-        off = np.minimum(off, np.linalg.norm(_apply_h(state.H_tyre, p0) - p1, axis=1))
-    keep = (off < p.max_off_px) | ~np.isfinite(off)
-    p0, p1, region, off_road = p0[keep], p1[keep], region[keep], off_road[keep]
-    # road seen in both frames right up to the tyre: in frame k where the road comes out from under
-    # the tyre (camera behind it), in frame k+1 where it goes under (camera ahead); the other
-    # side's boundary lies lower by the road's motion (that road is hidden in the other frame)
-    args = (col, rc - window.above_px, rc + window.below_px, p.edge_band_px, p.edge_factor, p.edge_min_level)
-    edges = [edge_row(a, b, H, *args), edge_row(b, a, np.linalg.inv(H), *args)]
-    edge = float(np.nanmin(edges)) if np.any(np.isfinite(edges)) else float("nan")
-    # predictions for the next pair
-    tread = (region == 0) & (off_road > 3 * p.homography_px) & (p0[:, 1] < rc + 2)
-    Ht = None
-    if tread.sum() >= 8:
-        Ht, inl = cv2.findHomography(p0[tread], p1[tread], cv2.RANSAC, 3.0, maxIters=300)
-        if Ht is not None and inl.sum() < 6:
-            Ht = None
-    state.H_road, state.H_tyre = H, Ht if Ht is not None else state.H_tyre
-    if np.isfinite(edge):
+    fwd = _road_map(H, geo)
+    off = np.linalg.norm(fwd(p0) - p1, axis=1)
+    if geo.mount is not None and np.isfinite(state.R_mm) and np.isfinite(state.dtheta_rad) and len(p0):
+        g = _tread_guess(p0, geo, state.R_mm, state.dtheta_rad)
+        off = np.fmin(off, np.linalg.norm(g - p1, axis=1))
+    keep = off < p.max_off_px
+    p0, p1, region = p0[keep], p1[keep], region[keep]
+    # the boundary where the road is seen in both frames right up to the tyre: in frame k+1 where
+    # the road moves up the image, under the tyre (camera ahead of it), in frame k where it comes
+    # out from under it (camera behind); in the other frame the road just below the tyre is
+    # hidden in its partner, and the boundary found would lie lower by the road's motion
+    args = (col, rc - p.edge_search_px, rc + window.below_px, p.edge_band_px, p.edge_factor, p.edge_min_level)
+    dy = float(fwd(np.array([[col, rc]]))[0, 1] - rc)
+    edge = (edge_row(b, a, None, *args, mapping=_road_map(np.linalg.inv(H), geo)) if dy < 0 else
+            edge_row(a, b, None, *args, mapping=fwd))
+    state.H_road = H
+    if np.isfinite(edge) and abs(edge - rc) <= p.edge_search_px:
         state.row_px = state.row_px + p.follow * (edge - state.row_px)
     else:
+        edge = float("nan")
         out["reason"] = "no contact line visible (the road homography's residual shows no tyre above the road)"
     return p0, p1, region, H, edge, out
 
 
 def track_run(frames: Iterable[np.ndarray], t_s: np.ndarray, K: np.ndarray, dist, window: Window,
-              params: TrackParams = TrackParams(), progress=None) -> tuple[pd.DataFrame, pd.DataFrame]:
+              params: TrackParams = TrackParams(), progress=None, mount=None,
+              tyre_radius_mm: float = float("nan")) -> tuple[pd.DataFrame, pd.DataFrame]:
     """Track every consecutive frame pair.
 
     Parameters
@@ -314,6 +424,9 @@ def track_run(frames: Iterable[np.ndarray], t_s: np.ndarray, K: np.ndarray, dist
     K, dist : the camera's calibration (tracking runs on raw frames; points are undistorted after)
     window : Window
     params : TrackParams
+    mount, tyre_radius_mm : the contact camera's mount (relative to the contact point below the
+        axle) and the tyre's nominal radius: with both, the ``lk`` tracker seeds the tread with
+        its predicted turn (without them the tread is tracked only by ``sift``)
 
     Returns
     -------
@@ -327,6 +440,8 @@ def track_run(frames: Iterable[np.ndarray], t_s: np.ndarray, K: np.ndarray, dist
     t_s = np.asarray(t_s, float)
     col = float(K[0, 2]) if not np.isfinite(window.column_px) else float(window.column_px)
     pairs, parts = [], []
+    geo = _Geometry(np.asarray(K, float), None if dist is None else np.asarray(dist, float), mount,
+                    float(tyre_radius_mm))
     prev = None
     state = None
     k = -1
@@ -339,17 +454,16 @@ def track_run(frames: Iterable[np.ndarray], t_s: np.ndarray, K: np.ndarray, dist
                 prev = img
                 continue
             if state is None:
-                row0 = window.contact_row_px if np.isfinite(window.contact_row_px) else _search_row(
-                    prev, img, int(round(col)), window, params)
+                row0 = window.contact_row_px
                 if not np.isfinite(row0):
-                    raise DicvdError("slip_ratio: no contact line found in the first frame pair; give "
-                                     "measurements.slip_ratio.window.contact_row_px (the image row of the "
-                                     "tyre-road contact line)")
+                    raise DicvdError("slip_ratio: measurements.slip_ratio.window.contact_row_px is missing: give the "
+                                     "image row of the tyre-road contact line in the first frame (the tracker "
+                                     "follows it from there)")
                 state = _State(float(row0))
             j = k - 1
             used = "lk" if (params.method == "lk" and state.H_road is not None) else "sift"
             wrow = state.row_px
-            p0, p1, region, H, edge, info = track_pair(prev, img, state, col, window, params)
+            p0, p1, region, H, edge, info = track_pair(prev, img, state, col, window, params, geo)
             u0, u1 = undistort_px(p0, K, dist), undistort_px(p1, K, dist)
             parts.append(pd.DataFrame({"pair": j, "x0_px": p0[:, 0], "y0_px": p0[:, 1], "x1_px": p1[:, 0],
                                        "y1_px": p1[:, 1], "ux0_px": u0[:, 0], "uy0_px": u0[:, 1],
@@ -357,7 +471,9 @@ def track_run(frames: Iterable[np.ndarray], t_s: np.ndarray, K: np.ndarray, dist
             pairs.append({"pair": j, "frame0": j, "frame1": k, "t0_s": t_s[j], "t1_s": t_s[k],
                           "t_s": 0.5 * (t_s[j] + t_s[k]), "window_row_px": wrow, "edge_row_px": edge,
                           "column_px": col, "n_matches": len(p0), "n_road_matches": int((region == 1).sum()),
-                          "method": used, "h_road": (H.ravel() if H is not None else np.full(9, np.nan)).tolist(),
+                          "method": used, "tread_radius_mm": info["tread_fit"][0] if info["tread_fit"] else np.nan,
+                          "tread_turn_rad": info["tread_fit"][1] if info["tread_fit"] else np.nan,
+                          "h_road": (H.ravel() if H is not None else np.full(9, np.nan)).tolist(),
                           "quality_ok": not info["reason"] or info["reason"].startswith("no contact line"),
                           "reason": info["reason"]})
             prev = img

@@ -54,9 +54,10 @@ def traditional_slip(samples: pd.DataFrame, chans: dict, min_speed_m_s: float = 
 def slip_lag(samples: pd.DataFrame, trad: pd.DataFrame, max_lag_s: float) -> dict:
     """Lag of the traditional slip behind the camera's (s, positive: traditional later), by
     cross-correlating the detrended series where both are good; ``reason`` when not found."""
-    t = samples["t_s"].to_numpy(float)
-    a = samples["slip_ratio"].to_numpy(float)
-    b = trad["slip_trad"].to_numpy(float)
+    order = np.argsort(samples["t_s"].to_numpy(float), kind="stable")
+    t = samples["t_s"].to_numpy(float)[order]
+    a = samples["slip_ratio"].to_numpy(float)[order]
+    b = trad["slip_trad"].to_numpy(float)[order]
     ok = np.isfinite(a) & np.isfinite(b)
     out = {"lag_s": None, "corr": None, "n": int(ok.sum()), "reason": ""}
     if ok.sum() < 10:
@@ -107,8 +108,9 @@ def truth_errors(samples: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
     r = samples["rolling_radius_mm"].to_numpy(float)[good]
     rt = r_true[good]
     fin = np.isfinite(r)
-    # the change of R_e over the run (its absolute level carries the scale's bias)
-    e_dr = (r[fin] - r[fin][0]) - (rt[fin] - rt[fin][0]) if fin.sum() else np.array([np.nan])
+    # the change of R_e over the run, about its mean (its absolute level carries the wheel-speed
+    # channel's and the scale's bias)
+    e_dr = (r[fin] - r[fin].mean()) - (rt[fin] - rt[fin].mean()) if fin.sum() else np.array([np.nan])
 
     def rms(x):
         x = x[np.isfinite(x)]
@@ -123,4 +125,5 @@ def truth_errors(samples: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
         "slip_rms_pct_points": rms(e_s), "slip_bias_pct_points": float(np.nanmean(e_s)) if len(e_s) else np.nan,
         "v_road_rms_error_pct": rms(e_v), "v_road_max_error_pct": worst(e_v),
         "contact_row_rms_error_px": rms(e_row), "contact_row_max_error_px": worst(e_row),
-        "rolling_radius_change_max_error_mm": worst(e_dr)}])
+        "rolling_radius_change_max_error_mm": worst(e_dr),
+        "rolling_radius_bias_mm": float(np.mean(r[fin] - rt[fin])) if fin.sum() else np.nan}])

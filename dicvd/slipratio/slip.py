@@ -94,8 +94,10 @@ def _trend(t: np.ndarray, x: np.ndarray, window_s: float) -> np.ndarray:
     ok = np.isfinite(x) & np.isfinite(t)
     if ok.sum() == 0:
         return out
-    s = pd.Series(x[ok], index=pd.to_timedelta(t[ok] - t[ok][0], unit="s"))
-    out[ok] = s.rolling(pd.Timedelta(seconds=window_s), center=True, min_periods=1).mean().to_numpy()
+    idx = np.nonzero(ok)[0]
+    idx = idx[np.argsort(t[idx], kind="stable")]   # a change of span can put a sample before its predecessor
+    s = pd.Series(x[idx], index=pd.to_timedelta(t[idx] - t[idx][0], unit="s"))
+    out[idx] = s.rolling(pd.Timedelta(seconds=window_s), center=True, min_periods=1).mean().to_numpy()
     return out
 
 
@@ -141,12 +143,16 @@ def slip_run(classified: pd.DataFrame, labels: pd.DataFrame, K: np.ndarray, dist
         yc = float(undistort_px(np.array([[c.column_px, c.contact_row_px]]), K, dist)[0, 1])
         tol = p.line_tol_px_s * float(np.median(v[r]))
         fit = ransac_line(ym[r], v[r], tol, p.line_iters, rng, prev_line)
+        if p.method == "rotation" and (fit is None or fit[2].sum() < p.min_line_inliers):
+            # the line only gives the thesis' v_road_px_s here: the road speed comes from the plane
+            fit = (np.nan, np.nan, np.ones(int(r.sum()), bool))
         if fit is None or fit[2].sum() < p.min_line_inliers:
             rec["reason"] = f"road line fit failed ({0 if fit is None else int(fit[2].sum())} inliers)"
             out.append(rec)
             continue
         a, b, inl = fit
-        prev_line = (a, b)
+        if np.isfinite(a):
+            prev_line = (a, b)
         v_road = a + b * yc
         t = lab == TYRE
         dt = float(c.t1_s - c.t0_s)

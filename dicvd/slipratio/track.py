@@ -90,6 +90,8 @@ class TrackParams:
     edge_factor: float = param(3.0, gt=1, le=100)        # residual above road level x this is off the road
     edge_min_level: float = param(6.0, gt=0, le=255)     # ... and at least this (grey levels)
     follow: float = param(0.5, gt=0, le=1)               # window update rate c of eq. 6.8
+    min_motion_px: float = param(25.0, ge=0, le=5000)    # a pair spans frames until the road moves this much
+    max_step: int = param(8, ge=1, le=1000)              # ... at most this many frames
 
     def __post_init__(self):
         coerce_fields(self)
@@ -228,6 +230,7 @@ class _State:
     H_road: np.ndarray | None = None    # previous pair's road homography (raw pixels)
     R_mm: float = float("nan")          # tread radius and wheel turn of the previous pair (tread prediction)
     dtheta_rad: float = float("nan")
+    span: int = 1                       # frames between the paired frames the predictions are for
 
 
 @dataclass(frozen=True)
@@ -400,7 +403,9 @@ def track_pair(a, b, state: _State, col: float, window: Window, p: TrackParams, 
     # out from under it (camera behind); in the other frame the road just below the tyre is
     # hidden in its partner, and the boundary found would lie lower by the road's motion
     args = (col, rc - p.edge_search_px, rc + window.below_px, p.edge_band_px, p.edge_factor, p.edge_min_level)
-    dy = float(fwd(np.array([[col, rc]]))[0, 1] - rc)
+    moved = fwd(np.array([[col, rc]]))[0] - np.array([col, rc])
+    out["road_motion_px"] = float(np.hypot(*moved))
+    dy = float(moved[1])
     edge = (edge_row(b, a, None, *args, mapping=_road_map(np.linalg.inv(H), geo)) if dy < 0 else
             edge_row(a, b, None, *args, mapping=fwd))
     state.H_road = H
@@ -442,16 +447,18 @@ def track_run(frames: Iterable[np.ndarray], t_s: np.ndarray, K: np.ndarray, dist
     pairs, parts = [], []
     geo = _Geometry(np.asarray(K, float), None if dist is None else np.asarray(dist, float), mount,
                     float(tyre_radius_mm))
-    prev = None
     state = None
     k = -1
+    buf: dict = {}          # the last max_step frames: a pair spans `step` frames
+    step = 1
+    n_pair = 0
     for item in frames:
         arr = np.asarray(item)
         for img in (arr if arr.ndim == 3 else arr[None]):
             k += 1
-            img = _gray(img)
-            if prev is None:
-                prev = img
+            buf[k] = _gray(img)
+            buf.pop(k - params.max_step - 1, None)
+            if k == 0:
                 continue
             if state is None:
                 row0 = window.contact_row_px
@@ -460,23 +467,48 @@ def track_run(frames: Iterable[np.ndarray], t_s: np.ndarray, K: np.ndarray, dist
                                      "image row of the tyre-road contact line in the first frame (the tracker "
                                      "follows it from there)")
                 state = _State(float(row0))
-            j = k - 1
+            j = k - step if k - step in buf else k - 1
+            if k - j != state.span:      # the predictions were for another span: the road's by SIFT again
+                state.H_road = None
+                state.dtheta_rad = state.dtheta_rad * (k - j) / state.span
+                state.span = k - j
             used = "lk" if (params.method == "lk" and state.H_road is not None) else "sift"
             wrow = state.row_px
-            p0, p1, region, H, edge, info = track_pair(prev, img, state, col, window, params, geo)
+            p0, p1, region, H, edge, info = track_pair(buf[j], buf[k], state, col, window, params, geo)
             u0, u1 = undistort_px(p0, K, dist), undistort_px(p1, K, dist)
-            parts.append(pd.DataFrame({"pair": j, "x0_px": p0[:, 0], "y0_px": p0[:, 1], "x1_px": p1[:, 0],
+            parts.append(pd.DataFrame({"pair": n_pair, "x0_px": p0[:, 0], "y0_px": p0[:, 1], "x1_px": p1[:, 0],
                                        "y1_px": p1[:, 1], "ux0_px": u0[:, 0], "uy0_px": u0[:, 1],
                                        "ux1_px": u1[:, 0], "uy1_px": u1[:, 1], "road_region": region == 1}))
-            pairs.append({"pair": j, "frame0": j, "frame1": k, "t0_s": t_s[j], "t1_s": t_s[k],
+            m = info.get("road_motion_px", np.nan)
+            if not info["reason"] and np.isfinite(m) and m < 0.5 * params.min_motion_px:
+                info["reason"] = (f"too little motion: the road moved {m:.1f} px at the contact line between the "
+                                  f"frames (< half of min_motion_px {params.min_motion_px:g}); the span grows to "
+                                  f"{params.max_step} frames at most")
+            pairs.append({"pair": n_pair, "frame0": j, "frame1": k, "t0_s": t_s[j], "t1_s": t_s[k],
                           "t_s": 0.5 * (t_s[j] + t_s[k]), "window_row_px": wrow, "edge_row_px": edge,
                           "column_px": col, "n_matches": len(p0), "n_road_matches": int((region == 1).sum()),
-                          "method": used, "tread_radius_mm": info["tread_fit"][0] if info["tread_fit"] else np.nan,
+                          "method": used, "road_motion_px": info.get("road_motion_px", np.nan),
+                          "tread_radius_mm": info["tread_fit"][0] if info["tread_fit"] else np.nan,
                           "tread_turn_rad": info["tread_fit"][1] if info["tread_fit"] else np.nan,
                           "h_road": (H.ravel() if H is not None else np.full(9, np.nan)).tolist(),
                           "quality_ok": not info["reason"] or info["reason"].startswith("no contact line"),
                           "reason": info["reason"]})
-            prev = img
+            n_pair += 1
+            # the next pair's span: the road must move at least min_motion_px at the contact line
+            # between its frames (a small motion measures the speeds no better than the tracking's
+            # precision allows), up to max_step frames (the thesis' variable-frequency sampling)
+            m = info.get("road_motion_px", np.nan)
+            span = k - j
+            if np.isfinite(m) and m > 0:
+                # with a margin either way, so the span does not flip between two values
+                if m < params.min_motion_px:
+                    new = int(np.ceil(span * 1.25 * params.min_motion_px / m))
+                elif m > 3 * params.min_motion_px and span > 1:
+                    new = int(np.floor(span * 1.5 * params.min_motion_px / m))
+                else:
+                    new = span
+                new = int(np.clip(new, 1, params.max_step))
+                step = new
             if progress:
                 progress(k + 1)
     if k + 1 != len(t_s):

@@ -50,5 +50,14 @@ runs:
         bad_samples: refuse        # infinite/absurd values, ragged rows: refuse the file (default), or drop
     measurements:                  # what to measure on this run
       sideslip: {methods: [planar, pose]}   # + stereo on a stereo rig; optional segments: [{setpoint_deg, t_start_s, t_end_s}]
+      # slip_ratio:                 # a camera at the tyre-road contact (thesis ch. 6)
+      #   mount: {height_mm: 85.0, rpy_deg: [-98.8, 0.0, 70.0], xyz_mm: [423.0, -201.0, 85.0]}  # from the contact point
+      #   window: {contact_row_px: 274, column_px: 319.5, tyre_x0_px: 300, tyre_x1_px: 639}  # + above_px, below_px, ...
+      #   tyre_radius_mm: 330.0
+      #   wheel_speed: daq.wheel_speed     # SOURCE.CHANNEL: daq or a reference sensor
+      #   road_speed: gps.speed
+      #   force: wft.fx
+      #   brake_pressure: daq.brake_pressure
+      #   rolling_radius: wheel.rolling_radius
     params:                        # stage parameters for this run only
       ingest: {workers: 2}

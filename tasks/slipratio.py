@@ -85,7 +85,7 @@ class TrackContactParams:
     """Tracker settings (``--set track_contact.method=sift``); see dicvd.slipratio.track.TrackParams."""
 
     method: str = param("lk", choices=("lk", "sift"))
-    max_points: int = param(200, ge=8, le=5000)
+    max_points: int = param(150, ge=8, le=5000)
     max_off_px: float = param(40.0, gt=0, le=5000)
     homography_px: float = param(1.0, gt=0, le=50)
     follow: float = param(0.5, gt=0, le=1)

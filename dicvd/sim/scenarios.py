@@ -306,10 +306,21 @@ class SlipRatioParams(RunParams):
     gps_clock_offset_s: float = -35.0
     wft_clock_offset_s: float = 0.0
     camera_side: str = "front"          # front: ahead of the tyre looking back; behind: behind it looking forward
+    tread: str = "textured"             # textured, or plain: a tread with no texture (nothing to track)
+    hidden_frames: tuple = ()           # frames whose contact line is hidden (spray, a flap: a dark band over it)
+    shadow_frames: tuple = ()           # frames with a shadow over part of the view (a passing shadow)
     camera_azimuth_deg: float = 20.0    # line of sight from the direction of travel towards the outboard side
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        if self.tread not in ("textured", "plain"):
+            raise _bad("tread", f"must be 'textured' or 'plain', got {self.tread!r}")
+        for name in ("hidden_frames", "shadow_frames"):
+            v = getattr(self, name)
+            if not isinstance(v, (tuple, list)) or not all(
+                    isinstance(i, (int, float)) and float(i).is_integer() and 0 <= i < self.n_frames for i in v):
+                raise _bad(name, f"must be a list of frame indices in [0, n_frames), got {v!r}")
+            object.__setattr__(self, name, tuple(int(i) for i in v))
         if self.camera_side not in ("front", "behind"):
             raise _bad("camera_side", f"must be 'front' or 'behind', got {self.camera_side!r}")
         if not 0.0 <= self.camera_azimuth_deg <= 80.0:
@@ -905,6 +916,37 @@ def _crg_surface(p: TerrainParams, ft: np.ndarray):
 # ---------------------------------------------------------------------------------------------
 # Slip ratio
 # ---------------------------------------------------------------------------------------------
+class _PlainTexture:
+    """A texture with no detail (a worn, wet or dusty tread the tracker finds nothing on)."""
+
+    def __init__(self, level: float):
+        self.level = float(level)
+
+    def sample(self, x_mm, y_mm, footprint_mm: float = 0.0) -> np.ndarray:
+        return np.full(np.shape(x_mm), self.level, np.float32)
+
+
+def _occlude(image: np.ndarray, k: int, row_px: float, p) -> np.ndarray:
+    """The slip-ratio run's image effects: a dark band over the contact line (``hidden_frames``),
+    a shadow over the left 60 % of the view (``shadow_frames``; its edge drifts with the frame)."""
+    img = image
+    h, w = img.shape[:2]
+    top = int(np.iinfo(img.dtype).max) if img.dtype.kind == "u" else 1.0
+    if k in p.hidden_frames and np.isfinite(row_px):
+        img = img.copy()
+        r = int(round(row_px))
+        band = slice(max(0, r - int(0.06 * h)), min(h, r + int(0.06 * h)))
+        rng = np.random.default_rng([k, 77])
+        img[band] = np.clip(0.08 * top + rng.normal(0, 0.01 * top, img[band].shape), 0, top).astype(img.dtype)
+    if k in p.shadow_frames:
+        img = img.copy()
+        x_edge = w * (0.5 + 0.02 * (k % 5))
+        ramp = np.clip((np.arange(w) - x_edge) / (0.03 * w) + 0.5, 0.0, 1.0)    # a soft shadow edge
+        gain = 0.45 + 0.55 * ramp
+        img = np.clip(img.astype(np.float32) * gain[None, :], 0, top).astype(image.dtype)
+    return img
+
+
 def _tread_columns(cam: Camera, pose, tyre, side: str) -> dict:
     """The image columns where the tread near the contact line is seen (the spec's window), as a
     user would read them off the image: whole pixels."""
@@ -955,7 +997,7 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
     st_all = wheel.states(t_all)
     road_all = mo.cumulative_integral(v_road.value, t_all) * 1000.0
     road_tex = _texture(p.texture if p.texture != "auto" else "asphalt", "flat", seed)
-    tread_tex = None  # the renderer's tread, seeded below from the scenario seed
+    tread_tex = _PlainTexture(0.45) if p.tread == "plain" else None  # None: the renderer's, seeded below
     w = _Writer(run_dir, "cam0", p, (cam.width_px, cam.height_px), _camera_clock(p, ft))
     rows = np.empty(ft.size)
     try:
@@ -966,7 +1008,7 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
             fr = cp.render_contact_patch(cam, pose, states, tyre, road_tex, tread_tex, imaging=imaging,
                                          seed=int(seed) * 1_000_003 + k, texture_seed=int(seed))
             rows[k] = fr.contact_row_px
-            w.write(fr.image)
+            w.write(_occlude(fr.image, k, rows[k], p))
             if progress:
                 progress("frames", k + 1, ft.size)
     finally:
@@ -1000,6 +1042,8 @@ def _write_slip_ratio(name: str, p: SlipRatioParams, root: Path, seed: int, prog
                           "road_offset_mm": mo.cumulative_integral(v_road.value, ft) * 1000.0,
                           "contact_row_px": rows, "brake_level": wheel.brake_level.value(ft),
                           "fx_N": fx_true, "speed_m_s": tr.speed_m_s,
+                          "contact_hidden": np.isin(np.arange(ft.size), list(p.hidden_frames)),
+                          "shadow": np.isin(np.arange(ft.size), list(p.shadow_frames)),
                           "trigger_recorded": ~np.isin(np.arange(ft.size), list(p.missing_pulses))})
     truth.to_parquet(run_dir / "truth.parquet", index=False)
     run_spec = {"name": run, "frames": {"left": w.spec(run)}, "fps": float(p.fps),

@@ -157,7 +157,7 @@ def classify_run(pairs: pd.DataFrame, matches: pd.DataFrame, params: ClassifyPar
             elif n_tyre < p.min_tyre:
                 reason = f"tyre cluster too small ({n_tyre} < {p.min_tyre}): textureless or hidden tread?"
             elif not np.isfinite(pr.edge_row_px):
-                reason = "no contact line visible"
+                reason = pr.reason or "no contact line visible"
         if np.isfinite(raw) and not reason:
             # eq. 6.8 on an upper quantile of the last few boundaries: at low slip the tread just
             # above the line moves nearly as the road does, so a pair's boundary fails one way,

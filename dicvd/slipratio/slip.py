@@ -48,9 +48,10 @@ class SlipParams:
     min_line_inliers: int = param(6, ge=3, le=10000)
     method: str = param("rotation", choices=("rotation", "pixels"))   # see the module's docstring
     tyre: str = param("mean", choices=("mean", "line"))   # pixels method: the tyre cluster's mean or line
-    tyre_radius_mm: float = param(float("nan"), gt=0, le=5000, nan="the tracker's tread fit")
+    tyre_radius_mm: float = param(float("nan"), gt=0, le=5000, nan="measurements.slip_ratio.tyre_radius_mm")
     fit_scale_px: float = param(0.5, gt=0, le=50)       # rotation fit: soft-l1 scale of the reprojection error
     min_tread_inliers: int = param(6, ge=4, le=10000)
+    max_fit_rms_px: float = param(1.0, gt=0, le=100)    # the tread fit's reprojection RMS above this is flagged
     trend_s: float = param(0.25, gt=0, le=3600)        # rolling-radius trend: moving average over this
     max_abs_slip: float = param(1.0, gt=0, le=100)     # |s| above this is flagged (a wrong classification)
     seed: int = param(0, ge=0, le=2**31 - 1)
@@ -176,6 +177,12 @@ def slip_run(classified: pd.DataFrame, labels: pd.DataFrame, K: np.ndarray, dist
                 out.append(rec)
                 continue
             R_fit, turn, tin, rms = fit
+            if rms > p.max_fit_rms_px or tin.sum() < 0.5 * t.sum():
+                rec["reason"] = (f"tread rotation fit: {rms:.2f} px RMS over {int(tin.sum())} of {int(t.sum())} tyre "
+                                 f"matches (limit {p.max_fit_rms_px:g} px, half of them): they do not move as a rolling "
+                                 "tread (textureless tread, or a wrong classification)")
+                out.append(rec)
+                continue
             prev_R = R_fit
             v_tyre_m_s = R_fit * turn / dt / 1000.0
             s = -(v_road_m_s - v_tyre_m_s) / v_road_m_s

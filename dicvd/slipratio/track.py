@@ -91,6 +91,9 @@ class TrackParams:
     edge_min_level: float = param(6.0, gt=0, le=255)     # ... and at least this (grey levels)
     follow: float = param(0.5, gt=0, le=1)               # window update rate c of eq. 6.8
     min_motion_px: float = param(25.0, ge=0, le=5000)    # a pair spans frames until the road moves this much
+    max_brightness_change: float = param(0.25, gt=0, le=10)   # road this much brighter/darker has changed
+    max_changed_share: float = param(0.1, gt=0, le=1)    # more of the road changed: the pair is flagged
+    min_contrast: float = param(4.0, ge=0, le=255)       # grey-level deviation around the contact line, at least
     max_step: int = param(8, ge=1, le=1000)              # ... at most this many frames
 
     def __post_init__(self):
@@ -109,6 +112,15 @@ def _box(img, r0, r1, c0, c1):
     r0, r1 = int(max(0, np.floor(r0))), int(min(h, np.ceil(r1)))
     c0, c1 = int(max(0, np.floor(c0))), int(min(w, np.ceil(c1)))
     return r0, r1, c0, c1
+
+
+def _patch_mean(img, pts, size: int = 5):
+    """Mean grey level of a ``size`` x ``size`` patch at each point (bilinear)."""
+    r0, r1 = int(max(0, np.floor(pts[:, 1].min()) - size)), int(min(img.shape[0], np.ceil(pts[:, 1].max()) + size + 1))
+    c0, c1 = int(max(0, np.floor(pts[:, 0].min()) - size)), int(min(img.shape[1], np.ceil(pts[:, 0].max()) + size + 1))
+    sub = cv2.blur(img[r0:r1, c0:c1].astype(np.float32), (size, size))
+    m = (pts - [c0, r0]).astype(np.float32).reshape(-1, 1, 2)
+    return cv2.remap(sub, m[..., 0], m[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).ravel()
 
 
 def _corners(img, box, n, min_distance_px):
@@ -398,6 +410,29 @@ def track_pair(a, b, state: _State, col: float, window: Window, p: TrackParams, 
         off = np.fmin(off, np.linalg.norm(g - p1, axis=1))
     keep = off < p.max_off_px
     p0, p1, region = p0[keep], p1[keep], region[keep]
+    # a brightness change between the frames (a passing shadow, an illumination step) breaks the
+    # constant-brightness assumption of the trackers and of the contact line's residual: the
+    # pair is flagged when many matches changed brightness (5 x 5 means, so texture does not count)
+    # a contact line hidden in either frame (spray, mud, a flap across it) leaves no texture there
+    for img, which in ((a, "k"), (b, "k+1")):
+        r0_, r1_, c0_, c1_ = _box(img, rc - 6, rc + 7, col - max(p.edge_band_px, 8), col + max(p.edge_band_px, 8) + 1)
+        if r1_ > r0_ and c1_ > c0_ and float(np.std(img[r0_:r1_, c0_:c1_])) < p.min_contrast:
+            out["reason"] = (f"no contact line visible in frame {which}: no texture around row {rc:.0f} "
+                             f"(grey-level deviation {float(np.std(img[r0_:r1_, c0_:c1_])):.1f} < {p.min_contrast:g}; "
+                             "hidden by spray, mud or a flap?)")
+    if not out["reason"]:
+        # on a grid over the road region, each point against where the road homography takes it
+        # (the tracked matches alone would not do: LK drops the points whose brightness changed)
+        gy, gx = np.mgrid[road[0]:road[1]:8, road[2]:road[3]:8]
+        g0 = np.column_stack([gx.ravel(), gy.ravel()]).astype(float)
+        g1 = fwd(g0)
+        inside = (g1[:, 0] >= 3) & (g1[:, 0] < a.shape[1] - 3) & (g1[:, 1] >= 3) & (g1[:, 1] < a.shape[0] - 3)
+        if inside.sum() >= 10:
+            ia, ib = _patch_mean(a, g0[inside]), _patch_mean(b, g1[inside])
+            changed = np.abs(np.log((ib + 4.0) / (ia + 4.0))) > np.log1p(p.max_brightness_change)
+            if changed.mean() > p.max_changed_share:
+                out["reason"] = (f"brightness changed between the frames over {100 * changed.mean():.0f} % of the "
+                                 f"road region (a passing shadow or an illumination step?)")
     # the boundary where the road is seen in both frames right up to the tyre: in frame k+1 where
     # the road moves up the image, under the tyre (camera ahead of it), in frame k where it comes
     # out from under it (camera behind); in the other frame the road just below the tyre is
@@ -409,7 +444,9 @@ def track_pair(a, b, state: _State, col: float, window: Window, p: TrackParams, 
     edge = (edge_row(b, a, None, *args, mapping=_road_map(np.linalg.inv(H), geo)) if dy < 0 else
             edge_row(a, b, None, *args, mapping=fwd))
     state.H_road = H
-    if np.isfinite(edge) and abs(edge - rc) <= p.edge_search_px:
+    if out["reason"]:
+        edge = float("nan")        # a shadow's edge is no contact line; the window stays
+    elif np.isfinite(edge) and abs(edge - rc) <= p.edge_search_px:
         state.row_px = state.row_px + p.follow * (edge - state.row_px)
     else:
         edge = float("nan")

@@ -17,7 +17,7 @@ RAMP = {"slip_max": -0.3, "brake_start_s": 0.0, "brake_ramp_s": 0.2}
 CASES = {
     "front_20kmh_100Hz": dict(n_frames=16, **RAMP),
     "behind_20kmh_100Hz": dict(n_frames=12, camera_side="behind", **RAMP),
-    "front_5kmh_100Hz": dict(n_frames=18, speed_km_h=5.0, slip_max=-0.3, brake_start_s=0.0, brake_ramp_s=1.0),
+    "front_5kmh_100Hz": dict(n_frames=18, speed_km_h=5.0, slip_max=-0.3, brake_start_s=0.0, brake_ramp_s=0.5),
     "front_60kmh_500Hz": dict(n_frames=14, speed_km_h=60.0, fps=500.0, exposure_ms=0.05, **RAMP),
 }
 

@@ -186,13 +186,14 @@ def _quiet_worker_console() -> None:
 
 def dask_task_runner(ex: dict):
     """prefect-dask's task runner for ``ex``: the scheduler at ``dask``, or a local cluster of
-    ``workers`` processes on 127.0.0.1 with ``threads_per_worker`` threads each."""
+    ``workers`` processes on 127.0.0.1 with ``threads_per_worker`` threads each (its HTTP server on
+    a free port: a fixed one may be taken by another cluster)."""
     from prefect_dask import DaskTaskRunner
     if ex.get("dask"):
         return DaskTaskRunner(address=ex["dask"])
     return DaskTaskRunner(cluster_kwargs={
         "n_workers": ex["workers"], "threads_per_worker": ex["threads_per_worker"], "processes": True,
-        "host": "127.0.0.1", "dashboard_address": None})
+        "host": "127.0.0.1", "dashboard_address": ":0"})
 
 
 def _runs_on_dask(ex: dict, store_root: str, spec: dict, names: list[str], sets, force, calibration,

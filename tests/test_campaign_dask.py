@@ -1,10 +1,11 @@
-"""A campaign's runs on Dask workers (prefect-dask): the same results, caching and failures as one
-after the other in one process, and a worker killed mid-stage leaves the store as a killed process
+"""A campaign's runs on Dask workers (prefect-dask): the same results, caching, failures and readable
+console lines as one after the other in one process, and a worker killed mid-stage leaves the store as a killed process
 does (the previous version intact, the run resumable)."""
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -97,7 +98,8 @@ def failure_rows(output: str) -> list[str]:
 
 def test_runs_on_a_local_cluster_give_the_serial_results(prefect, campaign, serial, tmp_path):
     serial_store, serial_output = serial
-    par = run_cli("campaign", "run", campaign, "--workers", "2", store=tmp_path / "dask")
+    par = run_cli("campaign", "run", campaign, "--workers", "2", store=tmp_path / "dask",
+                  env={"DICVD_PROGRESS": "1"})
     # one failing run does not stop the others, and is listed as in a serial campaign
     assert par.exit_code == 2, par.output
     assert "3 run(s) on a local Dask cluster of 2 worker(s)" in par.output
@@ -105,17 +107,15 @@ def test_runs_on_a_local_cluster_give_the_serial_results(prefect, campaign, seri
     assert rows == failure_rows(serial_output) and len(rows) == 1 and rows[0].split()[:2] == ["run03", "ingest"]
     for run in ("run01", "run02"):
         assert listed_states(par.output, run) == dict.fromkeys(STAGES, "Completed")
+        # the workers' status lines reach the console whole, one per stage, whatever ran at once
+        status = [ln for ln in par.output.splitlines() if re.match(rf"  {run} {{2,}}\w+ +[A-Z]", ln)]
+        assert [ln.split()[1] for ln in status] == list(STAGES), par.output
+        assert all(re.fullmatch(rf"  {run} +\w+ +Completed in \d+\.\d s", ln) for ln in status), status
     # identical results: every fingerprint, Parquet table and zarr array
     assert_same_outputs(stored_outputs(serial_store, "multi", ["run01", "run02"]),
                         stored_outputs(tmp_path / "dask", "multi", ["run01", "run02"]))
     # the refused run's inputs are not kept with the campaign, as in a serial campaign
     assert [r["name"] for r in Store(tmp_path / "dask").load_spec("multi")["runs"]] == ["run01", "run02"]
-    # caching on the workers: a second pass computes nothing
-    again = run_cli("campaign", "run", campaign, "--workers", "2", "--run", "run01", "--run", "run02",
-                    store=tmp_path / "dask")
-    assert again.exit_code == 0, again.output
-    for run in ("run01", "run02"):
-        assert listed_states(again.output, run) == dict.fromkeys(STAGES, "Cached")
 
 
 def test_execution_section_and_options_are_checked(tmp_path, campaign):
@@ -229,10 +229,13 @@ def test_a_worker_killed_mid_stage_leaves_the_store_as_a_killed_process(prefect,
     assert st.manifest("multi", other, "track")["fingerprint"] == before[other]["fingerprint"]
     assert os.readlink(st.run_dir("multi", other) / "stages" / "track") != published[other]
 
-    # resumable: the next pass (on the worker left) removes the partial write; nothing is recomputed
+    # resumable: the next pass (on the worker left) removes the partial write; nothing is recomputed,
+    # the cache holds on the workers as in one process
     again = run_cli("campaign", "run", campaign, "--dask", address, *runs, store=store)
     assert again.exit_code == 0, again.output
     assert f"{killed_run}: removed 1 interrupted write(s) (track)" in again.output
+    for run in ("run01", "run02"):
+        assert listed_states(again.output, run) == dict.fromkeys(STAGES, "Cached"), again.output
     assert not partial.exists()
     assert_same_outputs(outputs, stored_outputs(store, "multi", ["run01", "run02"]))
     assert json.loads((st.campaign_dir("multi") / "spec.json").read_text())["campaign"] == "multi"

@@ -88,8 +88,9 @@ def bench_task_overhead(n_tasks: int) -> None:
 
     @flow(name="bench-dask-tasks")
     def dask_flow(n: int) -> tuple[float, float, float]:
+        from flows.campaign import _api_url_for_workers   # the workers report to this command's server
         t0 = time.perf_counter()
-        with DaskTaskRunner(cluster_kwargs={"n_workers": 1, "threads_per_worker": 1, "processes": True,
+        with _api_url_for_workers(), DaskTaskRunner(cluster_kwargs={"n_workers": 1, "threads_per_worker": 1, "processes": True,
                                             "host": "127.0.0.1", "dashboard_address": ":0"}) as runner:
             runner.client          # the cluster starts here
             start = time.perf_counter() - t0
@@ -117,6 +118,13 @@ def bench_task_overhead(n_tasks: int) -> None:
     print(f"  local cluster of 1 worker starts in {start:.1f} s")
 
 
+def quiet_dask() -> None:
+    import logging
+    os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")   # the workers
+    for name in ("distributed", "distributed.nanny"):
+        logging.getLogger(name).setLevel(logging.ERROR if name.endswith("nanny") else logging.WARNING)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=8)
@@ -131,6 +139,7 @@ def main() -> None:
     configure_prefect(work / "prefect-store")
     from tasks.prefect_env import start_local_server
     server = start_local_server()
+    quiet_dask()
     try:
         bench_task_overhead(args.tasks)
         bench_campaign(work, args.runs, args.frames, not args.no_serial)

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import os
 import uuid
+from contextlib import contextmanager
 
 from prefect import flow, task
 
@@ -211,7 +212,7 @@ def _runs_on_dask(ex: dict, store_root: str, spec: dict, names: list[str], sets,
     # a local worker still ending its Python 4 s after the campaign is done is killed by its nanny:
     # the runs are complete and their events sent (run_on_worker drains them), so that is no news
     logging.getLogger("distributed.nanny").setLevel(logging.ERROR)
-    with runner:
+    with _api_url_for_workers(), runner:
         try:
             client = runner.client
         except Exception as exc:   # noqa: BLE001 - OSError, TimeoutError, ValueError from distributed
@@ -230,6 +231,7 @@ def _runs_on_dask(ex: dict, store_root: str, spec: dict, names: list[str], sets,
             except Exception as exc:   # noqa: BLE001 - the worker died, the scheduler went away...
                 failure = _lost_run(Store(store_root), spec["campaign"], name, exc)
                 results[name] = ({failure["stage"]: "Failed"}, failure)
+                _crashed(fut.task_run_id, failure["message"])
             else:
                 # the worker's stage task runs: the command's local server waits until it recorded them
                 prefect_env._task_runs.update({k: tuple(v) for k, v in res.get("task_runs", {}).items()})
@@ -238,6 +240,35 @@ def _runs_on_dask(ex: dict, store_root: str, spec: dict, names: list[str], sets,
             if final is not None:
                 note_task_run(final)
     return results
+
+
+@contextmanager
+def _api_url_for_workers():
+    """Prefect settings the workers get (prefect-dask sends the submitting context's): the URL of
+    this command's local Prefect server. Its clients here find it without one, but a worker
+    without a URL would start a server of its own on the same database."""
+    from prefect.settings import PREFECT_API_URL, temporary_settings
+    if PREFECT_API_URL.value():
+        yield
+        return
+    from prefect.server.api.server import SubprocessASGIServer
+    server = SubprocessASGIServer._instances.get(None)
+    if server is None or not getattr(server, "running", False):
+        yield
+        return
+    with temporary_settings({PREFECT_API_URL: server.api_url}):
+        yield
+
+
+def _crashed(task_run_id, message: str) -> None:
+    """The run's task run ends ``Crashed`` in Prefect (nobody else will say: its worker is gone)."""
+    try:
+        from prefect.client.orchestration import get_client
+        from prefect.states import Crashed
+        with get_client(sync_client=True) as client:
+            client.set_task_run_state(task_run_id, Crashed(message=message[:500]), force=True)
+    except Exception:   # noqa: BLE001 - Prefect's history only; the campaign's listing says it
+        pass
 
 
 def _lost_run(store: Store, campaign: str, run: str, exc: BaseException) -> dict:

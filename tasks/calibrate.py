@@ -61,9 +61,22 @@ def _sources(rig: dict) -> list[Path]:
     return out
 
 
+def _nominal_stereo(left, rig_file, path: str):
+    """The rig file's stereo pair as a StereoCalibration (nominal R, T; rectification by OpenCV)."""
+    from dicvd.calib.stereo import StereoCalibration, nominal_geometry
+    right = rig_file.cameras["right"]
+    R, T = nominal_geometry(rig_file.stereo.baseline_mm, rig_file.stereo.toe_in_deg)
+    w, h = left.image_size_px
+    return StereoCalibration.from_dict({
+        "image_width": w, "image_height": h, "M1": left.K.tolist(), "D1": list(map(float, left.dist)),
+        "M2": right.K_array.tolist(), "D2": list(right.dist or [0.0] * 5), "R": R.tolist(), "T": T.ravel().tolist(),
+        "rms": float("nan")}, source=path)
+
+
 # v4: target points refined on the fronto-parallel view by default (refine_passes)
 # v5: quality.json and the summary carry the model's pixel error from the parameters' covariance and warnings
-@stage("calibrate", version="5", params=CalibrateParams, sources=_sources, campaign_level=True,
+# v6: a rig file with a stereo section (no target images) gives its nominal stereo calibration
+@stage("calibrate", version="6", params=CalibrateParams, sources=_sources, campaign_level=True,
        spec_keys=("file", "calibration", "mount", "stereo_baseline_mm"))
 def calibrate(ctx) -> dict:
     """Calibration from target images, a calibration file, or the rig file's nominal K (in that order)."""
@@ -111,6 +124,14 @@ def calibrate(ctx) -> dict:
             warnings.append(f"left: not calibrated: K is the nominal one from {rig['file']}'s focal length and pixel "
                             "size and the distortion is taken as 0, so positions away from the image centre are off "
                             "by the lens' distortion; add rig.calibration (target images or a calibration file)")
+        rig_file = load_rig(rig["file"])
+        if rig_file.stereo is not None:   # a stereo rig without target images: its nominal geometry, said so
+            result = _nominal_stereo(result, rig_file, rig["file"])
+            source += "; stereo R, T nominal from its baseline and toe-in"
+            warnings.append(f"stereo: not calibrated: R and T are {rig['file']}'s nominal baseline "
+                            f"({rig_file.stereo.baseline_mm:g} mm) and toe-in ({rig_file.stereo.toe_in_deg:g} deg), "
+                            "so depths scale with the baseline's error and a small turn between the cameras "
+                            "tilts every cloud; add rig.calibration with target images of both cameras")
     else:
         return {"source": "none", "note": "no rig.calibration in the spec: measurements that need "
                                           "intrinsics will refuse to run"}
@@ -120,7 +141,9 @@ def calibrate(ctx) -> dict:
     step(1)
     calib_io.save_calibration(result, ctx.out / "calibration.json")
     stereo = hasattr(result, "R1")
-    if stereo:
+    if stereo and not result.per_view_rms_px.size:   # nominal geometry: no views to judge
+        quality, mono_views = {}, {}
+    elif stereo:
         quality = calib_report.stereo_quality_report(result)
         mono_views = {"left": result.left, "right": result.right}
     else:

@@ -151,6 +151,28 @@ class StereoCalibration:
                    flags=int(d.get("flags", 0)))
 
 
+def nominal_geometry(baseline_mm: float, toe_in_deg: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """R, T (OpenCV: ``X_right = R X_left + T``, mm) of a side-by-side rig: the right camera
+    ``baseline_mm`` along the left camera's x axis, each camera turned by half of ``toe_in_deg``
+    about its own y axis towards the other (the rig file's ``stereo`` section).
+
+    Examples
+    --------
+    >>> R, T = nominal_geometry(120.0)
+    >>> np.allclose(R, np.eye(3)), T.ravel().tolist()
+    (True, [-120.0, 0.0, 0.0])
+    """
+    a = np.radians(float(toe_in_deg)) / 2.0
+
+    def ry(x: float) -> np.ndarray:
+        return np.array([[np.cos(x), 0.0, np.sin(x)], [0.0, 1.0, 0.0], [-np.sin(x), 0.0, np.cos(x)]])
+    # camera -> rig (the untoed left frame): left turned towards +x, right towards -x, at +baseline
+    R_rig_left, R_rig_right = ry(a), ry(-a)
+    R = R_rig_right.T @ R_rig_left
+    T = -R_rig_right.T @ np.array([float(baseline_mm), 0.0, 0.0])
+    return R, T.reshape(3, 1)
+
+
 def _essential(R, T):
     t = np.ravel(T)
     tx = np.array([[0, -t[2], t[1]], [t[2], 0, -t[0]], [-t[1], t[0], 0]])

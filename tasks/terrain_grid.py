@@ -160,7 +160,8 @@ def subsample(ctx) -> dict:
         if ctx.progress:
             ctx.progress("bounds", k + 1, len(samples), "cloud")
     if not bounds:
-        raise DicvdError(f"{ctx.campaign}/{ctx.run}: no stereo sample has a usable cloud ({'; '.join(skipped[:3])})")
+        raise DicvdError(f"{ctx.campaign}/{ctx.run}: no stereo sample has a usable cloud ({'; '.join(skipped[:3])}); "
+                         "no grid can be made: see the stereo stage's valid pixels and register's poses")
     spec = tg.grid_covering(list(bounds.values()), idw.step_mm)
     if spec.ny * spec.step_mm > MAX_WIDTH_MM:
         raise DicvdError(f"{ctx.campaign}/{ctx.run}: the clouds span {spec.ny * spec.step_mm / 1000:.1f} m across "

@@ -155,7 +155,8 @@ def test_a_wrong_depth_range_is_said_on_every_run(processed):
     sets = ["--set", "stereo.depth_min_mm=100", "--set", "stereo.depth_max_mm=200"]
     for state in ("Completed", "Cached"):
         r = run_cli("run", camp, "run01", *sets, store=store)
-        assert r.exit_code == 0, r.output
+        # the terrain branch goes on to the grid, which refuses clouds without points (or poses)
+        assert r.exit_code == 2 and "no stereo sample has a usable cloud" in r.output, r.output
         assert f"stereo       {state}" in r.output
         assert "WARNING" in r.output and "valid pixels" in r.output and "depth_min_mm" in r.output, r.output
     samples = read_table(st.stage_dir(camp, "run01", "stereo") / "samples.parquet")

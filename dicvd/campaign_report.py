@@ -129,6 +129,8 @@ def table_5_1_across_runs(runs: list[RunSummary], decimals: int | None = None) -
         return pd.DataFrame()
     wide = pd.concat({name: table_5_1(c) for name, c in cmps.items()}, names=["run", "setpoint_deg"])
     cols = [(s, k) for s in _sources(cmps.values()) for k in ("RMS", "Mean", "STD") if (s, k) in wide.columns]
+    if not cols:   # comparisons without any source's figures (e.g. no good sample, no Correvit): no table
+        return pd.DataFrame()
     wide = wide[cols]
     wide.columns = pd.MultiIndex.from_tuples(cols)
     return wide.round(decimals) if decimals is not None else wide

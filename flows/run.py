@@ -9,7 +9,7 @@
         ├── side-slip (measurements.sideslip):  track ── estimate ── compare (Correvit, INS, truth)
         ├── slip ratio (measurements.slip_ratio): track_contact ── classify ── slip ── compare_slip
         ├── terrain (measurements.terrain):     stereo (organised point cloud per sample) ── register
-        │                                         ── subsample (height grid) ── detrend
+        │                                         ── subsample (height grid) ── detrend ── profile
         │
     report ── report.html per run
 
@@ -80,7 +80,8 @@ def run_flow(store_root: str, spec: dict, run: str, sets: dict | None = None,
         poses = runner("register", clouds, ingest, calibration)
         measured.append(poses)
         grid = runner("subsample", clouds, poses, calibration)
-        detrended = runner("detrend", grid, ingest)  # noqa: F841 (profile reads it)
+        detrended = runner("detrend", grid, ingest)
+        measured.append(runner("profile", detrended))
     runner("report", ingest, calibration, *measured)
 
     return {**states, **runner.states}

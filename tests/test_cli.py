@@ -467,7 +467,8 @@ def test_readme_mount_comments_say_what_dicvd_rig_prints(tmp_path):
     import yaml
     from tests.helpers import REPO
     readme = (REPO / "README.md").read_text()
-    lines = [ln for ln in readme.splitlines() if "rpy_deg" in ln and "#" in ln and "[" in ln]
+    # mount lines with a comment after them (not commented-out examples, whose comment is the line)
+    lines = [ln for ln in readme.splitlines() if "rpy_deg" in ln.split("#", 1)[0] and "#" in ln and "[" in ln]
     assert len(lines) >= 2, lines
     for ln in lines:
         rpy = [float(v) for v in re.search(r"rpy_deg: \[([^\]]+)\]", ln).group(1).split(",")]

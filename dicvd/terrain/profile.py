@@ -32,12 +32,13 @@ Examples
 
 from __future__ import annotations
 
+import functools
+
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
-from numba import njit
 from scipy import linalg, signal
 
 from dicvd.errors import DicvdError
@@ -297,8 +298,15 @@ class GoldenCar:
 GOLDEN_CAR = GoldenCar()
 
 
-@njit(cache=True)
-def _rectified_slope(st, pr, z0, slope):  # pragma: no cover - compiled
+@functools.lru_cache(maxsize=1)
+def _rectified_slope_kernel():
+    """The compiled IRI recursion, built on first use: importing this module (the simulator's
+    height fields re-export its PSD helpers) must not import numba."""
+    from numba import njit
+    return njit(cache=True)(_rectified_slope)
+
+
+def _rectified_slope(st, pr, z0, slope):  # pragma: no cover - compiled by _rectified_slope_kernel
     """|z_s' - z_u'| after each step of z_i = ST z_(i-1) + PR s_i.
 
     Hand-written (compiled with numba): the standard's recursion is four states over every
@@ -390,7 +398,7 @@ def iri(x_m, h_m, *, segment_m: float = 100.0, start_m: float | None = None, bas
     i_init = min(int(round(init_m / dx)), hs.size - 1)
     s0 = (hs[i_init] - hs[0]) / (i_init * dx)
     st, pr = car.matrices(dx)
-    rs = _rectified_slope(st, pr, np.array([s0, 0.0, s0, 0.0]), np.ascontiguousarray(slope))
+    rs = _rectified_slope_kernel()(st, pr, np.array([s0, 0.0, s0, 0.0]), np.ascontiguousarray(slope))
     per_seg = max(1, int(round(segment_m / dx)))
     rows = []
     for a in range(0, n_steps, per_seg):

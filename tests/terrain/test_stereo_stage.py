@@ -128,7 +128,12 @@ def test_stride_and_bad_parameters(processed):
 
 def test_mono_calibration_is_refused(prefect, terrain_run, tmp_path):
     spec = yaml.safe_load(terrain_run.read_text())
-    spec["rig"].pop("calibration")        # the rig file's K only: a mono calibration
+    spec["rig"].pop("calibration")        # the rig file's left K only: a mono calibration
+    rig = yaml.safe_load((terrain_run.parent / spec["rig"]["file"]).read_text())
+    rig["cameras"].pop("right")           # (a stereo section would give its nominal stereo calibration)
+    rig.pop("stereo")
+    (terrain_run.parent / "mono_rig.yaml").write_text(yaml.safe_dump(rig))
+    spec["rig"]["file"] = "mono_rig.yaml"
     path = terrain_run.with_name("mono.yaml")
     path.write_text(yaml.safe_dump(spec))
     r = run_cli("campaign", "run", path, store=tmp_path / "store")

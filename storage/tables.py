@@ -38,6 +38,23 @@ def write_table(df: pd.DataFrame, path, units: dict[str, str] | None = None,
     return path
 
 
+def units_by_suffix(columns, suffixes: dict[str, str]) -> dict[str, str]:
+    """``{column: unit}`` from the unit in each name (``speed_m_s`` -> ``m/s``), longest suffix first.
+
+    Examples
+    --------
+    >>> units_by_suffix(["t_s", "speed_m_s", "n"], {"_s": "s", "_m_s": "m/s"})
+    {'t_s': 's', 'speed_m_s': 'm/s'}
+    """
+    order = sorted(suffixes, key=len, reverse=True)
+    out = {}
+    for c in map(str, columns):
+        suf = next((s for s in order if c.endswith(s)), None)
+        if suf is not None:
+            out[c] = suffixes[suf]
+    return out
+
+
 def read_table(path) -> pd.DataFrame:
     """Read a dicvd Parquet table; ``df.attrs['units']`` and ``df.attrs['meta']`` hold the metadata."""
     path = Path(path)

@@ -236,14 +236,9 @@ def _counted(chunks, ctx, label: str, n_frames: int):
 
 
 def _units(df) -> dict:
-    suffix = {"_s": "s", "_m_s": "m/s", "_deg": "deg", "_deg_s": "deg/s", "_mm": "mm", "_px": "px"}
-    out = {}
-    for c in df.columns:
-        for suf in sorted(suffix, key=len, reverse=True):
-            if c.endswith(suf):
-                out[c] = suffix[suf]
-                break
-    return out
+    from storage.tables import units_by_suffix
+    return units_by_suffix(df.columns, {"_s": "s", "_m_s": "m/s", "_deg": "deg", "_deg_s": "deg/s", "_mm": "mm",
+                                        "_px": "px"})
 
 
 def _segments(ctx, params: CompareStageParams):

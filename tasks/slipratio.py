@@ -28,13 +28,8 @@ UNITS = {"_s": "s", "_m_s": "m/s", "_px_s": "px/s", "_px": "px", "_mm": "mm", "_
 
 
 def _units(df) -> dict:
-    out = {}
-    for c in df.columns:
-        for suf in sorted(UNITS, key=len, reverse=True):
-            if c.endswith(suf):
-                out[c] = UNITS[suf]
-                break
-    return out
+    from storage.tables import units_by_suffix
+    return units_by_suffix(df.columns, UNITS)
 
 
 def _measurement(ctx) -> dict:

@@ -64,11 +64,8 @@ def assess_ground(samples: dict[str, pd.DataFrame], height_mm: float, max_relief
     when the ground is rough and they ran, else ``None``) and ``message`` (what to tell the user,
     empty when the ground is flat or planar did not run).
     """
-    if "planar" not in samples:
-        return {"relief_mm": None, "relief_p90_mm": None, "rough_share": None, "rough": False,
-                "recommended": None, "message": ""}
-    r = relief_mm(samples["planar"], height_mm)
-    if r.size == 0:
+    r = relief_mm(samples["planar"], height_mm) if "planar" in samples else np.zeros(0)
+    if r.size == 0:   # planar did not run, or has no good sample: nothing to say about the ground
         return {"relief_mm": None, "relief_p90_mm": None, "rough_share": None, "rough": False,
                 "recommended": None, "message": ""}
     share = float(np.mean(r > max_relief_mm))
